@@ -1,0 +1,1 @@
+"""The station's hands and eyes: turntable, cameras, scan sessions, registration, the CLI."""

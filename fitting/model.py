@@ -1,0 +1,420 @@
+"""The incremental constrained model: surfaces and relations added one at a time.
+
+Each surface enters with an unconstrained robust fit of its own points; each relation added
+re-solves the whole model warm from the last solution (Werghi et al.'s incremental framework) and
+records what it cost in fitting error. Everything is in the frame of the points given (the part
+frame for a scan), millimetres and radians; internally the solve runs in a frame centred on the
+data.
+
+>>> model = Model()
+>>> model.add_surface("S0", "plane", top_points)          # doctest: +SKIP
+>>> model.add_surface("S1", "plane", bottom_points)       # doctest: +SKIP
+>>> model.add_constraint("distance", ["S0", "S1"], 20.0)  # doctest: +SKIP
+>>> model.surface("S0").normal                            # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .constraints import ANGLE_VALUED, Constraint, make_constraint
+from .errors import DegenerateSurfaceError, FitError
+from .initial import initial_theta
+from .primitives import PRIMITIVES, Primitive
+from .solver import Problem, SolveReport, solve_exact, solve_penalty
+from .surface_data import CORESET_BUDGET, reduce_points
+from .uncertainty import tangent_covariance
+
+__all__ = ["Model", "ConstraintRecord"]
+
+SOLVERS = {"slsqp": solve_exact, "penalty": solve_penalty}
+_MIN_SCALE = 1e-6  # mm: floor of the noise scale (exact synthetic data has none)
+
+
+@dataclass
+class ConstraintRecord:
+    """A relation in the model, with its residual and what adding it cost.
+
+    ``cost_rms``: increase of the model's RMS distance (mm) when the relation was added; for
+    constraints added together, the group's joint cost. ``note``: e.g. why rows were dropped.
+    """
+
+    constraint: Constraint
+    residual: float = 0.0
+    cost_rms: float = 0.0
+    note: str | None = None
+
+
+@dataclass
+class _Surface:
+    kind: type[Primitive]
+    points: np.ndarray            # working frame
+    normals: np.ndarray | None
+    theta: np.ndarray             # working frame
+    inliers: np.ndarray
+
+
+class Model:
+    """A constrained multi-surface model.
+
+    Parameters
+    ----------
+    solver : ``"slsqp"`` (penalty warm-up, nlopt SLSQP, exact) or ``"penalty"`` (the paper's).
+    trim_sigma : points farther than this many robust standard deviations (1.4826·MAD) from their
+        surface are left out of the fit; None keeps every point.
+    coreset_budget : reduced points per curved surface.
+    """
+
+    def __init__(self, solver: str = "slsqp", trim_sigma: float | None = 3.0,
+                 coreset_budget: int = CORESET_BUDGET):
+        if solver not in SOLVERS:
+            raise FitError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+        self.solver, self.trim_sigma, self.coreset_budget = solver, trim_sigma, coreset_budget
+        self._surfaces: dict[str, _Surface] = {}
+        self.records: list[ConstraintRecord] = []
+        self.origin: np.ndarray | None = None
+        self.seconds = 0.0
+        self.last_report: SolveReport | None = None
+        self._solved: Problem | None = None
+
+    @classmethod
+    def at_truth(cls, surfaces: dict[str, tuple[Primitive, np.ndarray]],
+                 constraints: list[Constraint]) -> "Model":
+        """A model held at given true parameters (no fit), with each surface's noise-free points.
+
+        Its ``quantity_std(q, sigma2=σ²)`` is the constrained Cramér-Rao bound of ``q`` for
+        Gaussian noise of variance σ² along the surface normals.
+        """
+        model = cls(trim_sigma=None)
+        for sid, (primitive, points) in surfaces.items():
+            points = np.asarray(points, dtype=float)
+            if model.origin is None:
+                model.origin = points.mean(axis=0)
+            theta = primitive.shifted(primitive.to_vector(), model.origin)
+            model._surfaces[sid] = _Surface(type(primitive), points - model.origin, None, theta,
+                                            np.ones(len(points), bool))
+        model.records = [ConstraintRecord(model._make(c)) for c in constraints]
+        model._solved = model._problem(model.surface_ids, model.records)
+        model._solved.prepare_constraints()
+        return model
+
+    # --- surfaces -----------------------------------------------------------------------------
+    @property
+    def surface_ids(self) -> list[str]:
+        return list(self._surfaces)
+
+    def kind(self, sid: str) -> str:
+        return self._surfaces[sid].kind.kind
+
+    def add_surface(self, sid: str, kind: str, points: np.ndarray,
+                    normals: np.ndarray | None = None) -> Primitive:
+        """Add surface ``sid`` of type ``kind`` through ``points`` (n, 3, mm); fit it alone.
+
+        Raises :class:`DegenerateSurfaceError` naming the surface when the points cannot
+        determine it.
+        """
+        start = time.perf_counter()
+        if sid in self._surfaces:
+            raise FitError(f"surface {sid} is already in the model")
+        if kind not in PRIMITIVES:
+            raise FitError(f"surface {sid}: unknown type {kind!r}; types: {', '.join(PRIMITIVES)}")
+        primitive = PRIMITIVES[kind]
+        points = _checked_points(sid, primitive, points)
+        if self.origin is None:
+            self.origin = points.mean(axis=0)
+        local = points - self.origin
+        if normals is not None:
+            normals = np.asarray(normals, dtype=float)
+        theta = primitive.canonical(initial_theta(kind, local, normals))
+        surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool))
+        self._surfaces[sid] = surface
+        self._solved = None
+        try:
+            self._fit_alone(sid)
+        except Exception:
+            del self._surfaces[sid]
+            raise
+        self.seconds += time.perf_counter() - start
+        return self.surface(sid)
+
+    def _fit_alone(self, sid: str) -> None:
+        surface = self._surfaces[sid]
+        for _ in range(6):
+            problem = self._problem([sid], [])
+            solve_penalty(problem)
+            surface.theta = problem.theta0[0]
+            if not np.all(np.isfinite(surface.theta)):
+                raise DegenerateSurfaceError(sid, f"its points do not determine a {self.kind(sid)}",
+                                             "check the labels or give the surface another type")
+            if not self._retrim(sid):
+                break
+
+    def _retrim(self, sid: str) -> bool:
+        """Recompute the inlier set of one surface; True if it changed."""
+        if self.trim_sigma is None:
+            return False
+        s = self._surfaces[sid]
+        r = np.abs(s.kind.distance(s.theta, s.points))
+        scale = max(1.4826 * np.median(r[s.inliers]), _MIN_SCALE)
+        inliers = r <= self.trim_sigma * scale
+        if inliers.sum() < max(s.kind.dof + 1, 0.5 * len(r)):
+            return False
+        changed = not np.array_equal(inliers, s.inliers)
+        s.inliers = inliers
+        return changed
+
+    # --- constraints --------------------------------------------------------------------------
+    def add_constraint(self, constraint: Constraint | str, surfaces=None, value: float | None = None,
+                       source: str = "user") -> ConstraintRecord:
+        """Add one relation and re-solve warm; returns its record (residual, cost).
+
+        ``constraint`` is a :class:`Constraint` or a type name with ``surfaces`` and ``value``
+        (mm, or radians for angles).
+        """
+        return self.add_constraints([self._make(constraint, surfaces, value, source)])[0]
+
+    def add_constraints(self, constraints: list[Constraint]) -> list[ConstraintRecord]:
+        """Add several relations and re-solve once."""
+        start = time.perf_counter()
+        constraints = [self._make(c) for c in constraints]
+        rms_before = self.rms()
+        new = [ConstraintRecord(c) for c in constraints]
+        self.records.extend(new)
+        try:
+            self.solve()
+        except Exception:
+            del self.records[-len(new):]
+            raise
+        cost = self.rms() - rms_before
+        for record in new:
+            record.cost_rms = cost
+        self.seconds += time.perf_counter() - start
+        return new
+
+    def _make(self, constraint, surfaces=None, value=None, source="user") -> Constraint:
+        kinds = {sid: s.kind.kind for sid, s in self._surfaces.items()}
+        if isinstance(constraint, Constraint):
+            return make_constraint(constraint.type, constraint.surfaces, kinds, constraint.value,
+                                   constraint.source)
+        return make_constraint(constraint, surfaces, kinds, value, source)
+
+    # --- solving ------------------------------------------------------------------------------
+    def _problem(self, sids: list[str], records: list[ConstraintRecord]) -> Problem:
+        index = {sid: i for i, sid in enumerate(sids)}
+        surfaces = [self._surfaces[sid] for sid in sids]
+        data = [reduce_points(s.kind, s.points[s.inliers], self.coreset_budget) for s in surfaces]
+        n_total = sum(d.n_points for d in data)
+        sq = sum(float(np.sum(s.kind.distance(s.theta, s.points[s.inliers]) ** 2))
+                 for s in surfaces)
+        scale2 = max(sq / n_total, _MIN_SCALE ** 2)
+        all_points = np.vstack([s.points for s in surfaces])
+        length = max(float(np.sqrt(np.mean(np.sum(all_points ** 2, axis=1)))), 1.0)
+        cons = [(r.constraint, tuple(index[sid] for sid in r.constraint.surfaces)) for r in records]
+        return Problem([s.kind for s in surfaces], [s.theta for s in surfaces], data, cons,
+                       length_scale=length, objective_scale=n_total * scale2)
+
+    def solve(self) -> SolveReport:
+        """Solve all surfaces with all relations (warm from the current parameters)."""
+        sids = self.surface_ids
+        for _ in range(3):
+            problem = self._problem(sids, self.records)
+            report = SOLVERS[self.solver](problem)
+            for sid, theta in zip(sids, problem.theta0):
+                self._surfaces[sid].theta = theta
+            changed = [self._retrim(sid) for sid in sids]
+            if not any(changed):
+                break
+        self.last_report, self._solved = report, problem
+        residuals = problem.constraint_residuals()
+        for k, record in enumerate(self.records):
+            record.residual = float(np.abs(residuals[k]).max(initial=0.0))
+            dropped = report.dropped_rows.get(k, [])
+            total = len(residuals[k])
+            if dropped:
+                record.note = ("redundant: implied by the constraints before it, not enforced again"
+                               if len(dropped) == total else
+                               f"{len(dropped)} of {total} residual rows implied by earlier constraints")
+            else:
+                record.note = None
+        return report
+
+    # --- results ------------------------------------------------------------------------------
+    def surface(self, sid: str) -> Primitive:
+        """The fitted surface ``sid`` in the frame of the input points."""
+        s = self._surfaces[sid]
+        return s.kind.from_vector(s.kind.shifted(s.theta, -self.origin))
+
+    def residuals(self, sid: str) -> np.ndarray:
+        """Signed distances (mm) of all of the surface's points (inliers and trimmed)."""
+        s = self._surfaces[sid]
+        return s.kind.distance(s.theta, s.points)
+
+    def inliers(self, sid: str) -> np.ndarray:
+        return self._surfaces[sid].inliers.copy()
+
+    def rms(self) -> float:
+        """RMS distance (mm) of every inlier point to its surface."""
+        if not self._surfaces:
+            return 0.0
+        r = np.concatenate([self.residuals(sid)[s.inliers] for sid, s in self._surfaces.items()])
+        return float(np.sqrt(np.mean(r ** 2)))
+
+    def _solution_problem(self) -> Problem:
+        """The chart of the last solve (solved anew if a surface came in since)."""
+        if self._solved is None:
+            self.solve()
+        return self._solved
+
+    def noise_variance(self) -> float:
+        """σ² (mm²) estimated from the residuals, with the constrained degrees of freedom."""
+        problem = self._solution_problem()
+        rank = np.linalg.matrix_rank(problem.constraint_terms(np.zeros(problem.dof))[1]) \
+            if self.records else 0
+        n = sum(int(s.inliers.sum()) for s in self._surfaces.values())
+        sq = sum(float(np.sum(self.residuals(sid)[s.inliers] ** 2))
+                 for sid, s in self._surfaces.items())
+        return sq / max(n - (problem.dof - rank), 1)
+
+    def tangent_covariance(self, sigma2: float | None = None) -> tuple[Problem, np.ndarray]:
+        """The solution's chart and its tangent covariance (σ² from the residuals by default)."""
+        problem = self._solution_problem()
+        sigma2 = self.noise_variance() if sigma2 is None else sigma2
+        return problem, tangent_covariance(problem, sigma2)
+
+    def quantity_std(self, quantity, sigma2: float | None = None) -> float:
+        """Standard deviation of ``quantity(model_surfaces: dict[id, Primitive]) -> float``."""
+        problem, cov = self.tangent_covariance(sigma2)
+        grad = _tangent_gradient(problem, self.surface_ids, self.origin, quantity)
+        return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
+
+    def parameter_std(self) -> dict[str, np.ndarray]:
+        """Per surface, the standard deviation of each entry of its parameter vector."""
+        problem, cov = self.tangent_covariance()
+        out = {}
+        for i, sid in enumerate(self.surface_ids):
+            kind = self._surfaces[sid].kind
+            sl = slice(problem.offsets[i], problem.offsets[i + 1])
+            g = _to_part_jacobian(kind, problem.theta0[i], self.origin) @ \
+                kind.retract_jacobian(problem.theta0[i], problem.bases[i], np.zeros(kind.dof))
+            out[sid] = np.sqrt(np.maximum(np.diag(g @ cov[sl, sl] @ g.T), 0.0))
+        return out
+
+    def to_dict(self, seconds: float | None = None) -> dict:
+        """The model as DESIGN.md's model.json structure."""
+        std = self.parameter_std() if self._surfaces else {}
+        surfaces = []
+        for sid, s in self._surfaces.items():
+            entry = {"id": sid, "type": s.kind.kind}
+            entry.update(_named(self.surface(sid)))
+            r = self.residuals(sid)[s.inliers]
+            entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
+                         rms=float(np.sqrt(np.mean(r ** 2))),
+                         std=_named_std(s.kind, std[sid]))
+            surfaces.append(entry)
+        constraints = []
+        for rec in self.records:
+            c = rec.constraint
+            entry = {"type": c.type, "surfaces": list(c.surfaces)}
+            if c.value is not None:
+                if c.type in ANGLE_VALUED:
+                    entry["value_deg"] = float(np.degrees(c.value))
+                else:
+                    entry["value"] = c.value
+            entry.update(residual=rec.residual, source=c.source, cost_rms=rec.cost_rms)
+            if rec.note:
+                entry["note"] = rec.note
+            constraints.append(entry)
+        return {"units": "mm", "frame": "part", "surfaces": surfaces, "constraints": constraints,
+                "fit": {"rms": self.rms(), "solver": self.solver,
+                        "seconds": self.seconds if seconds is None else seconds,
+                        "sigma": float(np.sqrt(self.noise_variance())) if self._surfaces else None}}
+
+
+def _checked_points(sid: str, primitive: type[Primitive], points) -> np.ndarray:
+    try:
+        points = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise DegenerateSurfaceError(sid, "its points are not numbers", "pass an (n, 3) array")
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise DegenerateSurfaceError(sid, f"points have shape {points.shape}, not (n, 3)",
+                                     "pass one row of x, y, z per point")
+    if len(points) == 0:
+        raise DegenerateSurfaceError(sid, "has no points", "drop it or check its label")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise DegenerateSurfaceError(
+            sid, f"{int(bad.sum())} of {len(points)} points have NaN or infinite coordinates",
+            "remove invalid points (invalid depth) before fitting")
+    need = primitive.dof + 1
+    if len(points) < need:
+        raise DegenerateSurfaceError(sid, f"has {len(points)} points, a {primitive.kind} needs at "
+                                     f"least {need}", "merge it into a neighbour or drop it")
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    spread = sv / max(sv[0], 1e-300)
+    if sv[0] < 1e-9 or spread[1] < 1e-9:
+        raise DegenerateSurfaceError(sid, "its points are collinear (or all the same)",
+                                     f"a {primitive.kind} needs points spread over an area")
+    if primitive.kind != "plane" and spread[2] < 1e-9:
+        raise DegenerateSurfaceError(sid, "its points are coplanar",
+                                     f"a {primitive.kind} needs points off a plane; "
+                                     "fit it as a plane instead")
+    return points
+
+
+def _to_part_jacobian(kind: type[Primitive], theta: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """∂θ_part/∂θ_working by central differences (a small affine-like map)."""
+    h = 1e-7
+    cols = []
+    for j in range(kind.dim):
+        e = np.zeros(kind.dim)
+        e[j] = h
+        cols.append((kind.shifted(theta + e, -origin) - kind.shifted(theta - e, -origin)) / (2 * h))
+    return np.column_stack(cols)
+
+
+def _tangent_gradient(problem: Problem, sids: list[str], origin: np.ndarray, quantity) -> np.ndarray:
+    def value(delta):
+        thetas = problem.thetas_at(delta)
+        surfaces = {sid: k.from_vector(k.shifted(t, -origin))
+                    for sid, k, t in zip(sids, problem.kinds, thetas)}
+        return quantity(surfaces)
+
+    h = 1e-6
+    grad = np.zeros(problem.dof)
+    for j in range(problem.dof):
+        e = np.zeros(problem.dof)
+        e[j] = h
+        grad[j] = (value(e) - value(-e)) / (2 * h)
+    return grad
+
+
+_FIELDS = {
+    "plane": [("normal", slice(0, 3)), ("d", 3)],
+    "sphere": [("center", slice(0, 3)), ("radius", 3)],
+    "cylinder": [("axis_direction", slice(0, 3)), ("axis_point", slice(3, 6)), ("radius", 6)],
+    "cone": [("apex", slice(0, 3)), ("axis_direction", slice(3, 6)), ("half_angle_deg", 6)],
+}
+
+
+def _named(p: Primitive) -> dict:
+    theta = p.to_vector()
+    out = {}
+    for name, index in _FIELDS[p.kind]:
+        value = theta[index]
+        if name.endswith("_deg"):
+            value = np.degrees(value)
+        out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
+    return out
+
+
+def _named_std(kind: type[Primitive], std: np.ndarray) -> dict:
+    out = {}
+    for name, index in _FIELDS[kind.kind]:
+        value = std[index]
+        if name.endswith("_deg"):
+            value = np.degrees(value)
+        out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
+    return out

@@ -1,0 +1,314 @@
+"""Surface primitives: plane, sphere, cylinder, cone.
+
+Each primitive is a dataclass of named parameters (millimetres, radians, in whatever frame the
+points are given) and a set of class methods that work on its flat parameter vector ``theta``, which
+is what the solvers use:
+
+========  =====================================  ====  ===
+type      theta                                  dim   dof
+========  =====================================  ====  ===
+plane     normal n (3), offset d                  4     3
+sphere    centre c (3), radius ρ                  4     4
+cylinder  axis a (3), axis point p (3), radius ρ  7     5
+cone      apex v (3), axis a (3), half-angle α    7     6
+========  =====================================  ====  ===
+
+``distance`` is the signed geometric (orthogonal) distance of points to the surface and
+``jacobian`` its analytic derivative with respect to ``theta``. Unit vectors live on the sphere: a
+chart at ``theta0`` maps a tangent step ``delta`` (``dof`` values) to parameters (``retract``); the
+cylinder's axis point moves only across the axis, which pins its free slide along it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from .unit_vectors import retract, retract_jacobian, tangent_basis
+
+__all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES"]
+
+_EPS = 1e-12
+
+
+def _cat(*parts) -> np.ndarray:
+    """Concatenate scalars and arrays into one parameter vector (faster than ``np.r_``)."""
+    return np.concatenate([np.atleast_1d(p) for p in parts]).astype(float)
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """Common interface of the four surface types (class methods on the vector ``theta``)."""
+
+    kind: ClassVar[str]
+    dim: ClassVar[int]
+    dof: ClassVar[int]
+    # Where the features that constraints act on sit in theta (None: the type has no such feature).
+    DIRECTION: ClassVar[slice | None] = None
+    POINT: ClassVar[slice | None] = None
+    RADIUS: ClassVar[int | None] = None
+    OFFSET: ClassVar[int | None] = None
+    HALF_ANGLE: ClassVar[int | None] = None
+    MIN_POINTS: ClassVar[int]
+
+    @classmethod
+    def from_vector(cls, theta: np.ndarray) -> "Primitive":
+        raise NotImplementedError
+
+    def to_vector(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def distance(cls, theta: np.ndarray, points: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def jacobian(cls, theta: np.ndarray, points: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def chart_basis(cls, theta: np.ndarray) -> np.ndarray | None:
+        """Tangent basis (3, 2) of the unit vector at ``theta``, or None for a sphere."""
+        return None if cls.DIRECTION is None else tangent_basis(theta[cls.DIRECTION])
+
+    @classmethod
+    def retract(cls, theta0: np.ndarray, basis, delta: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def retract_jacobian(cls, theta0: np.ndarray, basis, delta: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def canonical(cls, theta: np.ndarray) -> np.ndarray:
+        """The same surface with unit vectors normalised and free slides pinned."""
+        theta = np.array(theta, dtype=float)
+        if cls.DIRECTION is not None:
+            theta[cls.DIRECTION] = _unit(theta[cls.DIRECTION])
+        return theta
+
+    @classmethod
+    def shifted(cls, theta: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        """Parameters of the same surface in a frame whose origin sits at ``origin`` (x' = x - origin)."""
+        theta = np.array(theta, dtype=float)
+        if cls.POINT is not None:
+            theta[cls.POINT] -= origin
+        if cls.OFFSET is not None:
+            theta[cls.OFFSET] -= theta[cls.DIRECTION] @ origin
+        return cls.canonical(theta)
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """Signed orthogonal distance (mm) of ``points`` (n, 3) to this surface."""
+        return self.distance(self.to_vector(), np.asarray(points, dtype=float))
+
+
+@dataclass(frozen=True)
+class Plane(Primitive):
+    """Plane ``n·x = d``: unit ``normal``, offset ``d`` (mm)."""
+
+    normal: tuple
+    d: float
+    kind: ClassVar[str] = "plane"
+    dim: ClassVar[int] = 4
+    dof: ClassVar[int] = 3
+    DIRECTION: ClassVar[slice] = slice(0, 3)
+    OFFSET: ClassVar[int] = 3
+    MIN_POINTS: ClassVar[int] = 3
+
+    @classmethod
+    def from_vector(cls, theta):
+        return cls(tuple(_unit(theta[:3])), float(theta[3]))
+
+    def to_vector(self):
+        return _cat(_unit(self.normal), self.d)
+
+    @classmethod
+    def distance(cls, theta, points):
+        return points @ theta[:3] - theta[3]
+
+    @classmethod
+    def jacobian(cls, theta, points):
+        return np.column_stack([points, -np.ones(len(points))])
+
+    @classmethod
+    def retract(cls, theta0, basis, delta):
+        return _cat(retract(theta0[:3], basis, delta[:2]), theta0[3] + delta[2])
+
+    @classmethod
+    def retract_jacobian(cls, theta0, basis, delta):
+        g = np.zeros((4, 3))
+        g[:3, :2] = retract_jacobian(theta0[:3], basis, delta[:2])
+        g[3, 2] = 1.0
+        return g
+
+
+@dataclass(frozen=True)
+class Sphere(Primitive):
+    """Sphere: ``center`` (mm), ``radius`` (mm)."""
+
+    center: tuple
+    radius: float
+    kind: ClassVar[str] = "sphere"
+    dim: ClassVar[int] = 4
+    dof: ClassVar[int] = 4
+    POINT: ClassVar[slice] = slice(0, 3)
+    RADIUS: ClassVar[int] = 3
+    MIN_POINTS: ClassVar[int] = 4
+
+    @classmethod
+    def from_vector(cls, theta):
+        return cls(tuple(np.asarray(theta[:3], float)), float(theta[3]))
+
+    def to_vector(self):
+        return _cat(np.asarray(self.center, float), self.radius)
+
+    @classmethod
+    def distance(cls, theta, points):
+        return np.linalg.norm(points - theta[:3], axis=1) - theta[3]
+
+    @classmethod
+    def jacobian(cls, theta, points):
+        w = points - theta[:3]
+        u = w / np.maximum(np.linalg.norm(w, axis=1), _EPS)[:, None]
+        return np.column_stack([-u, -np.ones(len(points))])
+
+    @classmethod
+    def retract(cls, theta0, basis, delta):
+        return theta0 + delta
+
+    @classmethod
+    def retract_jacobian(cls, theta0, basis, delta):
+        return np.eye(4)
+
+
+@dataclass(frozen=True)
+class Cylinder(Primitive):
+    """Cylinder: ``axis_point`` (mm), unit ``axis_direction``, ``radius`` (mm)."""
+
+    axis_point: tuple
+    axis_direction: tuple
+    radius: float
+    kind: ClassVar[str] = "cylinder"
+    dim: ClassVar[int] = 7
+    dof: ClassVar[int] = 5
+    DIRECTION: ClassVar[slice] = slice(0, 3)
+    POINT: ClassVar[slice] = slice(3, 6)
+    RADIUS: ClassVar[int] = 6
+    MIN_POINTS: ClassVar[int] = 6
+
+    @classmethod
+    def from_vector(cls, theta):
+        return cls(tuple(np.asarray(theta[3:6], float)), tuple(_unit(theta[:3])), float(theta[6]))
+
+    def to_vector(self):
+        return self.canonical(_cat(_unit(self.axis_direction), np.asarray(self.axis_point, float),
+                                    self.radius))
+
+    @classmethod
+    def canonical(cls, theta):
+        theta = super().canonical(theta)
+        a = theta[:3]
+        theta[3:6] -= (theta[3:6] @ a) * a  # the axis point closest to the frame's origin
+        return theta
+
+    @classmethod
+    def _radial(cls, theta, points):
+        a = theta[:3]
+        w = points - theta[3:6]
+        h = w @ a
+        q = w - h[:, None] * a
+        rho = np.linalg.norm(q, axis=1)
+        return w, h, q / np.maximum(rho, _EPS)[:, None], rho
+
+    @classmethod
+    def distance(cls, theta, points):
+        return cls._radial(theta, points)[3] - theta[6]
+
+    @classmethod
+    def jacobian(cls, theta, points):
+        _, h, u, _ = cls._radial(theta, points)
+        return np.column_stack([-h[:, None] * u, -u, -np.ones(len(points))])
+
+    @classmethod
+    def retract(cls, theta0, basis, delta):
+        return _cat(retract(theta0[:3], basis, delta[:2]), theta0[3:6] + basis @ delta[2:4],
+                     theta0[6] + delta[4])
+
+    @classmethod
+    def retract_jacobian(cls, theta0, basis, delta):
+        g = np.zeros((7, 5))
+        g[:3, :2] = retract_jacobian(theta0[:3], basis, delta[:2])
+        g[3:6, 2:4] = basis
+        g[6, 4] = 1.0
+        return g
+
+
+@dataclass(frozen=True)
+class Cone(Primitive):
+    """Cone: ``apex`` (mm), unit ``axis_direction`` pointing from the apex into the cone,
+    ``half_angle`` (radians)."""
+
+    apex: tuple
+    axis_direction: tuple
+    half_angle: float
+    kind: ClassVar[str] = "cone"
+    dim: ClassVar[int] = 7
+    dof: ClassVar[int] = 6
+    DIRECTION: ClassVar[slice] = slice(3, 6)
+    POINT: ClassVar[slice] = slice(0, 3)
+    HALF_ANGLE: ClassVar[int] = 6
+    MIN_POINTS: ClassVar[int] = 7
+
+    @classmethod
+    def from_vector(cls, theta):
+        return cls(tuple(np.asarray(theta[:3], float)), tuple(_unit(theta[3:6])), float(theta[6]))
+
+    def to_vector(self):
+        return _cat(np.asarray(self.apex, float), _unit(self.axis_direction), self.half_angle)
+
+    @classmethod
+    def _parts(cls, theta, points):
+        a = theta[3:6]
+        w = points - theta[:3]
+        h = w @ a
+        q = w - h[:, None] * a
+        rho = np.linalg.norm(q, axis=1)
+        return w, h, q / np.maximum(rho, _EPS)[:, None], rho
+
+    @classmethod
+    def distance(cls, theta, points):
+        _, h, _, rho = cls._parts(theta, points)
+        return rho * np.cos(theta[6]) - h * np.sin(theta[6])
+
+    @classmethod
+    def jacobian(cls, theta, points):
+        w, h, u, rho = cls._parts(theta, points)
+        ca, sa = np.cos(theta[6]), np.sin(theta[6])
+        a = theta[3:6]
+        d_apex = -(ca * u - sa * a)
+        d_axis = -ca * h[:, None] * u - sa * w
+        d_alpha = -rho * sa - h * ca
+        return np.column_stack([d_apex, d_axis, d_alpha])
+
+    @classmethod
+    def retract(cls, theta0, basis, delta):
+        return _cat(theta0[:3] + delta[:3], retract(theta0[3:6], basis, delta[3:5]),
+                     theta0[6] + delta[5])
+
+    @classmethod
+    def retract_jacobian(cls, theta0, basis, delta):
+        g = np.zeros((7, 6))
+        g[:3, :3] = np.eye(3)
+        g[3:6, 3:5] = retract_jacobian(theta0[3:6], basis, delta[3:5])
+        g[6, 5] = 1.0
+        return g
+
+
+PRIMITIVES: dict[str, type[Primitive]] = {p.kind: p for p in (Plane, Sphere, Cylinder, Cone)}

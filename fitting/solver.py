@@ -1,0 +1,314 @@
+"""The constrained least-squares problem and its two solvers.
+
+The problem (Werghi et al.): minimise the fitting error ``F(θ) = Σ_s Σ_i r(x_si; θ_s)²`` subject to
+``c_k(θ) = 0``. Unit vectors are handled on their manifold (tangent charts, see
+:mod:`fitting.unit_vectors`), so only the relations themselves are constraints. The objective is
+normalised by ``N·s²`` (point count times the unconstrained mean square), and length-valued
+constraint rows by a length scale of the data, so both are of order one.
+
+* :func:`solve_penalty` — the paper's method: minimise ``F/(N s²) + λ Σ c_k²`` by Levenberg-
+  Marquardt, raising λ tenfold per step, warm-started, until every ``|c_k|`` is within tolerance.
+* :func:`solve_exact` — penalty steps to get close, the rank of the stacked constraint Jacobian
+  there (redundant rows dropped), then an exact equality-constrained solve with nlopt's
+  ``LD_SLSQP`` and analytic gradients, finished by constrained Gauss-Newton (KKT) steps that take
+  the relations to round-off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import nlopt
+import numpy as np
+import scipy.linalg
+
+from .constraints import Constraint
+from .errors import ConflictingConstraintsError, FitError
+from .primitives import Primitive
+from .surface_data import SurfaceData
+
+__all__ = ["Problem", "SolveReport", "solve_penalty", "solve_exact", "TOLERANCE"]
+
+TOLERANCE = 1e-10        # |c_k| target: unitless for directions, mm for lengths
+CONFLICT_TOLERANCE = 1e-4  # scaled residual that a feasible set never keeps at λ = 1e8
+RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied by earlier ones
+
+
+@dataclass
+class SolveReport:
+    """What a solve did: solver name, iterations, the λ reached, rows dropped as redundant."""
+
+    solver: str
+    iterations: int = 0
+    lambda_max: float = 0.0
+    dropped_rows: dict[int, list[int]] = field(default_factory=dict)
+    slsqp_result: int | None = None
+    polish_steps: int = 0
+
+
+class Problem:
+    """Surfaces with their reduced data and the constraints between them, in one tangent chart.
+
+    ``kinds``: primitive class per surface; ``thetas``: ambient parameter vectors (working frame,
+    mm); ``data``: reduced points per surface; ``constraints``: (constraint, surface indices).
+    """
+
+    def __init__(self, kinds: list[type[Primitive]], thetas: list[np.ndarray],
+                 data: list[SurfaceData], constraints: list[tuple[Constraint, tuple[int, ...]]],
+                 length_scale: float, objective_scale: float):
+        self.kinds, self.data, self.constraints = kinds, data, constraints
+        self.length_scale, self.objective_scale = length_scale, objective_scale
+        self.offsets = np.r_[0, np.cumsum([k.dof for k in kinds])].astype(int)
+        self.row_mask: dict[int, np.ndarray] = {}
+        self.set_chart([k.canonical(t) for k, t in zip(kinds, thetas)])
+
+    # --- charts -------------------------------------------------------------------------------
+    @property
+    def dof(self) -> int:
+        return int(self.offsets[-1])
+
+    def set_chart(self, thetas: list[np.ndarray]) -> None:
+        self.theta0 = thetas
+        self.bases = [k.chart_basis(t) for k, t in zip(self.kinds, thetas)]
+
+    def thetas_at(self, delta: np.ndarray) -> list[np.ndarray]:
+        return [k.retract(t, b, delta[self.offsets[i]:self.offsets[i + 1]])
+                for i, (k, t, b) in enumerate(zip(self.kinds, self.theta0, self.bases))]
+
+    def chart_jacobians(self, delta: np.ndarray) -> list[np.ndarray]:
+        return [k.retract_jacobian(t, b, delta[self.offsets[i]:self.offsets[i + 1]])
+                for i, (k, t, b) in enumerate(zip(self.kinds, self.theta0, self.bases))]
+
+    def recenter(self, delta: np.ndarray) -> None:
+        """Move the chart to the point reached by ``delta``."""
+        self.set_chart([k.canonical(t) for k, t in zip(self.kinds, self.thetas_at(delta))])
+
+    def prepare_constraints(self) -> None:
+        for c, idx in self.constraints:
+            c.prepare([self.kinds[i] for i in idx], [self.theta0[i] for i in idx])
+
+    # --- terms --------------------------------------------------------------------------------
+    def data_terms(self, delta: np.ndarray, want_hessian: bool = False):
+        """Normalised objective f, its tangent gradient, and (optionally) blocks of JᵀJ."""
+        thetas, charts = self.thetas_at(delta), self.chart_jacobians(delta)
+        f, grad, blocks = 0.0, np.zeros(self.dof), []
+        for i, (d, t, g) in enumerate(zip(self.data, thetas, charts)):
+            r = d.rows(t)
+            jac = d.rows_jacobian(t) @ g
+            f += r @ r
+            grad[self.offsets[i]:self.offsets[i + 1]] = 2 * jac.T @ r
+            if want_hessian:
+                blocks.append(2 * jac.T @ jac)
+        scale = 1.0 / self.objective_scale
+        return f * scale, grad * scale, [b * scale for b in blocks]
+
+    def constraint_terms(self, delta: np.ndarray, scaled: bool = True, active_only: bool = True):
+        """Stacked constraint residuals (m,) and tangent Jacobian (m, dof)."""
+        thetas, charts = self.thetas_at(delta), self.chart_jacobians(delta)
+        res, jac = [], []
+        for k, (c, idx) in enumerate(self.constraints):
+            r, blocks, units = c.evaluate([thetas[i] for i in idx])
+            j = np.zeros((len(r), self.dof))
+            for i, b in zip(idx, blocks):
+                j[:, self.offsets[i]:self.offsets[i + 1]] += b @ charts[i]
+            if scaled:
+                w = self._row_weights(units)
+                r, j = r * w, j * w[:, None]
+            if active_only and k in self.row_mask:
+                r, j = r[self.row_mask[k]], j[self.row_mask[k]]
+            res.append(r)
+            jac.append(j)
+        if not res:
+            return np.zeros(0), np.zeros((0, self.dof))
+        return np.concatenate(res), np.vstack(jac)
+
+    def _row_weights(self, units: list[str]) -> np.ndarray:
+        return np.array([1.0 if u == "angle" else 1.0 / self.length_scale for u in units])
+
+    def scaled_residuals(self) -> list[np.ndarray]:
+        """Residual rows of every constraint at the chart point, scaled to order one."""
+        out = []
+        for c, idx in self.constraints:
+            r, _, units = c.evaluate([self.theta0[i] for i in idx])
+            out.append(r * self._row_weights(units))
+        return out
+
+    def constraint_residuals(self) -> list[np.ndarray]:
+        """Residual rows of every constraint at the chart point, in natural units."""
+        thetas = self.theta0
+        return [c.residual([thetas[i] for i in idx]) for c, idx in self.constraints]
+
+    def row_owner(self) -> list[int]:
+        """Index of the constraint that owns each stacked constraint row."""
+        return [k for k, r in enumerate(self.constraint_residuals()) for _ in r]
+
+
+def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float, float]:
+    """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares."""
+    zero = np.zeros(problem.dof)
+    f, g, blocks = problem.data_terms(zero, want_hessian=True)
+    c, cj = problem.constraint_terms(zero)
+    h = scipy.linalg.block_diag(*blocks) if blocks else np.zeros((0, 0))
+    h = 0.5 * h  # f ≈ ‖Lᵀδ + L⁻¹g/2‖² + const with ½∇²f = L Lᵀ
+    h += mu * np.diag(np.maximum(np.diag(h), 1e-12)) + 1e-12 * np.eye(problem.dof)
+    chol = np.linalg.cholesky(h)
+    top_rhs = -scipy.linalg.solve_triangular(chol, 0.5 * g, lower=True)
+    a = np.vstack([chol.T, np.sqrt(lam) * cj])
+    b = np.r_[top_rhs, -np.sqrt(lam) * c]
+    step = np.linalg.lstsq(a, b, rcond=None)[0]
+    return step, f + lam * c @ c, float(np.abs(c).max(initial=0.0))
+
+
+def _penalised(problem: Problem, delta: np.ndarray, lam: float) -> float:
+    f = problem.data_terms(delta)[0]
+    c = problem.constraint_terms(delta)[0]
+    return f + lam * c @ c
+
+
+def _minimise_penalised(problem: Problem, lam: float, max_iter: int = 50) -> int:
+    """Levenberg-Marquardt on ``f + λ‖c‖²`` from the current chart; returns iterations used."""
+    mu = 1e-3
+    for it in range(max_iter):
+        step, e0, _ = _lm_step(problem, lam, mu)
+        e1 = _penalised(problem, step, lam)
+        if e1 <= e0:
+            problem.recenter(step)
+            mu = max(mu / 3, 1e-9)
+            if e0 - e1 <= 1e-12 * max(e0, 1e-30) or np.linalg.norm(step) < 1e-12:
+                return it + 1
+        else:
+            mu *= 10
+            if mu > 1e8:
+                return it + 1
+    return max_iter
+
+
+def _max_violation(problem: Problem) -> float:
+    res = problem.constraint_residuals()
+    return max((float(np.abs(r).max()) for r in res if len(r)), default=0.0)
+
+
+def solve_penalty(problem: Problem, tol: float = TOLERANCE, lam0: float = 1.0,
+                  lam_max: float = 1e14, report: SolveReport | None = None,
+                  until: float | None = None) -> SolveReport:
+    """The paper's penalty method: raise λ tenfold, warm-started, until ``|c_k| ≤ tol``."""
+    report = report or SolveReport("penalty")
+    problem.prepare_constraints()
+    lam = lam0
+    while True:
+        report.iterations += _minimise_penalised(problem, lam)
+        report.lambda_max = lam
+        if not problem.constraints:
+            return report
+        violation = _max_violation(problem)
+        if violation <= tol or lam >= lam_max or (until is not None and violation <= until):
+            return report
+        lam *= 10
+
+
+def _check_conflicts(problem: Problem) -> None:
+    bad = [f"{c.describe()} (off by {np.abs(r).max():.3g})"
+           for (c, _), r in zip(problem.constraints, problem.scaled_residuals())
+           if len(r) and np.abs(r).max() > CONFLICT_TOLERANCE]
+    if bad:
+        raise ConflictingConstraintsError(bad, "no parameters satisfy them all at once")
+
+
+def _select_independent_rows(problem: Problem, report: SolveReport) -> None:
+    """Keep the constraint rows that add rank, in order (earlier constraints win)."""
+    problem.row_mask = {}
+    _, cj = problem.constraint_terms(np.zeros(problem.dof), active_only=False)
+    owners = problem.row_owner()
+    basis = np.zeros((0, problem.dof))
+    keep = np.zeros(len(owners), bool)
+    for r, row in enumerate(cj):
+        norm = np.linalg.norm(row)
+        if norm == 0:
+            continue
+        v = row / norm
+        rest = v - basis.T @ (basis @ v)
+        if np.linalg.norm(rest) > RANK_TOLERANCE:
+            keep[r] = True
+            basis = np.vstack([basis, rest / np.linalg.norm(rest)])
+    owners = np.array(owners)
+    for k in range(len(problem.constraints)):
+        mine = keep[owners == k]
+        if not mine.all():
+            problem.row_mask[k] = mine
+            report.dropped_rows[k] = [int(i) for i in np.flatnonzero(~mine)]
+
+
+def _slsqp(problem: Problem, report: SolveReport, max_eval: int = 400) -> None:
+    n = problem.dof
+
+    def objective(x, grad):
+        f, g, _ = problem.data_terms(x)
+        if grad.size:
+            grad[:] = g
+        return f
+
+    def constraints(result, x, grad):
+        c, cj = problem.constraint_terms(x)
+        result[:] = c
+        if grad.size:
+            grad[:] = cj
+
+    m = len(problem.constraint_terms(np.zeros(n))[0])
+    opt = nlopt.opt(nlopt.LD_SLSQP, n)
+    opt.set_min_objective(objective)
+    if m:
+        opt.add_equality_mconstraint(constraints, [TOLERANCE * 1e-2] * m)
+    opt.set_ftol_rel(1e-14)
+    opt.set_xtol_rel(1e-12)
+    opt.set_maxeval(max_eval)
+    try:
+        x = opt.optimize(np.zeros(n))
+        report.slsqp_result = int(opt.last_optimize_result())
+    except nlopt.RoundoffLimited:
+        x = np.zeros(n)  # keep the start; the KKT steps below finish the job
+        report.slsqp_result = int(nlopt.ROUNDOFF_LIMITED)
+    report.iterations += opt.get_numevals()
+    if np.all(np.isfinite(x)):
+        problem.recenter(x)
+
+
+def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> None:
+    """Constrained Gauss-Newton: [H Cᵀ; C 0] [δ; ν] = [−g; −c] until the relations hold.
+
+    A step that makes neither the relations nor the fit better is not taken.
+    """
+    for _ in range(max_steps):
+        zero = np.zeros(problem.dof)
+        f, g, blocks = problem.data_terms(zero, want_hessian=True)
+        c, cj = problem.constraint_terms(zero)
+        m = len(c)
+        kkt = np.block([[scipy.linalg.block_diag(*blocks), cj.T], [cj, np.zeros((m, m))]])
+        step = np.linalg.lstsq(kkt, -np.r_[g, c], rcond=None)[0][:problem.dof]
+        f1 = problem.data_terms(step)[0]
+        c1 = problem.constraint_terms(step)[0]
+        worse_fit = f1 > f * (1 + 1e-12) + 1e-15
+        if worse_fit and np.abs(c1).max(initial=0) >= np.abs(c).max(initial=0):
+            break
+        problem.recenter(step)
+        report.polish_steps += 1
+        if np.linalg.norm(step) < 1e-13:
+            break
+
+
+def solve_exact(problem: Problem) -> SolveReport:
+    """Penalty warm-up, redundancy analysis, nlopt SLSQP, KKT polish (see module docstring)."""
+    report = SolveReport("slsqp")
+    if not problem.constraints:
+        solve_penalty(problem, report=report)
+        report.solver = "slsqp"
+        return report
+    solve_penalty(problem, lam_max=1e8, until=1e-7, report=report)
+    _check_conflicts(problem)
+    problem.prepare_constraints()
+    _select_independent_rows(problem, report)
+    _slsqp(problem, report)
+    _kkt_polish(problem, report)
+    if _max_violation(problem) > 1e3 * TOLERANCE:
+        raise FitError("the constrained solve did not converge to the relations "
+                       f"(largest residual {_max_violation(problem):.3g}); check the constraints")
+    return report

@@ -1,0 +1,90 @@
+"""Analytic Jacobians of the primitives and of their charts, against numeric ones."""
+
+import numpy as np
+import pytest
+
+from fitting import PRIMITIVES, Cone, Cylinder, Plane, Sphere
+from fitting.unit_vectors import retract, retract_jacobian, tangent_basis
+
+RNG = np.random.default_rng(0)
+
+
+def _random_theta(kind):
+    u = RNG.normal(size=3)
+    u /= np.linalg.norm(u)
+    if kind is Plane:
+        return np.r_[u, 3.0]
+    if kind is Sphere:
+        return np.r_[RNG.normal(size=3), 7.0]
+    if kind is Cylinder:
+        return Cylinder.canonical(np.r_[u, RNG.normal(size=3), 5.0])
+    return np.r_[RNG.normal(size=3), u, 0.6]
+
+
+def _numeric(f, x, h=1e-6):
+    cols = []
+    for j in range(len(x)):
+        e = np.zeros(len(x))
+        e[j] = h
+        cols.append((f(x + e) - f(x - e)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize("kind", list(PRIMITIVES.values()), ids=list(PRIMITIVES))
+def test_distance_jacobian_matches_numeric(kind):
+    theta = _random_theta(kind)
+    points = RNG.normal(scale=10, size=(50, 3))
+    # The ambient derivative is only meaningful along the manifold: compare through the chart.
+    basis = kind.chart_basis(theta)
+    chart = kind.retract_jacobian(theta, basis, np.zeros(kind.dof))
+    analytic = kind.jacobian(theta, points) @ chart
+    numeric = _numeric(lambda d: kind.distance(kind.retract(theta, basis, d), points),
+                       np.zeros(kind.dof))
+    np.testing.assert_allclose(analytic, numeric, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", list(PRIMITIVES.values()), ids=list(PRIMITIVES))
+def test_retract_jacobian_matches_numeric_away_from_origin(kind):
+    theta = _random_theta(kind)
+    basis = kind.chart_basis(theta)
+    delta = RNG.normal(scale=0.1, size=kind.dof)
+    numeric = _numeric(lambda d: kind.retract(theta, basis, d), delta)
+    np.testing.assert_allclose(kind.retract_jacobian(theta, basis, delta), numeric, atol=1e-7)
+
+
+def test_unit_vector_chart_round_trip():
+    u = np.array([0.3, -0.5, 0.8])
+    u /= np.linalg.norm(u)
+    basis = tangent_basis(u)
+    np.testing.assert_allclose(basis.T @ basis, np.eye(2), atol=1e-15)
+    np.testing.assert_allclose(basis.T @ u, 0, atol=1e-15)
+    delta = np.array([0.02, -0.01])
+    v = retract(u, basis, delta)
+    # local coordinates of v (inverse retraction) recover delta
+    local = basis.T @ (v / (u @ v) - u)
+    np.testing.assert_allclose(local, delta, atol=1e-15)
+    assert retract_jacobian(u, basis, delta).shape == (3, 2)
+
+
+def test_distances_are_orthogonal_distances():
+    # A point at known offsets from each surface.
+    plane = Plane((0, 0, 1), 2.0)
+    assert plane.distances([[5, 5, 3.5]])[0] == pytest.approx(1.5)
+    sphere = Sphere((1, 1, 1), 2.0)
+    assert sphere.distances([[1, 1, 4.5]])[0] == pytest.approx(1.5)
+    cyl = Cylinder((0, 0, 0), (0, 0, 1), 3.0)
+    assert cyl.distances([[0, 4, 17]])[0] == pytest.approx(1.0)
+    cone = Cone((0, 0, 0), (0, 0, 1), np.radians(45))
+    # (1, 0, 1) lies on the 45° cone; moving along the outward normal by t gives distance t.
+    normal = np.array([np.cos(np.pi / 4), 0, -np.sin(np.pi / 4)])
+    assert cone.distances([np.array([1, 0, 1]) + 0.3 * normal])[0] == pytest.approx(0.3)
+
+
+def test_shifted_describes_the_same_surface():
+    origin = np.array([10.0, -4.0, 7.0])
+    points = RNG.normal(scale=10, size=(20, 3))
+    for kind in PRIMITIVES.values():
+        theta = _random_theta(kind)
+        moved = kind.shifted(theta, origin)
+        np.testing.assert_allclose(kind.distance(moved, points - origin),
+                                   kind.distance(theta, points), atol=1e-12)
