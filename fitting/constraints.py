@@ -35,6 +35,7 @@ symmetric                 (plane, plane, mirror plane) or             5 / 3
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -48,12 +49,14 @@ __all__ = ["Constraint", "CONSTRAINT_TYPES", "make_constraint"]
 Block = tuple[np.ndarray, dict[int, np.ndarray], list[str]]
 
 
-def _select(primitive: type[Primitive], index) -> np.ndarray:
-    """Selection matrix of a feature (a slice or an index) of theta."""
-    rows = np.arange(primitive.dim)[index]
-    rows = np.atleast_1d(rows)
+@lru_cache(maxsize=None)
+def _selection(primitive: type[Primitive], name: str) -> np.ndarray:
+    """Selection matrix (rows, dim) of the feature ``name`` (DIRECTION, POINT, ...) of theta."""
+    index = getattr(primitive, name)
+    rows = np.atleast_1d(np.arange(primitive.dim)[index])
     sel = np.zeros((len(rows), primitive.dim))
     sel[np.arange(len(rows)), rows] = 1.0
+    sel.flags.writeable = False
     return sel
 
 
@@ -65,17 +68,16 @@ class _Surfaces:
 
     def direction(self, i):
         p = self.kinds[i]
-        return self.thetas[i][p.DIRECTION], _select(p, p.DIRECTION)
+        return self.thetas[i][p.DIRECTION], _selection(p, "DIRECTION")
 
     def point(self, i):
         p = self.kinds[i]
-        return self.thetas[i][p.POINT], _select(p, p.POINT)
+        return self.thetas[i][p.POINT], _selection(p, "POINT")
 
     def scalar(self, i, name):
         """A scalar feature as a term: (value, {i: gradient})."""
         p = self.kinds[i]
-        index = getattr(p, name)
-        return self.thetas[i][index], {i: _select(p, index)[0]}
+        return self.thetas[i][getattr(p, name)], {i: _selection(p, name)[0]}
 
 
 def _row(value: float, jac: dict[int, np.ndarray], unit: str) -> Block:
@@ -204,14 +206,24 @@ class Constraint:
             text += f" = {shown:g}" + (" deg" if self.type in ANGLE_VALUED else " mm")
         return text
 
-    def prepare(self, kinds: list[type[Primitive]], thetas: list[np.ndarray]) -> None:
-        """Fix the reference bases and direction signs from the current estimate ``thetas``."""
+    def prepare(self, kinds: list[type[Primitive]], thetas: list[np.ndarray],
+                bases: list[np.ndarray | None] | None = None) -> None:
+        """Take reference bases from the current estimate ``thetas`` (called at every chart), and
+        the orientation signs (which way a normal points, which side a plane lies) the first time.
+        ``bases``: the tangent bases of the surfaces' directions at ``thetas``, if already known.
+
+        Bases orthogonal to the current directions keep the minimal forms exact: with ``B ⊥ u_a``,
+        ``Bᵀ(u_a × u_b) = 0`` holds exactly when the directions are parallel.
+        """
         self._kinds = kinds
-        s = _Surfaces(kinds, thetas)
-        frame = {}
-        for i, kind in enumerate(kinds):
-            if kind.DIRECTION is not None:
-                frame[f"basis{i}"] = tangent_basis(thetas[i][kind.DIRECTION])
+        if bases is None:
+            bases = [None if k.DIRECTION is None else tangent_basis(t[k.DIRECTION])
+                     for k, t in zip(kinds, thetas)]
+        bases = {f"basis{i}": b for i, b in enumerate(bases) if b is not None}
+        if self._frame.get("oriented"):
+            self._frame.update(bases)
+            return
+        frame = dict(bases, oriented=True)
         dirs = [thetas[i][k.DIRECTION] if k.DIRECTION is not None else None
                 for i, k in enumerate(kinds)]
         if len(kinds) >= 2 and dirs[0] is not None and dirs[1] is not None:
@@ -219,8 +231,7 @@ class Constraint:
         if len(kinds) >= 4:
             frame["s23"] = _sign(dirs[2] @ dirs[3])
         self._frame = frame
-        # Orientation of distances (which side) from the current estimate.
-        for key, value in self._signed_terms(s).items():
+        for key, value in self._signed_terms(_Surfaces(kinds, thetas)).items():
             frame[key] = _sign(value)
 
     def _signed_terms(self, s: _Surfaces) -> dict[str, float]:

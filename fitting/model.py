@@ -25,7 +25,7 @@ from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
 from .primitives import PRIMITIVES, Primitive
 from .solver import Problem, SolveReport, solve_exact, solve_penalty
-from .surface_data import CORESET_BUDGET, reduce_points
+from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
 from .uncertainty import tangent_covariance
 
 __all__ = ["Model", "ConstraintRecord"]
@@ -55,6 +55,12 @@ class _Surface:
     normals: np.ndarray | None
     theta: np.ndarray             # working frame
     inliers: np.ndarray
+    voxels: np.ndarray | None = None  # coreset voxel of each point (curved surfaces, many points)
+    sq_norm: float = 0.0              # Σ‖x‖² of the points, for the problem's length scale
+
+    def data(self) -> SurfaceData:
+        voxels = None if self.voxels is None else self.voxels[self.inliers]
+        return reduce_points(self.kind, self.points[self.inliers], voxels)
 
 
 class Model:
@@ -94,11 +100,12 @@ class Model:
             if model.origin is None:
                 model.origin = points.mean(axis=0)
             theta = primitive.shifted(primitive.to_vector(), model.origin)
-            model._surfaces[sid] = _Surface(type(primitive), points - model.origin, None, theta,
-                                            np.ones(len(points), bool))
+            local = points - model.origin
+            model._surfaces[sid] = _Surface(type(primitive), local, None, theta,
+                                            np.ones(len(points), bool), None,
+                                            float(np.sum(local ** 2)))
         model.records = [ConstraintRecord(model._make(c)) for c in constraints]
         model._solved = model._problem(model.surface_ids, model.records)
-        model._solved.prepare_constraints()
         return model
 
     # --- surfaces -----------------------------------------------------------------------------
@@ -129,7 +136,9 @@ class Model:
         if normals is not None:
             normals = np.asarray(normals, dtype=float)
         theta = primitive.canonical(initial_theta(kind, local, normals))
-        surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool))
+        voxels = None if primitive.kind == "plane" else voxel_index(local, self.coreset_budget)
+        surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool), voxels,
+                           float(np.sum(local ** 2)))
         self._surfaces[sid] = surface
         self._solved = None
         try:
@@ -152,8 +161,10 @@ class Model:
             if not self._retrim(sid):
                 break
 
-    def _retrim(self, sid: str) -> bool:
-        """Recompute the inlier set of one surface; True if it changed."""
+    def _retrim(self, sid: str, min_change: float = 0.0) -> bool:
+        """Recompute the inlier set of one surface; True if it changed (in more than
+        ``min_change`` of the points: smaller changes are not taken, so the inlier set stays
+        the one the parameters were solved with)."""
         if self.trim_sigma is None:
             return False
         s = self._surfaces[sid]
@@ -162,9 +173,11 @@ class Model:
         inliers = r <= self.trim_sigma * scale
         if inliers.sum() < max(s.kind.dof + 1, 0.5 * len(r)):
             return False
-        changed = not np.array_equal(inliers, s.inliers)
+        changed = np.count_nonzero(inliers != s.inliers)
+        if changed == 0 or changed <= min_change * len(r):
+            return False
         s.inliers = inliers
-        return changed
+        return True
 
     # --- constraints --------------------------------------------------------------------------
     def add_constraint(self, constraint: Constraint | str, surfaces=None, value: float | None = None,
@@ -205,13 +218,11 @@ class Model:
     def _problem(self, sids: list[str], records: list[ConstraintRecord]) -> Problem:
         index = {sid: i for i, sid in enumerate(sids)}
         surfaces = [self._surfaces[sid] for sid in sids]
-        data = [reduce_points(s.kind, s.points[s.inliers], self.coreset_budget) for s in surfaces]
+        data = [s.data() for s in surfaces]
         n_total = sum(d.n_points for d in data)
-        sq = sum(float(np.sum(s.kind.distance(s.theta, s.points[s.inliers]) ** 2))
-                 for s in surfaces)
+        sq = sum(float(np.sum(d.rows(s.theta) ** 2)) for d, s in zip(data, surfaces))
         scale2 = max(sq / n_total, _MIN_SCALE ** 2)
-        all_points = np.vstack([s.points for s in surfaces])
-        length = max(float(np.sqrt(np.mean(np.sum(all_points ** 2, axis=1)))), 1.0)
+        length = max(np.sqrt(sum(s.sq_norm for s in surfaces) / sum(len(s.points) for s in surfaces)), 1.0)
         cons = [(r.constraint, tuple(index[sid] for sid in r.constraint.surfaces)) for r in records]
         return Problem([s.kind for s in surfaces], [s.theta for s in surfaces], data, cons,
                        length_scale=length, objective_scale=n_total * scale2)
@@ -224,7 +235,7 @@ class Model:
             report = SOLVERS[self.solver](problem)
             for sid, theta in zip(sids, problem.theta0):
                 self._surfaces[sid].theta = theta
-            changed = [self._retrim(sid) for sid in sids]
+            changed = [self._retrim(sid, min_change=0.005) for sid in sids]
             if not any(changed):
                 break
         self.last_report, self._solved = report, problem

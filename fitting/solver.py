@@ -61,6 +61,7 @@ class Problem:
         self.offsets = np.r_[0, np.cumsum([k.dof for k in kinds])].astype(int)
         self.row_mask: dict[int, np.ndarray] = {}
         self.set_chart([k.canonical(t) for k, t in zip(kinds, thetas)])
+        self.prepare_constraints()
 
     # --- charts -------------------------------------------------------------------------------
     @property
@@ -80,12 +81,20 @@ class Problem:
                 for i, (k, t, b) in enumerate(zip(self.kinds, self.theta0, self.bases))]
 
     def recenter(self, delta: np.ndarray) -> None:
-        """Move the chart to the point reached by ``delta``."""
+        """Move the chart (and the constraints' reference bases) to the point reached by ``delta``."""
         self.set_chart([k.canonical(t) for k, t in zip(self.kinds, self.thetas_at(delta))])
+        self.prepare_constraints()
+
+    def without(self, k: int) -> "Problem":
+        """The same problem at the same point, less constraint ``k``."""
+        return Problem(self.kinds, self.theta0, self.data,
+                       self.constraints[:k] + self.constraints[k + 1:], self.length_scale,
+                       self.objective_scale)
 
     def prepare_constraints(self) -> None:
         for c, idx in self.constraints:
-            c.prepare([self.kinds[i] for i in idx], [self.theta0[i] for i in idx])
+            c.prepare([self.kinds[i] for i in idx], [self.theta0[i] for i in idx],
+                      [self.bases[i] for i in idx])
 
     # --- terms --------------------------------------------------------------------------------
     def data_terms(self, delta: np.ndarray, want_hessian: bool = False):
@@ -190,10 +199,10 @@ def _max_violation(problem: Problem) -> float:
 
 def solve_penalty(problem: Problem, tol: float = TOLERANCE, lam0: float = 1.0,
                   lam_max: float = 1e14, report: SolveReport | None = None,
-                  until: float | None = None) -> SolveReport:
-    """The paper's penalty method: raise λ tenfold, warm-started, until ``|c_k| ≤ tol``."""
+                  until: float | None = None, factor: float = 10.0) -> SolveReport:
+    """The paper's penalty method: raise λ by ``factor``, warm-started, until ``|c_k| ≤ tol``
+    (or ``until``, or λ reaches ``lam_max``)."""
     report = report or SolveReport("penalty")
-    problem.prepare_constraints()
     lam = lam0
     while True:
         report.iterations += _minimise_penalised(problem, lam)
@@ -203,15 +212,33 @@ def solve_penalty(problem: Problem, tol: float = TOLERANCE, lam0: float = 1.0,
         violation = _max_violation(problem)
         if violation <= tol or lam >= lam_max or (until is not None and violation <= until):
             return report
-        lam *= 10
+        lam *= factor
+
+
+def _violated(problem: Problem) -> list[int]:
+    return [k for k, r in enumerate(problem.scaled_residuals())
+            if len(r) and np.abs(r).max() > CONFLICT_TOLERANCE]
 
 
 def _check_conflicts(problem: Problem) -> None:
-    bad = [f"{c.describe()} (off by {np.abs(r).max():.3g})"
-           for (c, _), r in zip(problem.constraints, problem.scaled_residuals())
-           if len(r) and np.abs(r).max() > CONFLICT_TOLERANCE]
-    if bad:
-        raise ConflictingConstraintsError(bad, "no parameters satisfy them all at once")
+    """Refuse a set the penalty method could not satisfy, naming the constraints that clash:
+    the violated ones, and each one whose removal lets the violated ones hold."""
+    violated = _violated(problem)
+    if not violated:
+        return
+    touched = {i for k in violated for i in problem.constraints[k][1]}
+    culprits = set(violated)
+    for k, (_, idx) in enumerate(problem.constraints):
+        if k in culprits or not touched & set(idx):
+            continue
+        trial = problem.without(k)
+        solve_penalty(trial, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7)
+        if not _violated(trial):
+            culprits.add(k)
+    residuals = problem.scaled_residuals()
+    names = [f"{problem.constraints[k][0].describe()} (off by {np.abs(residuals[k]).max():.3g})"
+             for k in sorted(culprits)]
+    raise ConflictingConstraintsError(names, "no parameters satisfy them all at once")
 
 
 def _select_independent_rows(problem: Problem, report: SolveReport) -> None:
@@ -302,9 +329,10 @@ def solve_exact(problem: Problem) -> SolveReport:
         solve_penalty(problem, report=report)
         report.solver = "slsqp"
         return report
-    solve_penalty(problem, lam_max=1e8, until=1e-7, report=report)
-    _check_conflicts(problem)
-    problem.prepare_constraints()
+    if max((np.abs(r).max(initial=0.0) for r in problem.scaled_residuals()), default=0.0) > 1e-6:
+        # Not yet near the relations (a new constraint came in): penalty steps to get close.
+        solve_penalty(problem, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7, report=report)
+        _check_conflicts(problem)
     _select_independent_rows(problem, report)
     _slsqp(problem, report)
     _kkt_polish(problem, report)

@@ -16,24 +16,27 @@ import numpy as np
 
 from .primitives import Plane, Primitive
 
-__all__ = ["SurfaceData", "reduce_points", "CORESET_BUDGET"]
+__all__ = ["SurfaceData", "reduce_points", "voxel_index", "CORESET_BUDGET"]
 
 CORESET_BUDGET = 3000  # coreset points per curved surface; below it every point is used
 
 
-def _voxel_coreset(points: np.ndarray, budget: int) -> tuple[np.ndarray, np.ndarray]:
-    extent = np.ptp(points, axis=0)
-    size = max(float(np.linalg.norm(extent)) / np.sqrt(budget), 1e-9)
-    for _ in range(8):
-        keys = np.floor((points - points.min(axis=0)) / size).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        if len(counts) <= budget:
-            break
-        size *= 1.05 * np.sqrt(len(counts) / budget)
-    inverse = inverse.ravel()
-    centroids = np.zeros((len(counts), 3))
-    np.add.at(centroids, inverse, points)
-    return centroids / counts[:, None], counts.astype(float)
+def voxel_index(points: np.ndarray, budget: int = CORESET_BUDGET) -> np.ndarray | None:
+    """Voxel number (n,) of each point, voxels sized so that at most ``budget`` are occupied;
+    None when the points are few enough to be used one by one."""
+    if len(points) <= budget:
+        return None
+    offset = points - points.min(axis=0)
+    size = max(float(np.linalg.norm(np.ptp(points, axis=0))) / np.sqrt(budget), 1e-9)
+    for _ in range(16):
+        keys = np.floor(offset / size).astype(np.int64)
+        dims = keys.max(axis=0) + 1
+        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+        occupied, inverse = np.unique(flat, return_inverse=True)
+        if len(occupied) <= budget:
+            return inverse
+        size *= 1.05 * np.sqrt(len(occupied) / budget)
+    return inverse
 
 
 @dataclass
@@ -62,14 +65,21 @@ class SurfaceData:
 
 
 def reduce_points(primitive: type[Primitive], points: np.ndarray,
-                  budget: int = CORESET_BUDGET) -> SurfaceData:
-    """Reduce ``points`` (n, 3, mm, working frame) of one surface to its :class:`SurfaceData`."""
+                  voxels: np.ndarray | None = None) -> SurfaceData:
+    """Reduce ``points`` (n, 3, mm, working frame) of one surface to its :class:`SurfaceData`.
+
+    ``voxels``: the :func:`voxel_index` of these points (curved surfaces with many points).
+    """
     n = len(points)
     if primitive is Plane:
         h = np.column_stack([points, np.ones(n)])
         eigval, eigvec = np.linalg.eigh(h.T @ h)
         return SurfaceData(primitive, n, scatter_factor=np.sqrt(np.maximum(eigval, 0))[:, None] * eigvec.T)
-    if n <= budget:
+    if voxels is None:
         return SurfaceData(primitive, n, points=points, weights=np.ones(n))
-    centroids, counts = _voxel_coreset(points, budget)
-    return SurfaceData(primitive, n, points=centroids, weights=counts)
+    counts = np.bincount(voxels)
+    used = counts > 0
+    sums = np.column_stack([np.bincount(voxels, weights=points[:, k], minlength=len(counts))
+                            for k in range(3)])
+    return SurfaceData(primitive, n, points=sums[used] / counts[used, None],
+                       weights=counts[used].astype(float))

@@ -216,5 +216,36 @@ def chamfered_block(rng, sigma=0.1, pose=None, n=1500) -> SyntheticPart:
     return b.part
 
 
+def plate_array(rng, n_plates=4, n=1500, sigma=0.1, pose=None) -> SyntheticPart:
+    """``n_plates`` plates side by side, each with top, bottom, two ends and a bore (5 surfaces),
+    and 10 relations each: within a plate parallels, orthogonals, thickness and length; across
+    plates coplanar tops and bottoms, equal bores, parallel ends, bore spacing. A large model for
+    speed measurements (some cross-plate relations are redundant, as in a real drawing)."""
+    b = _Builder(rng, sigma, np.eye(4) if pose is None else pose)
+    z, x = np.array([0, 0, 1.0]), np.array([1.0, 0, 0])
+    for i in range(n_plates):
+        x0 = 70.0 * i
+        b.add(f"top{i}", Plane(tuple(z), 10.0), sample_plane(rng, z, 10, n, [x0 + 25, 0, 10], (30, 40), sigma))
+        b.add(f"bottom{i}", Plane(tuple(-z), 0.0), sample_plane(rng, -z, 0, n, [x0 + 25, 0, 0], (30, 40), sigma))
+        b.add(f"left{i}", Plane(tuple(-x), -x0), sample_plane(rng, -x, -x0, n, [x0, 0, 5], (40, 10), sigma))
+        b.add(f"right{i}", Plane(tuple(x), x0 + 50), sample_plane(rng, x, x0 + 50, n, [x0 + 50, 0, 5], (40, 10), sigma))
+        b.add(f"bore{i}", Cylinder((x0 + 25, 0, 0), tuple(z), 4.0),
+              sample_cylinder(rng, [x0 + 25, 0, 0], z, 4.0, n, length=10, arc=(0, np.pi), sigma=sigma, inward=True))
+        b.relate("parallel", f"top{i}", f"bottom{i}")
+        b.relate("distance", f"top{i}", f"bottom{i}", value=10.0)
+        b.relate("parallel", f"left{i}", f"right{i}")
+        b.relate("distance", f"left{i}", f"right{i}", value=50.0)
+        b.relate("orthogonal", f"top{i}", f"left{i}")
+        b.relate("parallel", f"top{i}", f"bore{i}")
+        if i:
+            b.relate("coplanar", f"top{i}", "top0")
+            b.relate("coplanar", f"bottom{i}", "bottom0")
+            b.relate("equal_radius", f"bore{i}", "bore0")
+            b.relate("parallel", f"left{i}", "left0")
+            b.relate("distance", f"bore{i}", f"bore{i - 1}", value=70.0)
+    b.part.quantities = {"bore radius": radius("bore0"), "thickness": plane_gap("top0", "bottom0")}
+    return b.part
+
+
 PARTS = {"stepped_block": stepped_block, "bored_block": bored_block,
          "boss_with_cap": boss_with_cap, "chamfered_block": chamfered_block}

@@ -1,0 +1,72 @@
+"""Constrained fits reach the constrained Cramér-Rao bound and satisfy every relation.
+
+Each trial draws a synthetic part in a random pose with Gaussian noise along the normals, fits it
+with its designed relations, and divides each quantity's error by that trial's constrained CRB
+(at the true parameters, with the true σ). Over the trials the RMS of these normalised errors
+estimates error / CRB: 1 for an efficient estimator. With T trials its sampling spread is about
+1/√(2T) per quantity.
+"""
+
+import numpy as np
+import pytest
+
+from fitting import Model
+from hardware_sim.synthetic_parts import PARTS, random_pose
+
+TRIALS = 24
+SPREAD = 1 / np.sqrt(2 * TRIALS)
+
+
+def _normalised_errors(part_name, sigma, solver, trials, seed):
+    rng = np.random.default_rng(seed)
+    z, worst = {}, 0.0
+    for _ in range(trials):
+        part = PARTS[part_name](rng, sigma=sigma, pose=random_pose(rng))
+        model = Model(solver=solver)
+        for sid, points in part.points.items():
+            model.add_surface(sid, part.truth[sid].kind, points)
+        model.add_constraints(part.constraints)
+        worst = max([worst] + [r.residual for r in model.records])
+        fitted = {sid: model.surface(sid) for sid in model.surface_ids}
+        bound = Model.at_truth({s: (part.truth[s], part.true_points[s]) for s in part.truth},
+                               part.constraints)
+        for name, q in part.quantities.items():
+            crb = bound.quantity_std(q, sigma2=sigma ** 2)
+            z.setdefault(name, []).append((q(fitted) - q(part.truth)) / crb)
+    ratios = {name: float(np.sqrt(np.mean(np.square(v)))) for name, v in z.items()}
+    return ratios, worst
+
+
+@pytest.mark.parametrize("part_name,sigma", [("stepped_block", 0.3), ("bored_block", 0.1),
+                                             ("boss_with_cap", 0.5), ("chamfered_block", 0.2)])
+def test_slsqp_reaches_the_constrained_crb(part_name, sigma):
+    ratios, worst = _normalised_errors(part_name, sigma, "slsqp", TRIALS, seed=11)
+    assert worst < 1e-8, f"a relation is off by {worst:.2e}"
+    mean_ratio = np.mean(list(ratios.values()))
+    assert mean_ratio < 1.2, ratios
+    # no single quantity may be far off either (1.2 plus four sampling spreads)
+    assert max(ratios.values()) < 1.2 + 4 * SPREAD, ratios
+    # and the bound is not loose: an estimator cannot beat it by much
+    assert mean_ratio > 1 - 4 * SPREAD / np.sqrt(len(ratios)), ratios
+
+
+def test_penalty_method_reaches_the_same_accuracy():
+    ratios, worst = _normalised_errors("bored_block", 0.2, "penalty", 12, seed=12)
+    assert worst < 1e-8
+    assert np.mean(list(ratios.values())) < 1.2, ratios
+
+
+def test_both_solvers_agree_on_one_part():
+    rng = np.random.default_rng(4)
+    part = PARTS["boss_with_cap"](rng, sigma=0.2, pose=random_pose(rng))
+    fits = {}
+    for solver in ("slsqp", "penalty"):
+        model = Model(solver=solver)
+        for sid, points in part.points.items():
+            model.add_surface(sid, part.truth[sid].kind, points)
+        model.add_constraints(part.constraints)
+        fits[solver] = model
+    for sid in fits["slsqp"].surface_ids:
+        a = fits["slsqp"].surface(sid).to_vector()
+        b = fits["penalty"].surface(sid).to_vector()
+        np.testing.assert_allclose(a, b, atol=1e-6)
