@@ -1,0 +1,99 @@
+"""``scan2model fit`` end to end on the shipped demo cloud, and its errors on bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from acquisition.cli import main
+from fitting import PRIMITIVES
+from hardware_sim.demo_cloud import DEMO_DIR, write_demo
+
+CLOUD = DEMO_DIR / "bored_block.ply"
+TOML = DEMO_DIR / "bored_block.toml"
+
+
+def test_shipped_demo_is_what_the_generator_writes(tmp_path):
+    paths = write_demo(tmp_path)
+    assert paths["constraints"].read_text() == TOML.read_text()
+    assert json.loads(paths["truth"].read_text()) == json.loads(
+        (DEMO_DIR / "bored_block_truth.json").read_text())
+    import open3d as o3d
+    fresh, shipped = (o3d.t.io.read_point_cloud(str(p)) for p in (paths["cloud"], CLOUD))
+    np.testing.assert_array_equal(fresh.point.positions.numpy(), shipped.point.positions.numpy())
+    np.testing.assert_array_equal(fresh.point.label.numpy(), shipped.point.label.numpy())
+
+
+def test_fit_recovers_the_demo_part(tmp_path):
+    out = tmp_path / "model.json"
+    assert main(["fit", str(CLOUD), "--constraints", str(TOML), "--out", str(out)]) == 0
+    model = json.loads(out.read_text())
+    truth = json.loads((DEMO_DIR / "bored_block_truth.json").read_text())
+    assert [s["type"] for s in model["surfaces"]] == [truth["surfaces"][s["id"]]["type"]
+                                                      for s in model["surfaces"]]
+    assert all(c["residual"] < 1e-8 for c in model["constraints"])
+    assert model["fit"]["seconds"] > 0
+    assert model["fit"]["sigma"] == pytest.approx(truth["sigma"], rel=0.05)
+    by_id = {s["id"]: s for s in model["surfaces"]}
+    bore, sink = by_id["S2"], by_id["S3"]
+    true_bore = PRIMITIVES["cylinder"].from_vector(np.array(truth["surfaces"]["S2"]["theta"]))
+    true_sink = PRIMITIVES["cone"].from_vector(np.array(truth["surfaces"]["S3"]["theta"]))
+    # within four reported standard deviations of the truth
+    assert abs(bore["radius"] - true_bore.radius) < 4 * bore["std"]["radius"]
+    assert abs(sink["half_angle_deg"] - np.degrees(true_sink.half_angle)) < \
+        4 * sink["std"]["half_angle_deg"]
+
+
+def test_labels_from_npy_and_penalty_solver(tmp_path):
+    import open3d as o3d
+    cloud = o3d.t.io.read_point_cloud(str(CLOUD))
+    labels = cloud.point.label.numpy().ravel()
+    plain = o3d.t.geometry.PointCloud(cloud.point.positions)
+    o3d.t.io.write_point_cloud(str(tmp_path / "plain.ply"), plain)
+    np.save(tmp_path / "labels.npy", labels)
+    out = tmp_path / "m.json"
+    assert main(["fit", str(tmp_path / "plain.ply"), "--labels", str(tmp_path / "labels.npy"),
+                 "--constraints", str(TOML), "--solver", "penalty", "--out", str(out)]) == 0
+    model = json.loads(out.read_text())
+    assert model["fit"]["solver"] == "penalty"
+    assert all(c["residual"] < 1e-8 for c in model["constraints"])
+
+
+@pytest.mark.parametrize("toml,message", [
+    ('[[constraint]]\ntype = "paralel"\nsurfaces = ["S0", "S1"]\n', "unknown type 'paralel'"),
+    ('[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S9"]\n', "no surface S9"),
+    ('[[constraint]]\ntype = "angle"\nsurfaces = ["S0", "S1"]\nvalue = 30\n', "takes value_deg"),
+    ('[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S1"]\n'
+     '[[constraint]]\ntype = "orthogonal"\nsurfaces = ["S0", "S1"]\n', "cannot hold together"),
+    ('[surfaces]\nS0 = "torus"\n', "unknown type 'torus'"),
+    ('[surface]\nS0 = "plane"\n', "unknown section"),
+    ('this is = = not toml', "not valid TOML"),
+])
+def test_bad_constraint_files_give_one_clear_line(tmp_path, capsys, toml, message):
+    path = tmp_path / "c.toml"
+    path.write_text(toml)
+    assert main(["fit", str(CLOUD), "--constraints", str(path), "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_missing_cloud_and_missing_labels(tmp_path, capsys):
+    assert main(["fit", str(tmp_path / "nothing.ply")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    np.savetxt(tmp_path / "pts.xyz", np.random.default_rng(0).normal(size=(50, 3)))
+    assert main(["fit", str(tmp_path / "pts.xyz")]) == 2
+    assert "no per-point labels: give --labels" in capsys.readouterr().err
+    np.save(tmp_path / "short.npy", np.zeros(10, int))
+    assert main(["fit", str(tmp_path / "pts.xyz"), "--labels", str(tmp_path / "short.npy")]) == 2
+    assert "10 labels for 50 points" in capsys.readouterr().err
+
+
+def test_console_script_runs(tmp_path):
+    out = tmp_path / "model.json"
+    result = subprocess.run([sys.executable, "-m", "acquisition.cli", "fit", str(CLOUD),
+                             "--constraints", str(TOML), "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "4 surfaces, 3 constraints" in result.stdout
