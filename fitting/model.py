@@ -319,11 +319,11 @@ class Model:
         surfaces = []
         for sid, s in self._surfaces.items():
             entry = {"id": sid, "type": s.kind.kind}
-            entry.update(_named(self.surface(sid)))
+            entry.update(_named(s.kind, self.surface(sid).to_vector()))
             r = self.residuals(sid)[s.inliers]
             entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
                          rms=float(np.sqrt(np.mean(r ** 2))),
-                         std=_named_std(s.kind, std[sid]))
+                         std=_named(s.kind, std[sid]))
             surfaces.append(entry)
         constraints = []
         for rec in self.records:
@@ -410,21 +410,11 @@ _FIELDS = {
 }
 
 
-def _named(p: Primitive) -> dict:
-    theta = p.to_vector()
-    out = {}
-    for name, index in _FIELDS[p.kind]:
-        value = theta[index]
-        if name.endswith("_deg"):
-            value = np.degrees(value)
-        out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
-    return out
-
-
-def _named_std(kind: type[Primitive], std: np.ndarray) -> dict:
+def _named(kind: type[Primitive], vector: np.ndarray) -> dict:
+    """A parameter vector (or its standard deviations) as model.json's named fields."""
     out = {}
     for name, index in _FIELDS[kind.kind]:
-        value = std[index]
+        value = vector[index]
         if name.endswith("_deg"):
             value = np.degrees(value)
         out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)

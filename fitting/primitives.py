@@ -56,7 +56,6 @@ class Primitive:
     RADIUS: ClassVar[int | None] = None
     OFFSET: ClassVar[int | None] = None
     HALF_ANGLE: ClassVar[int | None] = None
-    MIN_POINTS: ClassVar[int]
 
     @classmethod
     def from_vector(cls, theta: np.ndarray) -> "Primitive":
@@ -120,7 +119,6 @@ class Plane(Primitive):
     dof: ClassVar[int] = 3
     DIRECTION: ClassVar[slice] = slice(0, 3)
     OFFSET: ClassVar[int] = 3
-    MIN_POINTS: ClassVar[int] = 3
 
     @classmethod
     def from_vector(cls, theta):
@@ -160,7 +158,6 @@ class Sphere(Primitive):
     dof: ClassVar[int] = 4
     POINT: ClassVar[slice] = slice(0, 3)
     RADIUS: ClassVar[int] = 3
-    MIN_POINTS: ClassVar[int] = 4
 
     @classmethod
     def from_vector(cls, theta):
@@ -201,7 +198,6 @@ class Cylinder(Primitive):
     DIRECTION: ClassVar[slice] = slice(0, 3)
     POINT: ClassVar[slice] = slice(3, 6)
     RADIUS: ClassVar[int] = 6
-    MIN_POINTS: ClassVar[int] = 6
 
     @classmethod
     def from_vector(cls, theta):
@@ -264,7 +260,6 @@ class Cone(Primitive):
     DIRECTION: ClassVar[slice] = slice(3, 6)
     POINT: ClassVar[slice] = slice(0, 3)
     HALF_ANGLE: ClassVar[int] = 6
-    MIN_POINTS: ClassVar[int] = 7
 
     @classmethod
     def from_vector(cls, theta):
