@@ -1,0 +1,315 @@
+"""A simulated OAK-D depth camera: ray casts the bench (open3d ``RaycastingScene``) at the table's
+physical angle and delivers genuine ``depthai.ImgFrame`` depth frames (RAW16, millimetres)
+through depthai's own output queues, from a host-only pipeline (no device), with a genuine
+``depthai.CalibrationHandler``.
+
+Physics (every number a :class:`DepthPhysics` field with its source): depth from quantised
+disparity ``z = f·B/d`` with ``d`` in steps of 1/2^k px; disparity noise with spatial correlation
+(block matching), so σ_z grows as z²; nothing closer than f·B/d_max; holes at grazing incidence
+and where the right camera cannot see the point (occlusion); flying pixels at depth edges;
+invalid pixels 0.
+"""
+
+from __future__ import annotations
+
+import datetime
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import depthai as dai
+import numpy as np
+import open3d as o3d
+from scipy.ndimage import gaussian_filter
+
+from .world import World
+
+__all__ = ["DepthPhysics", "CameraFaults", "SimDepthCamera", "oak_d_calibration", "render_depth",
+           "REFERENCE_SOCKET", "RIGHT_SOCKET"]
+
+REFERENCE_SOCKET = dai.CameraBoardSocket.CAM_B   # left mono: the rectified reference camera
+RIGHT_SOCKET = dai.CameraBoardSocket.CAM_C
+RESOLUTIONS = {"400p": (640, 400), "800p": (1280, 800)}
+
+
+@dataclass(frozen=True)
+class DepthPhysics:
+    """Stereo depth physics of an OAK-D class camera.
+
+    resolution : "400p" (640×400) or "800p" (1280×800), the OV9282 mono modes.
+    focal_px_800p : focal length at 1280×800; OAK-D's OV9282 with 71.9° HFOV gives ≈ 880 px.
+    baseline_mm : OAK-D stereo baseline, 7.5 cm.
+    subpixel_bits : StereoDepth subpixel fractional bits, 3 by default (3–5 available).
+    disparity_noise_px : σ of the disparity error of block matching; 0.05–0.4 px reported, 0.1
+        typical on textured surfaces at subpixel precision.
+    noise_correlation_px : σ (px) of the Gaussian that correlates neighbouring errors (block
+        matching compares 7×7 windows, so neighbours share most of their error).
+    extended_disparity : search 190 px of disparity instead of 95: halves the minimum depth.
+    grazing_start_deg, grazing_limit_deg : matches start to fail at this incidence angle and all
+        fail beyond the limit (foreshortened texture).
+    flying_pixel_probability : chance that a pixel on a depth edge takes a depth between the two
+        sides (the matching window straddles the edge).
+    depth_edge_mm : depth jump between neighbours that counts as an edge.
+    fps : frame rate of the depth stream.
+    """
+
+    resolution: str = "400p"
+    focal_px_800p: float = 880.0
+    baseline_mm: float = 75.0
+    subpixel_bits: int = 3
+    disparity_noise_px: float = 0.1
+    noise_correlation_px: float = 1.5
+    extended_disparity: bool = True
+    grazing_start_deg: float = 70.0
+    grazing_limit_deg: float = 82.0
+    flying_pixel_probability: float = 0.3
+    depth_edge_mm: float = 15.0
+    fps: float = 15.0
+
+    @property
+    def size(self) -> tuple[int, int]:
+        if self.resolution not in RESOLUTIONS:
+            raise ValueError(f"unknown resolution {self.resolution!r}; use 400p or 800p")
+        return RESOLUTIONS[self.resolution]
+
+    @property
+    def max_disparity_px(self) -> float:
+        """95 px (standard search) or 190 px (extended disparity)."""
+        return 190.0 if self.extended_disparity else 95.0
+
+    def focal_px(self) -> float:
+        return self.focal_px_800p * self.size[0] / 1280.0
+
+    def min_depth_mm(self) -> float:
+        """Nothing closer than f·B/d_max is returned."""
+        return self.focal_px() * self.baseline_mm / self.max_disparity_px
+
+    def depth_sigma_mm(self, z_mm) -> np.ndarray:
+        """σ_z ≈ z²·σ_d/(f·B): the depth noise the disparity noise causes at depth z."""
+        return np.asarray(z_mm, float) ** 2 * self.disparity_noise_px / (self.focal_px() * self.baseline_mm)
+
+
+@dataclass
+class CameraFaults:
+    """drop_probability: a frame is lost (its sequence number skipped); zero_probability: a frame
+    arrives with every pixel invalid; stall_after_frames / stall_s: after that many frames the
+    stream stops for ``stall_s`` seconds (a stalled queue: ``get`` times out)."""
+
+    drop_probability: float = 0.0
+    zero_probability: float = 0.0
+    stall_after_frames: int | None = None
+    stall_s: float = 0.0
+
+
+def oak_d_calibration(physics: DepthPhysics = DepthPhysics()) -> dai.CalibrationHandler:
+    """A ``CalibrationHandler`` describing the simulated OAK-D: rectified mono pair (zero
+    distortion), intrinsics at 1280×800 (depthai scales them to 640×400), baseline 7.5 cm."""
+    calib = dai.CalibrationHandler()
+    f = physics.focal_px_800p
+    k = [[f, 0.0, 640.0], [0.0, f, 400.0], [0.0, 0.0, 1.0]]
+    for socket in (REFERENCE_SOCKET, RIGHT_SOCKET):
+        calib.setCameraIntrinsics(socket, k, 1280, 800)
+        calib.setDistortionCoefficients(socket, [0.0] * 14)
+        calib.setCameraType(socket, dai.CameraModel.Perspective)
+        calib.setFov(socket, float(np.degrees(2 * np.arctan(640.0 / f))))
+    b_cm = physics.baseline_mm / 10.0
+    calib.setCameraExtrinsics(REFERENCE_SOCKET, RIGHT_SOCKET, np.eye(3).tolist(), [-b_cm, 0, 0],
+                              [-b_cm, 0, 0])
+    calib.setStereoLeft(REFERENCE_SOCKET, np.eye(3).tolist())
+    calib.setStereoRight(RIGHT_SOCKET, np.eye(3).tolist())
+    calib.setBoardInfo("OAK-D (simulated)", "SIM-OAK-D", "R1M0E1", "", "", "", 0, 0)
+    return calib
+
+
+def _intrinsics(physics: DepthPhysics, calib: dai.CalibrationHandler) -> np.ndarray:
+    w, h = physics.size
+    return np.array(calib.getCameraIntrinsics(REFERENCE_SOCKET, w, h))
+
+
+def _rays(k: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    w, h = size
+    u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    d = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], axis=-1)
+    return d.reshape(-1, 3)
+
+
+def _cast(meshes, origins: np.ndarray, directions: np.ndarray):
+    scene = o3d.t.geometry.RaycastingScene()
+    for vertices, triangles in meshes:
+        scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                            o3d.core.Tensor(triangles.astype(np.uint32)))
+    rays = np.hstack([np.broadcast_to(origins, directions.shape), directions]).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    return hit["t_hit"].numpy().astype(float), hit["primitive_normals"].numpy().astype(float)
+
+
+def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
+                 k: np.ndarray, rng: np.random.Generator, ideal: bool = False) -> np.ndarray:
+    """One depth image (h, w) uint16 in millimetres, 0 where invalid, of ``world`` at the given
+    physical table angle, seen by the reference camera with intrinsics ``k``.
+
+    ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm)."""
+    w, h = physics.size
+    meshes = world.scene_in_camera(table_angle_deg)
+    rays = _rays(k, (w, h))
+    t, normals = _cast(meshes, np.zeros(3), rays)
+    z = t.copy()                         # rays have unit z, so the ray parameter is the depth
+    valid = np.isfinite(z) & (z > 0)
+    if not ideal:
+        # The right camera must see the point too (else: occlusion hole).
+        right = np.array([physics.baseline_mm, 0.0, 0.0])
+        points = rays * np.where(valid, z, 0.0)[:, None]
+        to_point = points - right
+        dist = np.linalg.norm(to_point, axis=1)
+        t_r, _ = _cast(meshes, right, to_point / np.maximum(dist, 1e-9)[:, None])
+        valid &= ~(t_r < dist - 0.5)
+        # Grazing incidence: matches fail progressively beyond grazing_start, all beyond the limit.
+        cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
+        incidence = np.degrees(np.arccos(np.clip(cos_inc, 0, 1)))
+        p_fail = np.clip((incidence - physics.grazing_start_deg)
+                         / (physics.grazing_limit_deg - physics.grazing_start_deg), 0, 1)
+        valid &= rng.random(len(z)) >= p_fail
+    z = np.where(valid, z, 0.0).reshape(h, w)
+    valid = valid.reshape(h, w)
+    if ideal:
+        return np.round(z).astype(np.uint16)
+    fb = physics.focal_px() * physics.baseline_mm
+    disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
+    noise = gaussian_filter(rng.standard_normal((h, w)), physics.noise_correlation_px)
+    noise *= physics.disparity_noise_px / max(noise.std(), 1e-12)
+    steps = 2 ** physics.subpixel_bits
+    disparity = np.round((disparity + noise) * steps) / steps
+    valid &= (disparity > 0) & (disparity <= physics.max_disparity_px)
+    depth = np.where(valid, fb / np.where(valid, disparity, 1.0), 0.0)
+    depth = _flying_pixels(depth, valid, physics, rng)
+    return np.clip(np.round(depth), 0, 65535).astype(np.uint16)
+
+
+def _flying_pixels(depth: np.ndarray, valid: np.ndarray, physics: DepthPhysics,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Pixels beside a much farther valid neighbour take a depth between the two sides."""
+    out = depth.copy()
+    for axis in (0, 1):
+        for shift in (1, -1):
+            neighbour = np.roll(depth, shift, axis=axis)
+            nvalid = np.roll(valid, shift, axis=axis)
+            edge = valid & nvalid & (neighbour - depth > physics.depth_edge_mm)
+            pick = edge & (rng.random(depth.shape) < physics.flying_pixel_probability)
+            alpha = rng.uniform(0.2, 0.8, depth.shape)
+            out[pick] = depth[pick] + alpha[pick] * (neighbour[pick] - depth[pick])
+    return out
+
+
+class _DepthSource(dai.node.ThreadedHostNode):
+    """Host node producing the simulated depth stream on its ``depth`` output."""
+
+    def __init__(self):
+        super().__init__()
+        self.depth = self.createOutput()
+        self._camera: SimDepthCamera | None = None
+
+    def run(self):
+        cam = self._camera
+        try:
+            self._stream(cam)
+        finally:
+            cam._finished.set()
+
+    def _stream(self, cam: "SimDepthCamera") -> None:
+        period = 1.0 / cam.physics.fps
+        seq, sent = 0, 0
+        next_time = time.monotonic()
+        while self.isRunning() and not cam._stopping.is_set():
+            delay = next_time - time.monotonic()
+            if delay > 0 and cam._stopping.wait(delay):
+                break
+            next_time += period
+            faults = cam.faults
+            if faults.stall_after_frames is not None and sent == faults.stall_after_frames:
+                sent += 1
+                cam._stopping.wait(faults.stall_s)
+                next_time = time.monotonic()
+                continue
+            stamp = datetime.timedelta(seconds=time.monotonic())
+            depth = cam.render(cam.table_angle())
+            seq += 1
+            if cam._rng.random() < faults.drop_probability:
+                continue
+            if cam._rng.random() < faults.zero_probability:
+                depth = np.zeros_like(depth)
+            self.depth.send(_img_frame(depth, seq, stamp))
+            sent += 1
+
+
+def _img_frame(depth: np.ndarray, seq: int, stamp: datetime.timedelta) -> dai.ImgFrame:
+    frame = dai.ImgFrame()
+    frame.setType(dai.ImgFrame.Type.RAW16)
+    frame.setWidth(depth.shape[1])
+    frame.setHeight(depth.shape[0])
+    frame.setStride(depth.shape[1] * 2)
+    frame.setData(np.ascontiguousarray(depth, dtype=np.uint16).view(np.uint8).ravel())
+    frame.setSequenceNum(seq)
+    frame.setTimestamp(stamp)
+    frame.setTimestampDevice(stamp)
+    frame.setInstanceNum(int(REFERENCE_SOCKET))
+    return frame
+
+
+@dataclass
+class SimDepthCamera:
+    """The simulated camera on the bench.
+
+    ``table_angle`` returns the physical table angle (degrees), e.g. the firmware simulator's
+    ``table_angle_deg``. After :meth:`start`, frames arrive on :attr:`queue` (a depthai
+    ``MessageQueue`` with ``get()`` / ``tryGet()``); :attr:`calibration` is the device's
+    ``CalibrationHandler``.
+    """
+
+    world: World
+    table_angle: Callable[[], float]
+    physics: DepthPhysics = field(default_factory=DepthPhysics)
+    faults: CameraFaults = field(default_factory=CameraFaults)
+    seed: int = 0
+    queue_size: int = 4
+
+    def __post_init__(self):
+        self.calibration = oak_d_calibration(self.physics)
+        self.intrinsics = _intrinsics(self.physics, self.calibration)
+        self._rng = np.random.default_rng(self.seed)
+        self._render_lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._finished = threading.Event()
+        self._pipeline = None
+        self.queue = None
+
+    def render(self, table_angle_deg: float, ideal: bool = False) -> np.ndarray:
+        """One depth image (uint16 mm) at the given physical angle (thread-safe)."""
+        with self._render_lock:
+            return render_depth(self.world, table_angle_deg, self.physics, self.intrinsics,
+                                self._rng, ideal)
+
+    def start(self) -> "SimDepthCamera":
+        self._pipeline = dai.Pipeline(createImplicitDevice=False)
+        source = self._pipeline.create(_DepthSource)
+        source._camera = self
+        self.queue = source.depth.createOutputQueue(maxSize=self.queue_size, blocking=False)
+        self._stopping.clear()
+        self._finished.clear()
+        self._pipeline.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the stream. The host node's loop is let finish first: depthai's
+        ``Pipeline.stop()`` joins node threads without releasing the GIL."""
+        self._stopping.set()
+        if self._pipeline is not None:
+            self._finished.wait(timeout=10)
+            self._pipeline.stop()
+            self._pipeline = None
+
+    def __enter__(self) -> "SimDepthCamera":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
