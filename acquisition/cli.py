@@ -3,11 +3,29 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tomllib
+from pathlib import Path
 
 from fitting import FitError
 
 __all__ = ["main"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
+
+
+def _sim_settings(config: str | None):
+    """The [sim] table of a station config (default config/sim.toml) as SimSettings."""
+    from hardware_sim.settings import SimSettings, sim_settings_from_dict
+
+    path = Path(config) if config else DEFAULT_CONFIG
+    if not path.is_file():
+        if config:
+            raise ValueError(f"config file {path} does not exist")
+        return SimSettings()
+    with open(path, "rb") as fh:
+        return sim_settings_from_dict(tomllib.load(fh).get("sim", {}))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,6 +42,13 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the cloud file")
     fit.add_argument("--solver", choices=["slsqp", "penalty"], default="slsqp",
                      help="exact constrained solve (default) or the paper's penalty method")
+    sim = sub.add_parser("sim", help="the simulated bench")
+    sim_sub = sim.add_subparsers(dest="sim_command", required=True)
+    serve = sim_sub.add_parser("serve", help="run the simulated GRBL turntable on a pty and print its path")
+    serve.add_argument("--part", help="library part name or mesh file on the platter")
+    serve.add_argument("--config", default=None, help="station config (default config/sim.toml)")
+    serve.add_argument("--link", help="also keep this path as a symlink to the pty")
+    serve.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
     return parser
 
 
@@ -38,7 +63,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")
-    except FitError as exc:
+        elif args.command == "sim":
+            # A simulated bench has no USB device: depthai's "USB protocol not available"
+            # warning would only clutter the output a person reads the port from.
+            os.environ.setdefault("DEPTHAI_LEVEL", "error")
+            from .sim_command import serve
+
+            serve(_sim_settings(args.config), part=args.part, link=args.link,
+                  duration_s=args.seconds)
+    except (FitError, ValueError) as exc:
         print(f"scan2model {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -23,7 +23,7 @@ import numpy as np
 from .constraints import ANGLE_VALUED, Constraint, make_constraint
 from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
-from .primitives import PRIMITIVES, Primitive
+from .primitives import PRIMITIVES, Primitive, to_fields
 from .solver import Problem, SolveReport, solve_exact, solve_penalty
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
 from .uncertainty import tangent_covariance
@@ -319,11 +319,11 @@ class Model:
         surfaces = []
         for sid, s in self._surfaces.items():
             entry = {"id": sid, "type": s.kind.kind}
-            entry.update(_named(s.kind, self.surface(sid).to_vector()))
+            entry.update(to_fields(s.kind.kind, self.surface(sid).to_vector()))
             r = self.residuals(sid)[s.inliers]
             entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
                          rms=float(np.sqrt(np.mean(r ** 2))),
-                         std=_named(s.kind, std[sid]))
+                         std=to_fields(s.kind.kind, std[sid]))
             surfaces.append(entry)
         constraints = []
         for rec in self.records:
@@ -400,22 +400,3 @@ def _tangent_gradient(problem: Problem, sids: list[str], origin: np.ndarray, qua
         e[j] = h
         grad[j] = (value(e) - value(-e)) / (2 * h)
     return grad
-
-
-_FIELDS = {
-    "plane": [("normal", slice(0, 3)), ("d", 3)],
-    "sphere": [("center", slice(0, 3)), ("radius", 3)],
-    "cylinder": [("axis_direction", slice(0, 3)), ("axis_point", slice(3, 6)), ("radius", 6)],
-    "cone": [("apex", slice(0, 3)), ("axis_direction", slice(3, 6)), ("half_angle_deg", 6)],
-}
-
-
-def _named(kind: type[Primitive], vector: np.ndarray) -> dict:
-    """A parameter vector (or its standard deviations) as model.json's named fields."""
-    out = {}
-    for name, index in _FIELDS[kind.kind]:
-        value = vector[index]
-        if name.endswith("_deg"):
-            value = np.degrees(value)
-        out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
-    return out

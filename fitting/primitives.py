@@ -28,7 +28,8 @@ import numpy as np
 
 from .unit_vectors import retract, retract_jacobian, tangent_basis
 
-__all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES"]
+__all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES", "FIELDS", "to_fields",
+           "from_fields"]
 
 _EPS = 1e-12
 
@@ -307,3 +308,32 @@ class Cone(Primitive):
 
 
 PRIMITIVES: dict[str, type[Primitive]] = {p.kind: p for p in (Plane, Sphere, Cylinder, Cone)}
+
+# model.json's field names for each type, with where each sits in theta (angles in degrees there).
+FIELDS: dict[str, list[tuple[str, slice | int]]] = {
+    "plane": [("normal", slice(0, 3)), ("d", 3)],
+    "sphere": [("center", slice(0, 3)), ("radius", 3)],
+    "cylinder": [("axis_direction", slice(0, 3)), ("axis_point", slice(3, 6)), ("radius", 6)],
+    "cone": [("apex", slice(0, 3)), ("axis_direction", slice(3, 6)), ("half_angle_deg", 6)],
+}
+
+
+def to_fields(kind: str, vector: np.ndarray) -> dict:
+    """A parameter vector (or its standard deviations) as model.json's named fields."""
+    out = {}
+    for name, index in FIELDS[kind]:
+        value = vector[index]
+        if name.endswith("_deg"):
+            value = np.degrees(value)
+        out[name] = value.tolist() if isinstance(value, np.ndarray) else float(value)
+    return out
+
+
+def from_fields(fields: dict) -> Primitive:
+    """A primitive from model.json-style named fields (with ``type``)."""
+    kind = PRIMITIVES[fields["type"]]
+    theta = np.zeros(kind.dim)
+    for name, index in FIELDS[fields["type"]]:
+        value = np.asarray(fields[name], float)
+        theta[index] = np.radians(value) if name.endswith("_deg") else value
+    return kind.from_vector(kind.canonical(theta))

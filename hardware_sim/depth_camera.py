@@ -134,11 +134,15 @@ def _rays(k: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return d.reshape(-1, 3)
 
 
-def _cast(meshes, origins: np.ndarray, directions: np.ndarray):
+def _scene(meshes) -> o3d.t.geometry.RaycastingScene:
     scene = o3d.t.geometry.RaycastingScene()
     for vertices, triangles in meshes:
         scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
                             o3d.core.Tensor(triangles.astype(np.uint32)))
+    return scene
+
+
+def _cast(scene, origins: np.ndarray, directions: np.ndarray):
     rays = np.hstack([np.broadcast_to(origins, directions.shape), directions]).astype(np.float32)
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     return hit["t_hit"].numpy().astype(float), hit["primitive_normals"].numpy().astype(float)
@@ -151,9 +155,9 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
 
     ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm)."""
     w, h = physics.size
-    meshes = world.scene_in_camera(table_angle_deg)
+    scene = _scene(world.scene_in_camera(table_angle_deg))
     rays = _rays(k, (w, h))
-    t, normals = _cast(meshes, np.zeros(3), rays)
+    t, normals = _cast(scene, np.zeros(3), rays)
     z = t.copy()                         # rays have unit z, so the ray parameter is the depth
     valid = np.isfinite(z) & (z > 0)
     if not ideal:
@@ -162,7 +166,7 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
         points = rays * np.where(valid, z, 0.0)[:, None]
         to_point = points - right
         dist = np.linalg.norm(to_point, axis=1)
-        t_r, _ = _cast(meshes, right, to_point / np.maximum(dist, 1e-9)[:, None])
+        t_r, _ = _cast(scene, right, to_point / np.maximum(dist, 1e-9)[:, None])
         valid &= ~(t_r < dist - 0.5)
         # Grazing incidence: matches fail progressively beyond grazing_start, all beyond the limit.
         cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
@@ -232,8 +236,10 @@ class _DepthSource(dai.node.ThreadedHostNode):
                 next_time = time.monotonic()
                 continue
             stamp = datetime.timedelta(seconds=time.monotonic())
-            depth = cam.render(cam.table_angle())
+            angle = cam.table_angle()
+            depth = cam.render(angle)
             seq += 1
+            cam.true_angles[seq] = angle
             if cam._rng.random() < faults.drop_probability:
                 continue
             if cam._rng.random() < faults.zero_probability:
@@ -282,6 +288,7 @@ class SimDepthCamera:
         self._finished = threading.Event()
         self._pipeline = None
         self.queue = None
+        self.true_angles: dict[int, float] = {}   # sequence number -> physical angle rendered
 
     def render(self, table_angle_deg: float, ideal: bool = False) -> np.ndarray:
         """One depth image (uint16 mm) at the given physical angle (thread-safe)."""

@@ -35,7 +35,7 @@ class WorldSettings:
 
     The ``*_error`` values are the mounting misalignment that calibration must find; the part's
     ``part_offset_mm``/``part_yaw_deg`` are where a person put it on the platter. ``None`` draws
-    them from ``seed`` (a few degrees, a few millimetres, as a hand-placed bench has).
+    them from the world's seed (a few degrees, a few millimetres, as a hand-placed bench has).
     """
 
     camera_distance_mm: float = 280.0
@@ -48,18 +48,19 @@ class WorldSettings:
     part_yaw_deg: float | None = None
     platter_radius_mm: float = 90.0
     platter_thickness_mm: float = 12.0
-    seed: int = 0
 
 
 @dataclass
 class World:
-    """The bench: which part stands where, and where the camera looks from."""
+    """The bench: which part stands where, and where the camera looks from. ``seed`` draws what
+    the settings leave open (misalignment, placement)."""
 
     part: Part
     settings: WorldSettings = field(default_factory=WorldSettings)
+    seed: int = 0
 
     def __post_init__(self):
-        s, rng = self.settings, np.random.default_rng(self.settings.seed)
+        s, rng = self.settings, np.random.default_rng(self.seed)
         tilt = rng.uniform(1.0, 3.0) * rng.choice([-1, 1]) if s.tilt_error_deg is None else s.tilt_error_deg
         roll = rng.uniform(0.5, 2.0) * rng.choice([-1, 1]) if s.roll_error_deg is None else s.roll_error_deg
         offset = rng.uniform(-4, 4, 3) if s.offset_error_mm is None else np.asarray(s.offset_error_mm, float)

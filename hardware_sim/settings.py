@@ -1,0 +1,71 @@
+"""The simulated bench's settings, read from a station config's ``[sim]`` table.
+
+Unknown keys are refused with the list of known ones, so a typo cannot silently fall back to a
+default. Every value has a default (OAK-D-like, GRBL-stock-like) documented on its dataclass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+
+from .depth_camera import CameraFaults, DepthPhysics
+from .firmware import FirmwareFaults
+from .world import WorldSettings
+
+__all__ = ["SimSettings", "sim_settings_from_dict", "SettingsError"]
+
+
+class SettingsError(ValueError):
+    """A [sim] config table has an unknown key or a value of the wrong kind."""
+
+
+@dataclass(frozen=True)
+class FirmwareSettings:
+    """boot_delay_s: reset to banner; reset_on_open: the board reboots when the port opens (DTR);
+    home_switch_deg: physical angle of the home switch; grbl: ``$n`` overrides, e.g. {110 = 900}."""
+
+    boot_delay_s: float = 0.2
+    reset_on_open: bool = True
+    home_switch_deg: float = 0.0
+    grbl: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Everything the simulated bench takes: part, geometry, camera physics, faults, seed."""
+
+    part: str = "countersunk_block"
+    seed: int = 0
+    world: WorldSettings = field(default_factory=WorldSettings)
+    camera: DepthPhysics = field(default_factory=DepthPhysics)
+    camera_faults: CameraFaults = field(default_factory=CameraFaults)
+    firmware: FirmwareSettings = field(default_factory=FirmwareSettings)
+    firmware_faults: FirmwareFaults = field(default_factory=FirmwareFaults)
+
+
+def _build(cls, values: dict, where: str):
+    """``cls(**values)``, with nested tables built into nested dataclasses, unknown keys refused."""
+    types = typing.get_type_hints(cls)
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = set(values) - set(known)
+    if unknown:
+        raise SettingsError(f"[{where}]: unknown key(s) {', '.join(sorted(unknown))}; "
+                            f"known: {', '.join(known)}")
+    kwargs = {}
+    for name, value in values.items():
+        if dataclasses.is_dataclass(types[name]):
+            if not isinstance(value, dict):
+                raise SettingsError(f"[{where}.{name}] must be a table")
+            kwargs[name] = _build(types[name], value, f"{where}.{name}")
+        else:
+            kwargs[name] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
+def sim_settings_from_dict(values: dict) -> SimSettings:
+    """The ``[sim]`` table of a station config as :class:`SimSettings`."""
+    settings = _build(SimSettings, values, "sim")
+    grbl = {int(k): float(v) for k, v in settings.firmware.grbl.items()}
+    return dataclasses.replace(settings, firmware=dataclasses.replace(settings.firmware, grbl=grbl))
