@@ -484,6 +484,7 @@ class GrblSimulator:
         if 92 in gs:
             if "X" in words:
                 s.wco = self._queued_end() - words["X"]
+                s.reports = 0         # GRBL shows WCO in the next report after it changes
             return "ok"
         if 4 in gs:
             if "P" not in words:

@@ -111,7 +111,7 @@ def test_dwell_answers_only_after_the_motion(sim):
 
 
 def test_relative_moves_and_work_offset(sim):
-    port = _open(sim)
+    port = _open(sim, timeout=3.0)             # the dwell answers after the 1 s move
     _command(port, "G92 X0")
     _command(port, "G91 G0 X15")
     _command(port, "G4 P0")

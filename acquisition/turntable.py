@@ -1,0 +1,380 @@
+"""The turntable driver: GRBL 1.1 over pyserial, the table on the X axis in degrees.
+
+GRBL's simple send-response protocol: one line out, wait for its ``ok`` / ``error:N``. ``ok`` only
+means a line was queued; a move is done when a following ``G4 P0.01`` (GRBL's documented sync)
+has answered and ``?`` reports Idle at the target. ``?`` is polled at most at 5 Hz. Every wait has
+a timeout; errors and alarms become typed exceptions with GRBL's meaning; a lost port is reopened
+and the position re-established. Works with stock GRBL 1.1 (its start-up messages, ``[MSG:...]``
+lines, status fields in any order, ``WCO:``/``Bf:``/``Ov:`` present or not).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+
+import serial
+import serial.tools.list_ports
+
+from .errors import (PortBusy, PortLost, PortNotFound, TurntableAlarm, TurntableError,
+                     TurntableTimeout)
+
+__all__ = ["GrblTurntable", "TableStatus", "find_grbl_port", "describe_ports", "KNOWN_BOARDS"]
+
+# USB VID:PID of the boards GRBL turntables are built on.
+KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno",
+                (0x2A03, 0x0043): "Arduino Uno", (0x2341, 0x0042): "Arduino Mega 2560",
+                (0x1A86, 0x7523): "CH340 USB-serial (Uno/Nano clone)",
+                (0x0403, 0x6001): "FTDI USB-serial", (0x10C4, 0xEA60): "CP210x USB-serial"}
+POLL_PERIOD_S = 0.2            # ? at 5 Hz at most
+_STATUS = re.compile(r"<([^|>]+)\|([^>]*)>")
+
+
+@dataclass
+class TableStatus:
+    """One ``?`` report: state (Idle, Run, Hold:0, Alarm, ...), work and machine position (deg),
+    current feed (deg/min)."""
+
+    state: str
+    mpos: float
+    wpos: float
+    feed: float = 0.0
+    raw: str = ""
+
+
+def describe_ports() -> str:
+    ports = serial.tools.list_ports.comports()
+    if not ports:
+        return "no serial ports exist on this machine"
+    return "ports that exist: " + ", ".join(
+        f"{p.device} ({p.description})" for p in ports)
+
+
+def find_grbl_port() -> str:
+    """``auto``: the one serial port whose USB VID:PID is a known GRBL board."""
+    found = [p for p in serial.tools.list_ports.comports() if (p.vid, p.pid) in KNOWN_BOARDS]
+    if len(found) == 1:
+        return found[0].device
+    if not found:
+        raise PortNotFound("no GRBL board found by USB id (Arduino, CH340, FTDI, CP210x); "
+                           f"{describe_ports()}; set turntable.port to its path")
+    raise PortNotFound("several candidate boards: " + ", ".join(p.device for p in found)
+                       + "; set turntable.port to the right one")
+
+
+@dataclass
+class GrblTurntable:
+    """A GRBL turntable on serial port ``port`` (degrees on X).
+
+    boot_timeout_s : wait for the banner after opening (the board reboots on open).
+    reply_timeout_s : wait for ``ok`` to an ordinary line.
+    unlock_on_alarm : send ``$X`` when the controller starts locked (no homing on this table).
+    home_on_open : run ``$H`` when opened (tables with a home switch, ``$22=1``).
+    reconnect_s : how long to keep trying to reopen a lost port.
+    tolerance_deg : how close to the target "arrived" is.
+    """
+
+    port: str
+    baudrate: int = 115200
+    boot_timeout_s: float = 5.0
+    reply_timeout_s: float = 2.0
+    unlock_on_alarm: bool = True
+    home_on_open: bool = False
+    reconnect_s: float = 10.0
+    tolerance_deg: float = 0.01
+    settings: dict[int, float] = field(default_factory=dict)
+    log: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        self._serial: serial.Serial | None = None
+        self._wco = 0.0
+        self._last_wpos: float | None = None
+        self._last_target: float | None = None
+        self._in_flight = False
+        self.reconnects = 0
+        self.banner = ""
+
+    # --- connection ---------------------------------------------------------------------------
+    def open(self) -> "GrblTurntable":
+        """Open the port, wait for the banner, clear a start-up lock, read ``$$``."""
+        try:
+            self._serial = serial.Serial(self.port, self.baudrate, timeout=0.05, exclusive=True)
+        except serial.SerialException as exc:
+            self._serial = None
+            text = str(exc)
+            if "No such file" in text or "could not open port" in text and "Errno 2" in text:
+                raise PortNotFound(f"serial port {self.port} does not exist; {describe_ports()}")
+            if "busy" in text.lower() or "Errno 16" in text or "lock" in text.lower():
+                raise PortBusy(f"serial port {self.port} is in use by another program "
+                               "(close any serial terminal or sender using it)")
+            if "Permission denied" in text or "Errno 13" in text:
+                raise PortNotFound(f"no permission to open {self.port}; add your user to the "
+                                   "dialout group (sudo usermod -aG dialout $USER) and log in again")
+            raise PortNotFound(f"cannot open {self.port}: {text}; {describe_ports()}")
+        self._wco = 0.0               # the board rebooted on open: no work offset yet
+        locked = self._await_banner()
+        if locked:
+            if self.home_on_open:
+                self.home()
+            elif self.unlock_on_alarm:
+                self.unlock()
+        self.settings = self.read_settings()
+        return self
+
+    def close(self) -> None:
+        if self._serial is not None:
+            try:
+                self._serial.close()
+            except serial.SerialException:
+                pass
+            self._serial = None
+
+    def __enter__(self) -> "GrblTurntable":
+        return self.open()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _await_banner(self) -> bool:
+        """Read until the start-up banner; True if the controller starts locked (alarm)."""
+        deadline = time.monotonic() + self.boot_timeout_s
+        locked = False
+        while time.monotonic() < deadline:
+            line = self._readline()
+            if line is None:
+                continue
+            if line.startswith("Grbl "):
+                self.banner = line
+                locked = False
+                # stock GRBL follows with [MSG:'$H'|'$X' to unlock] when it starts in alarm
+                end = time.monotonic() + 0.3
+                while time.monotonic() < end:
+                    extra = self._readline()
+                    if extra and "to unlock" in extra:
+                        locked = True
+                        break
+                return locked
+        # no banner: the board may not reset on open (DTR disabled); ask it to.
+        self._write(b"\x18")
+        deadline = time.monotonic() + self.boot_timeout_s
+        while time.monotonic() < deadline:
+            line = self._readline()
+            if line and line.startswith("Grbl "):
+                self.banner = line
+                return self._status_now().state.startswith("Alarm")
+        raise TurntableTimeout(f"no GRBL banner from {self.port} within {self.boot_timeout_s:.0f} s "
+                               "after opening and after a soft reset: is it a GRBL board, at "
+                               f"{self.baudrate} baud, powered?")
+
+    # --- low level ----------------------------------------------------------------------------
+    def _write(self, data: bytes) -> None:
+        try:
+            self._serial.write(data)
+            self._serial.flush()
+        except (serial.SerialException, OSError, AttributeError) as exc:
+            raise PortLost(f"lost the turntable port {self.port} while writing: {exc}") from exc
+
+    def _readline(self) -> str | None:
+        """One line (stripped), or None if nothing arrived within the serial timeout."""
+        try:
+            raw = self._serial.readline()
+        except (serial.SerialException, OSError, AttributeError) as exc:
+            raise PortLost(f"lost the turntable port {self.port} while reading: {exc}") from exc
+        if not raw:
+            return None
+        line = raw.decode("ascii", "replace").strip()
+        if line:
+            self.log.append(line)
+        return line or None
+
+    def command(self, line: str, timeout_s: float | None = None) -> list[str]:
+        """Send one line, return the lines before its ``ok``; ``error:N`` and ``ALARM:N`` raise."""
+        self._write(line.encode("ascii") + b"\n")
+        limit = self.reply_timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + limit
+        lines = []
+        while time.monotonic() < deadline:
+            reply = self._readline()
+            if reply is None:
+                continue
+            if reply == "ok":
+                return lines
+            if reply.startswith("error:"):
+                raise TurntableError(_code(reply), line)
+            if reply.startswith("ALARM:"):
+                raise TurntableAlarm(_code(reply), f"raised after {line!r}")
+            if reply.startswith("<"):
+                self._parse_status(reply)     # a late answer to an earlier '?'
+                continue
+            lines.append(reply)
+        raise TurntableTimeout(f"no 'ok' to {line!r} within {limit:.1f} s")
+
+    def _status_now(self) -> TableStatus:
+        """Send ``?`` and parse its report (skipping unrelated lines)."""
+        for _ in range(2):
+            self._write(b"?")
+            deadline = time.monotonic() + self.reply_timeout_s / 2
+            while time.monotonic() < deadline:
+                line = self._readline()
+                if line and line.startswith("<") and line.endswith(">"):
+                    status = self._parse_status(line)
+                    if status is not None:
+                        return status
+                elif line and line.startswith("ALARM:"):
+                    raise TurntableAlarm(_code(line))
+        raise TurntableTimeout(f"no status report from {self.port} within {self.reply_timeout_s:.1f} s")
+
+    def _parse_status(self, line: str) -> TableStatus | None:
+        match = _STATUS.fullmatch(line)
+        if not match:
+            return None               # garbled: ask again
+        fields = dict(f.split(":", 1) for f in match.group(2).split("|") if ":" in f)
+        try:
+            if "WCO" in fields:
+                self._wco = float(fields["WCO"].split(",")[0])
+            if "MPos" in fields:
+                mpos = float(fields["MPos"].split(",")[0])
+                wpos = mpos - self._wco
+            elif "WPos" in fields:
+                wpos = float(fields["WPos"].split(",")[0])
+                mpos = wpos + self._wco
+            else:
+                return None
+            feed = float(fields.get("FS", fields.get("F", "0")).split(",")[0])
+        except ValueError:
+            return None
+        self._last_wpos = wpos
+        return TableStatus(match.group(1), mpos, wpos, feed, line)
+
+    # --- operations ---------------------------------------------------------------------------
+    def status(self) -> TableStatus:
+        """The controller's state and position now."""
+        return self._retrying(self._status_now)
+
+    def read_settings(self) -> dict[int, float]:
+        """``$$`` as {number: value}."""
+        out = {}
+        for line in self._retrying(lambda: self.command("$$")):
+            match = re.fullmatch(r"\$(\d+)=([-\d.]+)", line)
+            if match:
+                out[int(match.group(1))] = float(match.group(2))
+        return out
+
+    @property
+    def max_rate_deg_min(self) -> float:
+        return self.settings.get(110, 500.0)
+
+    @property
+    def acceleration_deg_s2(self) -> float:
+        return self.settings.get(120, 10.0)
+
+    def move_time_s(self, distance_deg: float, feed: float | None = None) -> float:
+        """Predicted time of a move (trapezoidal profile from $110/$120)."""
+        v = min(feed or self.max_rate_deg_min, self.max_rate_deg_min) / 60.0
+        a = max(self.acceleration_deg_s2, 1e-6)
+        v = min(v, (abs(distance_deg) * a) ** 0.5)
+        return abs(distance_deg) / v + v / a if v > 0 else 0.0
+
+    def move_to(self, angle_deg: float, feed_deg_min: float | None = None) -> TableStatus:
+        """Move to the absolute work angle and wait until Idle there; returns the final status.
+
+        The feed is capped at the firmware's own ``$110``."""
+        feed = min(feed_deg_min or self.max_rate_deg_min, self.max_rate_deg_min)
+        return self._retrying(lambda: self._move(angle_deg, feed))
+
+    def move_by(self, delta_deg: float, feed_deg_min: float | None = None) -> TableStatus:
+        return self.move_to(self.status().wpos + delta_deg, feed_deg_min)
+
+    def _move(self, angle: float, feed: float) -> TableStatus:
+        start = self._status_now()
+        if start.state.startswith("Alarm"):
+            raise TurntableAlarm(None, f"cannot move to {angle:.3f}°")
+        self._last_target, self._in_flight = angle, True
+        expected = self.move_time_s(angle - start.wpos, feed)
+        self.command(f"G90 G1 X{angle:.4f} F{feed:.1f}")
+        self.command("G4 P0.01", timeout_s=2.0 * expected + 5.0)
+        status = self._wait_idle(angle, timeout_s=expected + 5.0)
+        self._in_flight = False
+        return status
+
+    def _wait_idle(self, target: float | None, timeout_s: float) -> TableStatus:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            status = self._status_now()
+            if status.state.startswith("Alarm"):
+                raise TurntableAlarm(None, "while waiting for the move to finish")
+            at_target = target is None or abs(status.wpos - target) <= self.tolerance_deg
+            if status.state == "Idle" and at_target:
+                return status
+            if status.state == "Idle" and not at_target:
+                raise TurntableError(26, f"move to {target:.3f}° (stopped at {status.wpos:.3f}°)")
+            if time.monotonic() > deadline:
+                raise TurntableTimeout(f"table not Idle at {target}° after {timeout_s:.1f} s "
+                                       f"(state {status.state}, at {status.wpos:.3f}°)")
+            time.sleep(POLL_PERIOD_S)
+
+    def zero(self) -> None:
+        """Make the current position 0° (``G92 X0``: a work offset; MPos is unchanged)."""
+        self._retrying(lambda: self.set_work_position(0.0))
+
+    def set_work_position(self, angle_deg: float) -> None:
+        """Declare the table to be at ``angle_deg`` now (``G92``), tracking the work offset."""
+        self.command(f"G92 X{angle_deg:.4f}")
+        status = self._status_now()
+        if "WCO:" not in status.raw:      # firmware that reports WCO only now and then
+            self._wco = status.mpos - angle_deg
+            self._last_wpos = angle_deg
+
+    def unlock(self) -> None:
+        """Clear an alarm lock (``$X``)."""
+        self.command("$X")
+
+    def home(self, timeout_s: float = 60.0) -> None:
+        """Run the homing cycle (``$H``; needs ``$22=1`` and a home switch)."""
+        self.command("$H", timeout_s=timeout_s)
+        self._wco = 0.0
+
+    def reset(self) -> None:
+        """Soft reset (0x18): stops motion at once; a reset in motion raises ALARM:3."""
+        self._write(b"\x18")
+        self._await_banner()
+
+    # --- recovery -----------------------------------------------------------------------------
+    def _retrying(self, operation):
+        """Run ``operation``; if the port is lost, reopen it, restore the position, retry once."""
+        try:
+            return operation()
+        except PortLost:
+            self.reconnect()
+            return operation()
+
+    def reconnect(self) -> None:
+        """Reopen a lost port (same path, for up to ``reconnect_s``) and restore the work position:
+        the board rebooted, so the work offset is set back to where the table was last known
+        (the last target if it had arrived, the last reported position if it was moving)."""
+        known = self._last_target if not self._in_flight else None
+        last_report = self._last_wpos
+        self.close()
+        deadline = time.monotonic() + self.reconnect_s
+        while True:
+            try:
+                self.open()
+                break
+            except (PortNotFound, PortBusy, PortLost, TurntableTimeout):
+                if time.monotonic() > deadline:
+                    raise PortLost(f"turntable port {self.port} went away and did not come back "
+                                   f"within {self.reconnect_s:.0f} s; check the USB cable and "
+                                   f"power ({describe_ports()})")
+                time.sleep(0.25)
+        self.reconnects += 1
+        position = known if known is not None else last_report
+        if position is not None:
+            self.set_work_position(position)
+
+
+def _code(line: str) -> int | None:
+    try:
+        return int(line.split(":", 1)[1])
+    except (IndexError, ValueError):
+        return None

@@ -1,0 +1,135 @@
+"""The GRBL turntable driver against the simulated firmware, through the real pty."""
+
+import time
+
+import pytest
+
+from acquisition.errors import (PortBusy, PortNotFound, TurntableAlarm, TurntableError,
+                                TurntableTimeout)
+from acquisition.turntable import GrblTurntable
+from hardware_sim.firmware import FirmwareFaults, GrblSimulator, TURNTABLE_SETTINGS
+
+
+@pytest.fixture
+def sim():
+    with GrblSimulator(boot_delay_s=0.05) as s:
+        yield s
+
+
+def test_open_reads_banner_and_settings(sim):
+    with GrblTurntable(sim.port) as table:
+        assert table.banner.startswith("Grbl 1.1h")
+        assert table.settings[110] == TURNTABLE_SETTINGS[110]
+        assert table.status().state == "Idle"
+
+
+@pytest.mark.parametrize("rate,accel", [(1800.0, 60.0), (720.0, 30.0)])
+def test_move_waits_for_idle_at_target_with_firmware_timing(rate, accel):
+    settings = {**TURNTABLE_SETTINGS, 110: rate, 120: accel}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim, GrblTurntable(sim.port) as table:
+        start = time.monotonic()
+        status = table.move_to(45.0, feed_deg_min=10 * rate)     # asks too much: capped at $110
+        took = time.monotonic() - start
+        assert status.state == "Idle" and status.wpos == pytest.approx(45.0)
+        assert sim.table_angle_deg == pytest.approx(45.0)
+        expected = table.move_time_s(45.0)
+        assert expected <= took < expected + 0.5            # sync by G4, then ? at 5 Hz
+        assert f"F{rate:.1f}" in sim.log[-2]                 # never a feed above $110
+
+
+def test_zero_and_relative_moves(sim):
+    with GrblTurntable(sim.port) as table:
+        table.move_to(30.0)
+        table.zero()
+        assert table.status().wpos == pytest.approx(0.0)
+        assert table.status().mpos == pytest.approx(30.0)
+        table.move_by(15.0)
+        assert table.status().wpos == pytest.approx(15.0)
+        assert sim.table_angle_deg == pytest.approx(45.0)
+
+
+def test_error_replies_are_typed_with_grbl_meaning(sim):
+    with GrblTurntable(sim.port) as table:
+        with pytest.raises(TurntableError, match="error:20 \\(unsupported or invalid g-code"):
+            table.command("G5 X1")
+
+
+def test_alarm_is_typed_and_unlock_clears_it(sim):
+    with GrblTurntable(sim.port) as table:
+        sim.trigger_alarm(1)
+        with pytest.raises(TurntableAlarm, match="hard limit.*unlock"):
+            table.move_to(10.0)
+        table.unlock()
+        assert table.move_to(10.0).wpos == pytest.approx(10.0)
+
+
+def test_starts_locked_is_unlocked_on_open():
+    settings = {**TURNTABLE_SETTINGS, 22: 1.0}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim:
+        with GrblTurntable(sim.port) as table:
+            assert table.status().state == "Idle"
+
+
+def test_home_on_open_with_a_home_switch():
+    settings = {**TURNTABLE_SETTINGS, 22: 1.0, 25: 1800.0}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05, home_switch_deg=20.0) as sim:
+        with GrblTurntable(sim.port, home_on_open=True) as table:
+            assert table.status().mpos == 0.0
+            assert sim.table_angle_deg % 360 == pytest.approx(20.0)
+
+
+def test_missing_port_lists_the_ports_that_exist():
+    with pytest.raises(PortNotFound, match="/dev/ttyNOPE does not exist; .*(ports that exist|no serial ports)"):
+        GrblTurntable("/dev/ttyNOPE").open()
+
+
+def test_busy_port(sim):
+    with GrblTurntable(sim.port):
+        with pytest.raises(PortBusy, match="in use by another program"):
+            GrblTurntable(sim.port).open()
+
+
+def test_silent_device_times_out_with_what_was_awaited(sim):
+    sim.faults.drop_probability = 1.0
+    with pytest.raises(TurntableTimeout, match="no GRBL banner .* within 1 s"):
+        GrblTurntable(sim.port, boot_timeout_s=1.0).open()
+
+
+def test_slow_replies_within_the_timeout(sim):
+    sim.faults.reply_delay_s = 0.3
+    with GrblTurntable(sim.port) as table:
+        assert table.move_to(5.0).wpos == pytest.approx(5.0)
+
+
+def test_garbled_status_reports_are_asked_again(sim):
+    with GrblTurntable(sim.port) as table:
+        sim.faults.garble_probability = 0.02
+        for target in (10.0, 20.0, 30.0):
+            try:
+                assert table.move_to(target).wpos == pytest.approx(target)
+            except (TurntableTimeout, TurntableError):
+                pass                  # a garbled 'ok' may be lost: a clear error, never a hang
+        sim.faults.garble_probability = 0.0
+        assert table.move_to(40.0).wpos == pytest.approx(40.0)
+
+
+def test_port_lost_mid_move_is_reopened_and_position_restored(tmp_path):
+    link = tmp_path / "ttyTABLE"
+    with GrblSimulator(boot_delay_s=0.05, link=link) as sim:
+        table = GrblTurntable(str(link)).open()
+        table.move_to(30.0)
+        sim.disconnect(for_s=0.8)          # cable pulled while idle at 30°
+        status = table.move_to(60.0)       # reopened, work offset restored, move done
+        assert table.reconnects == 1
+        assert status.wpos == pytest.approx(60.0)
+        assert sim.table_angle_deg == pytest.approx(60.0)
+        table.close()
+
+
+def test_reset_in_motion_raises_the_alarm(sim):
+    with GrblTurntable(sim.port) as table:
+        table.command("G1 X90 F1800")
+        time.sleep(0.3)
+        table._write(b"\x18")
+        with pytest.raises(TurntableAlarm, match="ALARM:3|alarm"):
+            table.command("G1 X0 F1800")
