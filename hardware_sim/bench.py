@@ -8,6 +8,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 from .depth_camera import SimDepthCamera
 from .firmware import TURNTABLE_SETTINGS, GrblSimulator
 from .parts import Part, load_part
@@ -33,7 +35,11 @@ class SimulatedBench:
         self.part = part
         self.world = World(part, settings.world, seed=settings.seed)
         fw = settings.firmware
+        initial = fw.initial_angle_deg
+        if initial is None:
+            initial = float(np.random.default_rng(settings.seed).uniform(0.0, 360.0))
         self.firmware = GrblSimulator(settings={**TURNTABLE_SETTINGS, **fw.grbl},
+                                      initial_angle_deg=initial,
                                       faults=settings.firmware_faults, boot_delay_s=fw.boot_delay_s,
                                       reset_on_open=fw.reset_on_open,
                                       home_switch_deg=fw.home_switch_deg, link=link,

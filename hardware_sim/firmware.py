@@ -107,12 +107,13 @@ class GrblSimulator:
     home_switch_deg : physical table angle of the home switch (used by ``$H`` when ``$22=1``).
     link : optional path of a symlink kept pointing at the current pty (a stable port name).
     seed : random seed of the byte faults.
+    initial_angle_deg : where the table physically stands at power-up.
     """
 
     def __init__(self, settings: dict[int, float] | None = None,
                  faults: FirmwareFaults | None = None, boot_delay_s: float = 0.2,
                  reset_on_open: bool = True, home_switch_deg: float = 0.0,
-                 link: str | Path | None = None, seed: int = 0):
+                 link: str | Path | None = None, seed: int = 0, initial_angle_deg: float = 0.0):
         self.settings = dict(TURNTABLE_SETTINGS if settings is None else settings)
         self.faults = faults or FirmwareFaults()
         self.boot_delay_s, self.reset_on_open = boot_delay_s, reset_on_open
@@ -121,7 +122,7 @@ class GrblSimulator:
         self._rng = random.Random(seed)
         self._lock = threading.RLock()
         self._state = _State()
-        self._physical = 0.0          # table angle (deg) the motor has really reached
+        self._physical = float(initial_angle_deg)  # table angle (deg) the motor has really reached
         self._rx = bytearray()
         self._out: deque[tuple[float, bytes]] = deque()
         self._boot_at: float | None = None

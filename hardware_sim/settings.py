@@ -14,7 +14,7 @@ from .depth_camera import CameraFaults, DepthPhysics
 from .firmware import FirmwareFaults
 from .world import WorldSettings
 
-__all__ = ["SimSettings", "sim_settings_from_dict", "SettingsError"]
+__all__ = ["SimSettings", "sim_settings_from_dict", "SettingsError", "dataclass_from_table"]
 
 
 class SettingsError(ValueError):
@@ -24,11 +24,14 @@ class SettingsError(ValueError):
 @dataclass(frozen=True)
 class FirmwareSettings:
     """boot_delay_s: reset to banner; reset_on_open: the board reboots when the port opens (DTR);
-    home_switch_deg: physical angle of the home switch; grbl: ``$n`` overrides, e.g. {110 = 900}."""
+    home_switch_deg: physical angle of the home switch; initial_angle_deg: where the table stands
+    at power-up (None: drawn from the seed, as a table left anywhere); grbl: ``$n`` overrides,
+    e.g. {110 = 900}."""
 
     boot_delay_s: float = 0.2
     reset_on_open: bool = True
     home_switch_deg: float = 0.0
+    initial_angle_deg: float | None = None
     grbl: dict = field(default_factory=dict)
 
 
@@ -45,7 +48,7 @@ class SimSettings:
     firmware_faults: FirmwareFaults = field(default_factory=FirmwareFaults)
 
 
-def _build(cls, values: dict, where: str):
+def dataclass_from_table(cls, values: dict, where: str):
     """``cls(**values)``, with nested tables built into nested dataclasses, unknown keys refused."""
     types = typing.get_type_hints(cls)
     known = [f.name for f in dataclasses.fields(cls)]
@@ -58,7 +61,7 @@ def _build(cls, values: dict, where: str):
         if dataclasses.is_dataclass(types[name]):
             if not isinstance(value, dict):
                 raise SettingsError(f"[{where}.{name}] must be a table")
-            kwargs[name] = _build(types[name], value, f"{where}.{name}")
+            kwargs[name] = dataclass_from_table(types[name], value, f"{where}.{name}")
         else:
             kwargs[name] = tuple(value) if isinstance(value, list) else value
     return cls(**kwargs)
@@ -66,6 +69,6 @@ def _build(cls, values: dict, where: str):
 
 def sim_settings_from_dict(values: dict) -> SimSettings:
     """The ``[sim]`` table of a station config as :class:`SimSettings`."""
-    settings = _build(SimSettings, values, "sim")
+    settings = dataclass_from_table(SimSettings, values, "sim")
     grbl = {int(k): float(v) for k, v in settings.firmware.grbl.items()}
     return dataclasses.replace(settings, firmware=dataclasses.replace(settings.firmware, grbl=grbl))

@@ -1,0 +1,180 @@
+"""Turntable calibration: where the rotation axis is in the camera frame, from a scan of any rigid
+object, and whether the table turns by the commanded angle.
+
+Between two views the object turns about the table axis, so the rigid transform between their
+clouds (found by ICP, point-to-plane) is a rotation about that axis. The axis direction is the
+weighted mean of the relative rotations' axes, a point on it the least-squares solution of
+``(I − R_i) p = t_i``, the angle scale the ratio of measured to commanded rotation (1 when the
+steps per degree are right: a wrong ``$100`` twists scans). The platter plane fixes the origin
+(the axis at the platter's top) and orients the axis upwards. Uncertainties come from the scatter
+of the per-view estimates.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from .clouds import back_project, plane_fit, to_o3d, transform
+from .errors import StationError
+from .session import ViewRecord, atomic_write
+
+__all__ = ["TurntableCalibration", "calibrate", "load_calibration"]
+
+
+@dataclass
+class TurntableCalibration:
+    """camera_to_table: 4×4 camera → turntable frame (origin on the axis at the platter top, z up
+    the axis, the camera on the table's −y side); axis in camera coordinates; angle_scale
+    (measured/commanded rotation); standard deviations of the axis direction (deg) and of its
+    position across the axis (mm)."""
+
+    camera_to_table: list
+    axis_direction_camera: list
+    axis_point_camera: list
+    angle_scale: float
+    axis_std_deg: float
+    point_std_mm: float
+    views: int
+    icp_rmse_mm: float
+
+    def matrix(self) -> np.ndarray:
+        return np.asarray(self.camera_to_table, dtype=float)
+
+    def save(self, path: str | Path) -> None:
+        atomic_write(Path(path), json.dumps(asdict(self), indent=2).encode())
+
+
+def load_calibration(path: str | Path) -> TurntableCalibration:
+    path = Path(path)
+    try:
+        return TurntableCalibration(**json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise StationError(f"no turntable calibration at {path}: run 'scan2model calibrate' first")
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise StationError(f"{path} is not a turntable calibration ({exc}); run "
+                           "'scan2model calibrate' again") from exc
+
+
+def _axis_rotation(axis: np.ndarray, point: np.ndarray, angle_deg: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * axis).as_matrix()
+    pose[:3, 3] = point - pose[:3, :3] @ point
+    return pose
+
+
+def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
+              min_height_mm: float = 2.0) -> TurntableCalibration:
+    """Estimate the turntable axis from views of a rigid object at their commanded angles."""
+    if len(records) < 3:
+        raise StationError("calibration needs at least 3 views at different table angles")
+    clouds = [back_project(r.view, stride=1) for r in records]
+    # The platter: the dominant plane of the first view; its normal approximates the axis.
+    normal, offset, on_plane = plane_fit(clouds[0], distance_mm=1.0)
+    if normal[1] > 0:                     # point up, towards the camera (camera y points down)
+        normal, offset = -normal, -offset
+    guess_point = clouds[0][on_plane].mean(axis=0)
+    above = [c[(c @ normal - offset) > min_height_mm] for c in clouds]
+    if min(len(a) for a in above) < 200:
+        raise StationError("too few points above the platter: put an object on the table "
+                           "(any rigid, not rotationally symmetric object) and calibrate again")
+    views = [to_o3d(pts, voxel_mm=1.0, viewpoint=np.zeros(3)) for pts in above]
+    angles_cmd = [r.commanded_deg for r in records]
+    order = np.argsort(angles_cmd)
+    # Stage 1: neighbouring views (small turns, good overlap) from the platter-based guess.
+    neighbours = [(int(i), int(j)) for i, j in zip(order, np.roll(order, -1))]
+    stage1 = _relative_poses(views, angles_cmd, neighbours, normal, guess_point,
+                             [4 * icp_distance_mm, 2 * icp_distance_mm, icp_distance_mm])
+    axis, point = _axis_from(stage1, normal)[:2]
+    # Stage 2: wider turns (they determine the direction better), from the stage-1 axis.
+    wide = [(i, j) for i in range(len(views)) for j in range(len(views))
+            if i != j and 25.0 <= abs(_wrap(angles_cmd[j] - angles_cmd[i])) <= 100.0]
+    poses = _relative_poses(views, angles_cmd, wide or neighbours, axis, point,
+                            [icp_distance_mm, icp_distance_mm / 2])
+    axis, point, axes, angles, w, a_mat, b_vec = _axis_from(poses, normal)
+    spread = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1, 1)))
+    axis_std = float(np.sqrt(np.sum(w * spread ** 2) / np.sum(w) / len(w)))
+    residual = a_mat @ point - b_vec
+    cov = np.linalg.pinv(a_mat.T @ a_mat) * (residual @ residual) / max(len(b_vec) - 2, 1)
+    across = np.eye(3) - np.outer(axis, axis)
+    point_std = float(np.sqrt(np.trace(across @ cov @ across) / 2))
+    origin = point + (offset - normal @ point) / (normal @ axis) * axis   # axis ∩ platter top
+    deltas = np.array([p[2] for p in poses])
+    # measured turn per commanded turn; negative when +X turns the table clockwise
+    direction = 1.0 if np.mean(axes @ axis) > 0 else -1.0
+    scale = direction * float(angles @ np.abs(deltas) / (deltas @ deltas))
+    return TurntableCalibration(
+        camera_to_table=_table_frame(axis, origin).tolist(), axis_direction_camera=axis.tolist(),
+        axis_point_camera=origin.tolist(), angle_scale=scale, axis_std_deg=axis_std,
+        point_std_mm=point_std, views=len(records),
+        icp_rmse_mm=float(np.mean([p[4] for p in poses])))
+
+
+def _wrap(angle_deg: float) -> float:
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+def _relative_poses(views, angles_cmd, pairs, axis, point, distances):
+    """(rotation, translation, commanded turn, fitness, rmse) of each overlapping view pair, by
+    coarse-to-fine ICP starting from the turn about (axis, point)."""
+    out = []
+    for i, j in pairs:
+        # turning by +Δ maps view-j points onto view i by a rotation of −Δ about the up axis
+        delta = _wrap(angles_cmd[j] - angles_cmd[i])
+        if abs(delta) < 1.0:
+            continue
+        pose = _axis_rotation(axis, point, -delta)
+        for distance in distances:
+            result = _icp(views[j], views[i], pose, distance)
+            pose = result.transformation
+        if result.fitness >= 0.3:        # else: little overlap (the other side of the object)
+            out.append((pose[:3, :3], pose[:3, 3], delta, result.fitness, result.inlier_rmse))
+    if len(out) < 2:
+        raise StationError("the views do not overlap enough for calibration: use more views "
+                           "(e.g. 24 over a turn) of a larger object")
+    return out
+
+
+def _axis_from(poses, up):
+    """Axis direction (the one of ``up``'s sign), a point on it, and what they came from:
+    (axis, point, per-pair axes, per-pair measured turns in degrees, weights, A, b)."""
+    rotvecs = np.array([Rotation.from_matrix(p[0]).as_rotvec() for p in poses])
+    deltas = np.array([p[2] for p in poses])
+    angles = np.degrees(np.linalg.norm(rotvecs, axis=1))
+    axes = -np.sign(deltas)[:, None] * rotvecs / np.radians(angles)[:, None]
+    w = np.array([p[3] for p in poses]) * np.sin(np.radians(np.minimum(angles, 90.0))) ** 2
+    axis = (w[:, None] * axes).sum(axis=0)
+    axis /= np.linalg.norm(axis)
+    if axis @ up < 0:
+        axis = -axis
+    # a point on the axis: (I − R_i) p = t_i, stacked (rank 2 each: the along-axis part is free)
+    a_mat = np.vstack([np.eye(3) - p[0] for p in poses])
+    b_vec = np.concatenate([p[1] for p in poses])
+    point = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
+    return axis, point, axes, angles, w, a_mat, b_vec
+
+
+def _icp(source, target, init, distance_mm):
+    reg = o3d.pipelines.registration
+    return reg.registration_icp(source, target, distance_mm, init,
+                                reg.TransformationEstimationPointToPlane(),
+                                reg.ICPConvergenceCriteria(relative_fitness=1e-9,
+                                                           relative_rmse=1e-9, max_iteration=100))
+
+
+def _table_frame(axis: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Camera → table: z along the axis, y from the camera towards the axis (across it)."""
+    z = axis / np.linalg.norm(axis)
+    to_axis = origin - np.zeros(3)
+    y = to_axis - (to_axis @ z) * z
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    table_to_camera = np.eye(4)
+    table_to_camera[:3, :3] = np.column_stack([x, y, z])
+    table_to_camera[:3, 3] = origin
+    return np.linalg.inv(table_to_camera)

@@ -1,0 +1,59 @@
+"""Depth views as point clouds: back-projection (camera frame, mm) and rigid transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from .camera import View
+
+__all__ = ["back_project", "transform", "rz", "to_o3d", "plane_fit"]
+
+
+def back_project(view: View, stride: int = 1) -> np.ndarray:
+    """(n, 3) camera-frame points (OpenCV: x right, y down, z forward; mm) of the valid pixels."""
+    depth = view.depth_mm[::stride, ::stride]
+    k = view.intrinsics
+    v, u = np.nonzero(depth)
+    z = depth[v, u].astype(float)
+    u, v = u * stride, v * stride
+    return np.column_stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z])
+
+
+def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4×4 rigid transform to (n, 3) points."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def rz(angle_deg: float) -> np.ndarray:
+    """4×4 rotation about +z by ``angle_deg`` degrees."""
+    c, s = np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    return out
+
+
+def to_o3d(points: np.ndarray, voxel_mm: float | None = None, normal_radius_mm: float = 3.0,
+           viewpoint: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """An open3d cloud, optionally voxel-downsampled, with normals oriented to ``viewpoint``."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if voxel_mm:
+        cloud = cloud.voxel_down_sample(voxel_mm)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_mm, max_nn=30))
+    if viewpoint is not None:
+        cloud.orient_normals_towards_camera_location(viewpoint)
+    return cloud
+
+
+def plane_fit(points: np.ndarray, distance_mm: float = 1.0, seed: int = 0) -> tuple[np.ndarray, float, np.ndarray]:
+    """The dominant plane: RANSAC (open3d) then least squares on its inliers.
+
+    Returns (unit normal, offset d with n·x = d, inlier mask)."""
+    o3d.utility.random.seed(seed)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    _, idx = cloud.segment_plane(distance_mm, 3, 2000)
+    mask = np.zeros(len(points), bool)
+    mask[idx] = True
+    centroid = points[mask].mean(axis=0)
+    normal = np.linalg.eigh(np.cov((points[mask] - centroid).T))[1][:, 0]
+    return normal, float(normal @ centroid), mask

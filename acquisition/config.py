@@ -1,0 +1,114 @@
+"""Station configuration: a TOML file read into frozen, validated dataclasses (unknown keys are
+refused, so a typo never silently falls back to a default). ``config/sim.toml`` is the default:
+everything simulated."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hardware_sim.settings import (SettingsError, SimSettings, dataclass_from_table,
+                                   sim_settings_from_dict)
+
+from .camera import CaptureSettings, StereoSettings
+from .errors import ConfigError
+
+__all__ = ["StationConfig", "TurntableConfig", "CameraConfig", "ScanConfig",
+           "RegistrationConfig", "load_config", "DEFAULT_CONFIG"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
+
+
+@dataclass(frozen=True)
+class TurntableConfig:
+    """port: "sim" (the simulated firmware), "auto" (find the board by USB id) or a device path;
+    feed_deg_min: table speed asked for (capped at the firmware's $110); home_on_open: run $H
+    when connected (tables with a home switch)."""
+
+    port: str = "sim"
+    baudrate: int = 115200
+    feed_deg_min: float = 1800.0
+    home_on_open: bool = True
+    boot_timeout_s: float = 5.0
+    reply_timeout_s: float = 2.0
+    reconnect_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """backend: "sim" or "depthai"; capture: frames per view, settle time, bad-frame rules;
+    stereo: the OAK-D StereoDepth settings (depthai backend)."""
+
+    backend: str = "sim"
+    device_id: str | None = None
+    capture: CaptureSettings = field(default_factory=CaptureSettings)
+    stereo: StereoSettings = field(default_factory=StereoSettings)
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    """A fixed sweep: ``views`` table angles from ``start_deg`` evenly over ``sweep_deg``."""
+
+    views: int = 24
+    start_deg: float = 0.0
+    sweep_deg: float = 360.0
+
+    def angles(self) -> list[float]:
+        step = self.sweep_deg / self.views
+        return [round(self.start_deg + i * step, 6) for i in range(self.views)]
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """voxel_mm: merged-cloud voxel size; icp_distance_mm: ICP correspondence distance;
+    min_height_mm: points this far above the platter belong to the part (below: platter)."""
+
+    voxel_mm: float = 0.75
+    icp_distance_mm: float = 2.0
+    min_height_mm: float = 1.5
+    neighbours: int = 2
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """The whole station. ``calibration_file``: the turntable-axis calibration, relative to the
+    config file (written by ``scan2model calibrate``)."""
+
+    name: str = "scan2model station"
+    calibration_file: str = "calibration.json"
+    turntable: TurntableConfig = field(default_factory=TurntableConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    sim: SimSettings = field(default_factory=SimSettings)
+    source: str = ""
+
+    @property
+    def calibration_path(self) -> Path:
+        base = Path(self.source).parent if self.source else DEFAULT_CONFIG.parent
+        return base / self.calibration_file
+
+
+def load_config(path: str | Path | None = None) -> StationConfig:
+    """Read a station config (default: config/sim.toml)."""
+    path = Path(path) if path else DEFAULT_CONFIG
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist (the default is {DEFAULT_CONFIG})")
+    try:
+        with open(path, "rb") as fh:
+            table = tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    sim = table.pop("sim", {})
+    try:
+        config = dataclass_from_table(StationConfig, table, "config")
+        sim_settings = sim_settings_from_dict(sim)
+    except (SettingsError, TypeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    if config.camera.backend not in ("sim", "depthai"):
+        raise ConfigError(f"{path}: camera.backend must be 'sim' or 'depthai', "
+                          f"not {config.camera.backend!r}")
+    if config.scan.views < 3:
+        raise ConfigError(f"{path}: scan.views must be at least 3")
+    return StationConfig(**{**config.__dict__, "sim": sim_settings, "source": str(path)})

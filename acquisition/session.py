@@ -1,0 +1,185 @@
+"""Scan sessions on disk: a manifest and one record per view, every file written atomically
+(temp file, fsync, rename), so a crash or a pulled cable at any moment leaves a valid session that
+``scan2model scan --resume DIR`` continues. Files are data only (JSON and npz, no pickle); loading
+validates them and names a damaged file.
+
+::
+
+    session/
+      manifest.json      format, software version, config, calibration, devices, plan, status
+      views/0007.npz     depth_mm (float32), valid_count, intrinsics, commanded/reported angle,
+                         frame sequence numbers and times
+      registration.json  written by registration
+      sim_truth.json     on the simulator only (never read by the pipeline)
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import View
+from .errors import SessionError
+
+__all__ = ["ScanSession", "ViewRecord", "atomic_write", "SOFTWARE_VERSION"]
+
+FORMAT = 1
+SOFTWARE_VERSION = "0.1.0"
+_VIEW_KEYS = {"depth_mm", "valid_count", "intrinsics", "commanded_deg", "reported_deg",
+              "sequences", "timestamps_s", "rejected_frames", "captured_at"}
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+@dataclass
+class ViewRecord:
+    """A view read back from disk: the capture and where the table was."""
+
+    index: int
+    view: View
+    commanded_deg: float
+    reported_deg: float
+    captured_at: float
+
+
+class ScanSession:
+    """One scan's directory. Create with :meth:`create`, reopen with :meth:`open`."""
+
+    def __init__(self, path: Path, manifest: dict):
+        self.path, self.manifest = Path(path), manifest
+
+    @property
+    def views_dir(self) -> Path:
+        return self.path / "views"
+
+    @classmethod
+    def create(cls, path: str | Path, config: dict, plan: list[float], devices: dict,
+               calibration: dict | None) -> "ScanSession":
+        path = Path(path)
+        if path.exists() and any(path.iterdir()):
+            raise SessionError(f"{path} already holds files; continue it with --resume {path} "
+                               "or choose another --out")
+        (path / "views").mkdir(parents=True, exist_ok=True)
+        manifest = {"format": FORMAT, "software": {"name": "scan2model", "version": SOFTWARE_VERSION},
+                    "created": time.time(), "config": config, "plan": {"angles_deg": plan},
+                    "devices": devices, "calibration": calibration, "status": "running",
+                    "views_done": [], "runs": [{"started": time.time()}]}
+        session = cls(path, manifest)
+        session.save_manifest()
+        return session
+
+    @classmethod
+    def open(cls, path: str | Path) -> "ScanSession":
+        path = Path(path)
+        manifest_path = path / "manifest.json"
+        if not manifest_path.is_file():
+            raise SessionError(f"{path} is not a scan session (no manifest.json)")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise SessionError(f"{manifest_path} is damaged ({exc}); the view files are intact "
+                               "but the session cannot be resumed without it") from exc
+        missing = {"format", "plan", "config", "status"} - set(manifest)
+        if missing or manifest.get("format") != FORMAT:
+            raise SessionError(f"{manifest_path}: not a format-{FORMAT} manifest "
+                               f"(missing {', '.join(sorted(missing)) or 'nothing'})")
+        (path / "views").mkdir(exist_ok=True)
+        return cls(path, manifest)
+
+    def save_manifest(self) -> None:
+        atomic_write(self.path / "manifest.json", json.dumps(self.manifest, indent=2).encode())
+
+    def write_json(self, name: str, data: dict) -> Path:
+        target = self.path / name
+        atomic_write(target, json.dumps(data, indent=2).encode())
+        return target
+
+    def read_json(self, name: str) -> dict | None:
+        target = self.path / name
+        if not target.is_file():
+            return None
+        try:
+            return json.loads(target.read_text())
+        except json.JSONDecodeError as exc:
+            raise SessionError(f"{target} is damaged ({exc})") from exc
+
+    # --- views --------------------------------------------------------------------------------
+    def view_path(self, index: int) -> Path:
+        return self.views_dir / f"{index:04d}.npz"
+
+    def write_view(self, index: int, view: View, commanded_deg: float, reported_deg: float) -> Path:
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, depth_mm=view.depth_mm, valid_count=view.valid_count,
+                            intrinsics=view.intrinsics, commanded_deg=commanded_deg,
+                            reported_deg=reported_deg, sequences=np.asarray(view.sequences),
+                            timestamps_s=np.asarray(view.timestamps_s),
+                            rejected_frames=view.rejected_frames, captured_at=time.time())
+        target = self.view_path(index)
+        atomic_write(target, buffer.getvalue())
+        if index not in self.manifest["views_done"]:
+            self.manifest["views_done"] = sorted(self.manifest["views_done"] + [index])
+        self.save_manifest()
+        return target
+
+    def load_view(self, index: int) -> ViewRecord:
+        target = self.view_path(index)
+        try:
+            with np.load(target, allow_pickle=False) as data:
+                missing = _VIEW_KEYS - set(data.files)
+                if missing:
+                    raise SessionError(f"{target}: missing {', '.join(sorted(missing))}")
+                depth = data["depth_mm"]
+                if depth.ndim != 2 or data["valid_count"].shape != depth.shape \
+                        or data["intrinsics"].shape != (3, 3):
+                    raise SessionError(f"{target}: arrays of inconsistent shapes")
+                view = View(depth, data["valid_count"], data["intrinsics"],
+                            data["sequences"].tolist(), data["timestamps_s"].tolist(),
+                            int(data["rejected_frames"]))
+                return ViewRecord(index, view, float(data["commanded_deg"]),
+                                  float(data["reported_deg"]), float(data["captured_at"]))
+        except SessionError:
+            raise
+        except (OSError, ValueError, KeyError, EOFError) as exc:
+            raise SessionError(f"{target} is damaged ({exc}); delete it and resume to capture "
+                               "that view again") from exc
+
+    def views_done(self) -> list[int]:
+        """Indices of the views whose record on disk is complete and readable."""
+        done = []
+        for path in sorted(self.views_dir.glob("[0-9][0-9][0-9][0-9].npz")):
+            try:
+                self.load_view(int(path.stem))
+            except SessionError:
+                continue
+            done.append(int(path.stem))
+        return done
+
+    def views_to_do(self) -> list[int]:
+        done = set(self.views_done())
+        return [i for i in range(len(self.manifest["plan"]["angles_deg"])) if i not in done]
+
+    def finish(self, status: str, reason: str) -> None:
+        """Record how the run ended (in ``finally``: complete, failed, interrupted)."""
+        self.manifest["status"] = status
+        self.manifest["runs"][-1].update(stopped=time.time(), exit_status=status, reason=reason)
+        self.save_manifest()
