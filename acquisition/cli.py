@@ -10,6 +10,8 @@ from pathlib import Path
 
 from fitting import FitError
 
+from .errors import StationError
+
 __all__ = ["main"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
@@ -42,6 +44,11 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the cloud file")
     fit.add_argument("--solver", choices=["slsqp", "penalty"], default="slsqp",
                      help="exact constrained solve (default) or the paper's penalty method")
+    scan = sub.add_parser("scan", help="scan the part on the table into a session")
+    scan.add_argument("--config", help="station config (default config/sim.toml)")
+    scan.add_argument("--part", help="simulated part: library name or mesh file")
+    scan.add_argument("--out", help="session directory to create (default scans/scan-<time>)")
+    scan.add_argument("--resume", help="continue the session in this directory")
     sim = sub.add_parser("sim", help="the simulated bench")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
     serve = sim_sub.add_parser("serve", help="run the simulated GRBL turntable on a pty and print its path")
@@ -63,6 +70,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")
+        elif args.command == "scan":
+            from .scan import run_scan
+
+            session = run_scan(args.config, args.out, args.resume, args.part)
+            print(f"session {session.path}: {session.manifest['status']} "
+                  f"({session.manifest['runs'][-1]['reason']})")
         elif args.command == "sim":
             # A simulated bench has no USB device: depthai's "USB protocol not available"
             # warning would only clutter the output a person reads the port from.
@@ -71,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
             serve(_sim_settings(args.config), part=args.part, link=args.link,
                   duration_s=args.seconds)
-    except (FitError, ValueError) as exc:
+    except (FitError, ValueError, StationError) as exc:
         print(f"scan2model {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -19,6 +19,7 @@ import io
 import json
 import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -159,7 +160,7 @@ class ScanSession:
                                   float(data["reported_deg"]), float(data["captured_at"]))
         except SessionError:
             raise
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise SessionError(f"{target} is damaged ({exc}); delete it and resume to capture "
                                "that view again") from exc
 
@@ -177,6 +178,16 @@ class ScanSession:
     def views_to_do(self) -> list[int]:
         done = set(self.views_done())
         return [i for i in range(len(self.manifest["plan"]["angles_deg"])) if i not in done]
+
+    def begin_run(self) -> None:
+        """Start a new run record; a previous run without a stop record died (kill, crash, power)."""
+        last = self.manifest["runs"][-1]
+        if "stopped" not in last:
+            last.update(exit_status="died", reason="the process ended without a stop record "
+                        "(killed, crashed, or the power went)")
+        self.manifest["runs"].append({"started": time.time()})
+        self.manifest["status"] = "running"
+        self.save_manifest()
 
     def finish(self, status: str, reason: str) -> None:
         """Record how the run ended (in ``finally``: complete, failed, interrupted)."""

@@ -1,0 +1,98 @@
+"""Scan sessions on disk: atomic records, validation naming the damaged file, resume after a
+SIGKILL with no view captured twice and none lost."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.camera import View
+from acquisition.errors import SessionError
+from acquisition.session import ScanSession
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _view(seed=0):
+    rng = np.random.default_rng(seed)
+    depth = rng.uniform(250, 350, (40, 64)).astype(np.float32)
+    return View(depth, np.full(depth.shape, 4, np.uint8), np.eye(3), [1, 2, 3, 4], [0.1, 0.2, 0.3, 0.4])
+
+
+def test_views_round_trip_and_are_listed(tmp_path):
+    session = ScanSession.create(tmp_path / "s", {"source": "x"}, [0.0, 90.0, 180.0], {}, None)
+    session.write_view(1, _view(1), 90.0, 89.999)
+    again = ScanSession.open(tmp_path / "s")
+    assert again.views_done() == [1] and again.views_to_do() == [0, 2]
+    record = again.load_view(1)
+    np.testing.assert_array_equal(record.view.depth_mm, _view(1).depth_mm)
+    assert record.commanded_deg == 90.0 and record.reported_deg == pytest.approx(89.999)
+
+
+def test_a_session_directory_is_never_overwritten(tmp_path):
+    ScanSession.create(tmp_path / "s", {}, [0.0], {}, None)
+    with pytest.raises(SessionError, match="already holds files; continue it with --resume"):
+        ScanSession.create(tmp_path / "s", {}, [0.0], {}, None)
+
+
+def test_damaged_files_are_named(tmp_path):
+    session = ScanSession.create(tmp_path / "s", {}, [0.0, 10.0], {}, None)
+    session.write_view(0, _view(), 0.0, 0.0)
+    session.view_path(1).write_bytes(b"PK\x03\x04 truncated")
+    assert session.views_done() == [0]                 # the damaged view is to be captured again
+    with pytest.raises(SessionError, match="0001.npz is damaged"):
+        session.load_view(1)
+    (tmp_path / "s" / "manifest.json").write_text("{not json")
+    with pytest.raises(SessionError, match="manifest.json is damaged"):
+        ScanSession.open(tmp_path / "s")
+    with pytest.raises(SessionError, match="not a scan session"):
+        ScanSession.open(tmp_path)
+
+
+def test_no_pickle_in_session_files(tmp_path):
+    session = ScanSession.create(tmp_path / "s", {}, [0.0], {}, None)
+    path = session.write_view(0, _view(), 0.0, 0.0)
+    with np.load(path, allow_pickle=False) as data:      # would raise if anything were pickled
+        assert set(data.files) >= {"depth_mm", "intrinsics", "commanded_deg"}
+
+
+def _scan_cmd(*args):
+    return [sys.executable, "-m", "acquisition.cli", "scan", *args]
+
+
+def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path):
+    out = tmp_path / "scan"
+    env = {**os.environ, "DEPTHAI_LEVEL": "error"}
+    proc = subprocess.Popen(_scan_cmd("--out", str(out), "--part", "l_bracket"), cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        done = len(list((out / "views").glob("*.npz"))) if (out / "views").exists() else 0
+        if done >= 8:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = sorted(int(p.stem) for p in (out / "views").glob("[0-9]*.npz"))
+    assert 8 <= len(killed_at) < 24
+    stamps = {i: os.stat(out / "views" / f"{i:04d}.npz").st_mtime_ns for i in killed_at}
+    result = subprocess.run(_scan_cmd("--resume", str(out)), cwd=REPO, env=env, capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    session = ScanSession.open(out)
+    assert session.views_done() == list(range(24))
+    # the views captured before the kill were kept as they were, not captured again
+    assert all(os.stat(out / "views" / f"{i:04d}.npz").st_mtime_ns == stamps[i] for i in killed_at)
+    commanded = [session.load_view(i).commanded_deg for i in range(24)]
+    assert commanded == [15.0 * i for i in range(24)]
+    assert session.manifest["status"] == "complete" and len(session.manifest["runs"]) == 2
+    truth = json.loads((out / "sim_truth.json").read_text())
+    assert [v["view"] for v in truth["views"]] == list(range(24))
+    assert (out / "merged.ply").is_file() and (out / "registration.json").is_file()
+    assert not list(out.rglob("*.tmp"))
