@@ -5,29 +5,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tomllib
-from pathlib import Path
 
 from fitting import FitError
 
 from .errors import StationError
 
 __all__ = ["main"]
-
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
-
-
-def _sim_settings(config: str | None):
-    """The [sim] table of a station config (default config/sim.toml) as SimSettings."""
-    from hardware_sim.settings import SimSettings, sim_settings_from_dict
-
-    path = Path(config) if config else DEFAULT_CONFIG
-    if not path.is_file():
-        if config:
-            raise ValueError(f"config file {path} does not exist")
-        return SimSettings()
-    with open(path, "rb") as fh:
-        return sim_settings_from_dict(tomllib.load(fh).get("sim", {}))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -49,6 +32,9 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--part", help="simulated part: library name or mesh file")
     scan.add_argument("--out", help="session directory to create (default scans/scan-<time>)")
     scan.add_argument("--resume", help="continue the session in this directory")
+    cal = sub.add_parser("calibrate", help="find the turntable axis from a scan of any rigid object")
+    cal.add_argument("--config", help="station config (default config/sim.toml)")
+    cal.add_argument("--part", help="simulated part to calibrate with")
     sim = sub.add_parser("sim", help="the simulated bench")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
     serve = sim_sub.add_parser("serve", help="run the simulated GRBL turntable on a pty and print its path")
@@ -76,13 +62,22 @@ def main(argv: list[str] | None = None) -> int:
             session = run_scan(args.config, args.out, args.resume, args.part)
             print(f"session {session.path}: {session.manifest['status']} "
                   f"({session.manifest['runs'][-1]['reason']})")
+        elif args.command == "calibrate":
+            from .calibrate_command import run_calibration
+
+            c = run_calibration(args.config, args.part)
+            print(f"turntable axis: direction {c.axis_std_deg:.3f}° (1σ), position "
+                  f"{c.point_std_mm:.3f} mm (1σ), angle scale {c.angle_scale:.4f}, "
+                  f"{c.views} views")
         elif args.command == "sim":
             # A simulated bench has no USB device: depthai's "USB protocol not available"
             # warning would only clutter the output a person reads the port from.
             os.environ.setdefault("DEPTHAI_LEVEL", "error")
             from .sim_command import serve
 
-            serve(_sim_settings(args.config), part=args.part, link=args.link,
+            from .config import load_config
+
+            serve(load_config(args.config).sim, part=args.part, link=args.link,
                   duration_s=args.seconds)
     except (FitError, ValueError, StationError) as exc:
         print(f"scan2model {args.command}: error: {exc}", file=sys.stderr)

@@ -13,7 +13,7 @@ import serial
 
 from hardware_sim.bench import SimulatedBench
 from hardware_sim.firmware import BANNER
-from hardware_sim.settings import SimSettings
+from hardware_sim.settings import FirmwareSettings, SimSettings
 from hardware_sim.truth import truth_primitive
 
 
@@ -60,7 +60,7 @@ def test_mount_misalignment_is_realistic_and_unknown():
 
 
 def test_truth_records_the_true_angle_of_each_captured_frame(tmp_path):
-    settings = SimSettings(seed=5)
+    settings = SimSettings(seed=5, firmware=FirmwareSettings(initial_angle_deg=0.0))
     with SimulatedBench(settings) as bench:
         port = serial.Serial(bench.port, timeout=2)
         port.read_until(BANNER.encode() + b"\r\n")
@@ -90,7 +90,8 @@ def test_sim_serve_prints_a_port_a_serial_terminal_can_use():
         port = serial.Serial(path, timeout=3)
         assert BANNER.encode() in port.read_until(BANNER.encode() + b"\r\n")
         port.write(b"$I\n")
-        assert port.readline().startswith(b"[VER:1.1h")
+        lines = [port.readline() for _ in range(3)]     # the default table starts locked: a MSG first
+        assert any(line.startswith(b"[VER:1.1h") for line in lines), lines
         port.close()
     finally:
         proc.terminate()

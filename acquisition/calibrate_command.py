@@ -1,0 +1,31 @@
+"""``scan2model calibrate``: turn whatever rigid object stands on the table through a sweep,
+estimate the turntable axis in the camera frame, and save it next to the station config."""
+
+from __future__ import annotations
+
+import time
+
+from tqdm import tqdm
+
+from .calibration import TurntableCalibration, calibrate
+from .config import load_config
+from .devices import open_devices
+from .session import ViewRecord
+
+__all__ = ["run_calibration"]
+
+
+def run_calibration(config_path: str | None = None, part: str | None = None,
+                    progress: bool = True) -> TurntableCalibration:
+    """Capture the config's sweep, calibrate, write ``calibration_file``; returns the result."""
+    config = load_config(config_path)
+    records = []
+    with open_devices(config, part) as devices:
+        for index, angle in enumerate(tqdm(config.scan.angles(), desc="calibration views",
+                                           unit="view", disable=not progress)):
+            status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
+            records.append(ViewRecord(index, devices.camera.capture_view(), angle, status.wpos,
+                                      time.time()))
+    result = calibrate(records, icp_distance_mm=config.registration.icp_distance_mm * 1.5)
+    result.save(config.calibration_path)
+    return result

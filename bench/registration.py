@@ -1,0 +1,87 @@
+"""Registration accuracy on the simulator: per-view rotation and translation error of the
+camera → part poses against the sim's ground truth (after the one common rigid alignment the
+frame convention leaves free), time per view, and the same for ICP alone chained from identity
+as the baseline; plus the calibration's axis error.
+
+    python bench/registration.py [--part l_bracket] [--views 24]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+os.environ.setdefault("DEPTHAI_LEVEL", "error")
+
+import numpy as np  # noqa: E402
+import open3d as o3d  # noqa: E402
+
+from acquisition.calibration import calibrate  # noqa: E402
+from acquisition.clouds import back_project, to_o3d  # noqa: E402
+from acquisition.config import load_config  # noqa: E402
+from acquisition.registration import register_views  # noqa: E402
+from acquisition.scan import capture  # noqa: E402
+from acquisition.session import ScanSession  # noqa: E402
+from hardware_sim.evaluate import pose_errors  # noqa: E402
+
+
+def _icp_chain(records) -> dict:
+    """Baseline: ICP between consecutive views, chained from identity (no turntable model)."""
+    reg = o3d.pipelines.registration
+    clouds = [to_o3d(back_project(r.view), voxel_mm=1.0, viewpoint=np.zeros(3)) for r in records]
+    pose, views = np.eye(4), []
+    for i, record in enumerate(records):
+        if i:
+            result = reg.registration_icp(clouds[i], clouds[i - 1], 5.0, np.eye(4),
+                                          reg.TransformationEstimationPointToPlane())
+            pose = pose @ result.transformation
+        views.append({"view": record.index, "camera_to_part": pose.tolist()})
+    return {"views": views}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--part", default="l_bracket")
+    parser.add_argument("--config", default=None)
+    args = parser.parse_args()
+    config = load_config(args.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        session = ScanSession.create(f"{tmp}/s", {"source": config.source}, config.scan.angles(),
+                                     {}, None)
+        start = time.perf_counter()
+        capture(session, config, args.part, progress=True)
+        t_capture = time.perf_counter() - start
+        records = [session.load_view(i) for i in session.views_done()]
+        truth = session.read_json("sim_truth.json")
+        start = time.perf_counter()
+        cal = calibrate(records)
+        t_cal = time.perf_counter() - start
+        start = time.perf_counter()
+        result = register_views(records, cal, config.registration)
+        t_reg = time.perf_counter() - start
+        ours = pose_errors(result.to_json(), truth)
+        start = time.perf_counter()
+        base = pose_errors(_icp_chain(records), truth)
+        t_base = time.perf_counter() - start
+        true_c2t = np.asarray(truth["camera_to_part_at_zero"])
+    t2c = np.linalg.inv(true_c2t)
+    a_true, p_true = t2c[:3, 2], t2c[:3, 3]
+    a, p = np.asarray(cal.axis_direction_camera), np.asarray(cal.axis_point_camera)
+    d = p - p_true
+    n = len(records)
+    print(f"part {args.part}, {n} views, capture {t_capture / n:.2f} s/view")
+    print(f"calibration: axis error {np.degrees(np.arccos(min(1, abs(a @ a_true)))):.3f}° "
+          f"(target 0.1°), position error {np.linalg.norm(d - (d @ a_true) * a_true):.3f} mm "
+          f"(target 0.2 mm), angle scale {cal.angle_scale:.4f} (true 1), {t_cal:.1f} s")
+    for name, e, t in (("turntable model + ICP + pose graph", ours, t_reg),
+                       ("baseline: ICP alone from identity", base, t_base)):
+        print(f"{name:<36} rotation max {e['rotation_deg'].max():.3f}° mean "
+              f"{e['rotation_deg'].mean():.3f}° | translation max {e['translation_mm'].max():.3f} mm "
+              f"mean {e['translation_mm'].mean():.3f} mm | {t / n:.2f} s/view")
+    print("targets: rotation < 0.05° and translation < 0.1 mm per view")
+
+
+if __name__ == "__main__":
+    main()
