@@ -2,12 +2,12 @@
 object, and whether the table turns by the commanded angle.
 
 Between two views the object turns about the table axis, so the rigid transform between their
-clouds (found by ICP, point-to-plane) is a rotation about that axis. The axis direction is the
-weighted mean of the relative rotations' axes, a point on it the least-squares solution of
-``(I − R_i) p = t_i``, the angle scale the ratio of measured to commanded rotation (1 when the
-steps per degree are right: a wrong ``$100`` twists scans). The platter plane fixes the origin
-(the axis at the platter's top) and orients the axis upwards. Uncertainties come from the scatter
-of the per-view estimates.
+clouds is a rotation about that axis. A start comes from ICP between neighbouring views (the
+relative rotations' axes and ``(I − R_i) p = t_i``); the turntable bundle adjustment
+(:mod:`acquisition.turntable_adjustment`) then fits the axis and the angle scale to all
+overlapping pairs at once (1 when the steps per degree are right: a wrong ``$100`` twists scans),
+with the parameters' standard deviations from its Gauss-Newton covariance. The platter plane fixes
+the origin (the axis at the platter's top) and orients the axis upwards.
 """
 
 from __future__ import annotations
@@ -20,11 +20,12 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .clouds import back_project, plane_fit, to_o3d, transform
+from .clouds import back_project, plane_fit, to_o3d
 from .errors import StationError
 from .session import ViewRecord, atomic_write
+from .turntable_adjustment import adjust_turntable, axis_turn, view_cloud
 
-__all__ = ["TurntableCalibration", "calibrate", "load_calibration"]
+__all__ = ["TurntableCalibration", "calibrate", "load_calibration", "table_frame"]
 
 
 @dataclass
@@ -61,58 +62,37 @@ def load_calibration(path: str | Path) -> TurntableCalibration:
                            "'scan2model calibrate' again") from exc
 
 
-def _axis_rotation(axis: np.ndarray, point: np.ndarray, angle_deg: float) -> np.ndarray:
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * axis).as_matrix()
-    pose[:3, 3] = point - pose[:3, :3] @ point
-    return pose
-
-
 def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
               min_height_mm: float = 2.0) -> TurntableCalibration:
     """Estimate the turntable axis from views of a rigid object at their commanded angles."""
     if len(records) < 3:
         raise StationError("calibration needs at least 3 views at different table angles")
-    clouds = [back_project(r.view, stride=1) for r in records]
+    first = back_project(records[0].view)
     # The platter: the dominant plane of the first view; its normal approximates the axis.
-    normal, offset, on_plane = plane_fit(clouds[0], distance_mm=1.0)
+    normal, offset, on_plane = plane_fit(first, distance_mm=1.0)
     if normal[1] > 0:                     # point up, towards the camera (camera y points down)
         normal, offset = -normal, -offset
-    guess_point = clouds[0][on_plane].mean(axis=0)
-    above = [c[(c @ normal - offset) > min_height_mm] for c in clouds]
-    if min(len(a) for a in above) < 200:
+    clouds = [view_cloud(r.view, (normal, offset), min_height_mm, seed=r.index) for r in records]
+    if min(len(c.points) for c in clouds) < 200:
         raise StationError("too few points above the platter: put an object on the table "
                            "(any rigid, not rotationally symmetric object) and calibrate again")
-    views = [to_o3d(pts, voxel_mm=1.0, viewpoint=np.zeros(3)) for pts in above]
     angles_cmd = [r.commanded_deg for r in records]
+    # A start: ICP between neighbouring views (small turns) from the platter-based guess ...
+    views = [to_o3d(c.points, voxel_mm=1.0, viewpoint=np.zeros(3)) for c in clouds]
     order = np.argsort(angles_cmd)
-    # Stage 1: neighbouring views (small turns, good overlap) from the platter-based guess.
     neighbours = [(int(i), int(j)) for i, j in zip(order, np.roll(order, -1))]
-    stage1 = _relative_poses(views, angles_cmd, neighbours, normal, guess_point,
-                             [4 * icp_distance_mm, 2 * icp_distance_mm, icp_distance_mm])
-    axis, point = _axis_from(stage1, normal)[:2]
-    # Stage 2: wider turns (they determine the direction better), from the stage-1 axis.
-    wide = [(i, j) for i in range(len(views)) for j in range(len(views))
-            if i != j and 25.0 <= abs(_wrap(angles_cmd[j] - angles_cmd[i])) <= 100.0]
-    poses = _relative_poses(views, angles_cmd, wide or neighbours, axis, point,
-                            [icp_distance_mm, icp_distance_mm / 2])
-    axis, point, axes, angles, w, a_mat, b_vec = _axis_from(poses, normal)
-    spread = np.degrees(np.arccos(np.clip(np.abs(axes @ axis), -1, 1)))
-    axis_std = float(np.sqrt(np.sum(w * spread ** 2) / np.sum(w) / len(w)))
-    residual = a_mat @ point - b_vec
-    cov = np.linalg.pinv(a_mat.T @ a_mat) * (residual @ residual) / max(len(b_vec) - 2, 1)
-    across = np.eye(3) - np.outer(axis, axis)
-    point_std = float(np.sqrt(np.trace(across @ cov @ across) / 2))
-    origin = point + (offset - normal @ point) / (normal @ axis) * axis   # axis ∩ platter top
-    deltas = np.array([p[2] for p in poses])
-    # measured turn per commanded turn; negative when +X turns the table clockwise
-    direction = 1.0 if np.mean(axes @ axis) > 0 else -1.0
-    scale = direction * float(angles @ np.abs(deltas) / (deltas @ deltas))
+    start = _relative_poses(views, angles_cmd, neighbours, normal, first[on_plane].mean(axis=0),
+                            [4 * icp_distance_mm, 2 * icp_distance_mm, icp_distance_mm])
+    axis, point = _axis_from(start, normal)
+    # ... then the turntable bundle adjustment over all overlapping pairs.
+    fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0)
+    axis, direction = (fit.axis, 1.0) if fit.axis @ normal > 0 else (-fit.axis, -1.0)
+    origin = fit.point + (offset - normal @ fit.point) / (normal @ axis) * axis  # on the platter
     return TurntableCalibration(
-        camera_to_table=_table_frame(axis, origin).tolist(), axis_direction_camera=axis.tolist(),
-        axis_point_camera=origin.tolist(), angle_scale=scale, axis_std_deg=axis_std,
-        point_std_mm=point_std, views=len(records),
-        icp_rmse_mm=float(np.mean([p[4] for p in poses])))
+        camera_to_table=table_frame(axis, origin).tolist(), axis_direction_camera=axis.tolist(),
+        axis_point_camera=origin.tolist(), angle_scale=direction * fit.scale,
+        axis_std_deg=fit.axis_std_deg, point_std_mm=fit.point_std_mm, views=len(records),
+        icp_rmse_mm=fit.rms_mm)
 
 
 def _wrap(angle_deg: float) -> float:
@@ -128,7 +108,7 @@ def _relative_poses(views, angles_cmd, pairs, axis, point, distances):
         delta = _wrap(angles_cmd[j] - angles_cmd[i])
         if abs(delta) < 1.0:
             continue
-        pose = _axis_rotation(axis, point, -delta)
+        pose = axis_turn(axis, point, -delta)
         for distance in distances:
             result = _icp(views[j], views[i], pose, distance)
             pose = result.transformation
@@ -140,14 +120,13 @@ def _relative_poses(views, angles_cmd, pairs, axis, point, distances):
     return out
 
 
-def _axis_from(poses, up):
-    """Axis direction (the one of ``up``'s sign), a point on it, and what they came from:
-    (axis, point, per-pair axes, per-pair measured turns in degrees, weights, A, b)."""
+def _axis_from(poses, up) -> tuple[np.ndarray, np.ndarray]:
+    """Axis direction (on ``up``'s side) and a point on it from relative rotations about it."""
     rotvecs = np.array([Rotation.from_matrix(p[0]).as_rotvec() for p in poses])
     deltas = np.array([p[2] for p in poses])
-    angles = np.degrees(np.linalg.norm(rotvecs, axis=1))
-    axes = -np.sign(deltas)[:, None] * rotvecs / np.radians(angles)[:, None]
-    w = np.array([p[3] for p in poses]) * np.sin(np.radians(np.minimum(angles, 90.0))) ** 2
+    angles = np.linalg.norm(rotvecs, axis=1)
+    axes = -np.sign(deltas)[:, None] * rotvecs / angles[:, None]
+    w = np.array([p[3] for p in poses]) * np.sin(np.minimum(angles, np.pi / 2)) ** 2
     axis = (w[:, None] * axes).sum(axis=0)
     axis /= np.linalg.norm(axis)
     if axis @ up < 0:
@@ -155,8 +134,7 @@ def _axis_from(poses, up):
     # a point on the axis: (I − R_i) p = t_i, stacked (rank 2 each: the along-axis part is free)
     a_mat = np.vstack([np.eye(3) - p[0] for p in poses])
     b_vec = np.concatenate([p[1] for p in poses])
-    point = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
-    return axis, point, axes, angles, w, a_mat, b_vec
+    return axis, np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
 
 
 def _icp(source, target, init, distance_mm):
@@ -167,7 +145,7 @@ def _icp(source, target, init, distance_mm):
                                                            relative_rmse=1e-9, max_iteration=100))
 
 
-def _table_frame(axis: np.ndarray, origin: np.ndarray) -> np.ndarray:
+def table_frame(axis: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Camera → table: z along the axis, y from the camera towards the axis (across it)."""
     z = axis / np.linalg.norm(axis)
     to_axis = origin - np.zeros(3)

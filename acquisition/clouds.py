@@ -4,20 +4,32 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from scipy.ndimage import binary_erosion, median_filter
 
 from .camera import View
 
-__all__ = ["back_project", "transform", "rz", "to_o3d", "plane_fit"]
+__all__ = ["back_project", "clean_points", "transform", "rz", "to_o3d", "plane_fit"]
 
 
-def back_project(view: View, stride: int = 1) -> np.ndarray:
-    """(n, 3) camera-frame points (OpenCV: x right, y down, z forward; mm) of the valid pixels."""
-    depth = view.depth_mm[::stride, ::stride]
+def back_project(view: View, mask: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) camera-frame points (OpenCV: x right, y down, z forward; mm) of the valid pixels
+    (those of ``mask`` if given)."""
+    depth = view.depth_mm
     k = view.intrinsics
-    v, u = np.nonzero(depth)
+    v, u = np.nonzero(depth > 0 if mask is None else mask)
     z = depth[v, u].astype(float)
-    u, v = u * stride, v * stride
     return np.column_stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z])
+
+
+def clean_points(view: View, edge_px: int = 2, jump_mm: float = 2.0) -> np.ndarray:
+    """Back-projected points without the unreliable pixels: those within ``edge_px`` of the
+    valid region's border (occlusion and grazing edges) and those more than ``jump_mm`` off the
+    5×5 median (flying pixels between a foreground and its background)."""
+    depth = view.depth_mm.astype(float)
+    valid = depth > 0
+    median = median_filter(np.where(valid, depth, 0.0), size=5)
+    keep = valid & binary_erosion(valid, iterations=edge_px) & (np.abs(depth - median) < jump_mm)
+    return back_project(view, keep)
 
 
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:

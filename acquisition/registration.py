@@ -2,10 +2,11 @@
 
 1. Start from the turntable model: ``camera_to_part(θ) = R_z(−s·θ) · camera_to_table`` (the
    calibrated axis, angle scale s, the commanded angle).
-2. Refine: point-to-plane ICP (open3d) between each view and its next ``neighbours`` views, the loop
-   closed across 360°, then a pose graph over all views (open3d global optimisation) whose
-   odometry edges are the turntable model; the mean correction is removed (the part frame stays
-   the turntable frame at angle 0).
+2. Refine all views at once with the turntable bundle adjustment
+   (:mod:`acquisition.turntable_adjustment`): the axis and every view's angle offset fitted to the
+   point-to-plane distances of all overlapping view pairs, the loop closed across 360° (missed
+   steps and backlash become per-view angle corrections). The mean offset is zero: the part frame
+   stays the turntable frame at angle 0.
 3. Merge: points from all views in the part frame, voxel-merged (each voxel keeps the view that
    saw it first), normals estimated and oriented towards the cameras.
 """
@@ -20,10 +21,11 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .calibration import TurntableCalibration
-from .clouds import back_project, rz, to_o3d, transform
+from .calibration import TurntableCalibration, table_frame
+from .clouds import clean_points, rz, to_o3d, transform
 from .config import RegistrationConfig
 from .session import ViewRecord, atomic_write
+from .turntable_adjustment import adjust_turntable, view_cloud
 
 __all__ = ["Registration", "register_views", "write_merged_ply"]
 
@@ -51,75 +53,40 @@ class Registration:
                 "icp_rmse_mm": self.icp_rmse_mm, "points": int(len(self.points))}
 
 
-def _model_pose(calibration: TurntableCalibration, angle_deg: float) -> np.ndarray:
-    return rz(-calibration.angle_scale * angle_deg) @ calibration.matrix()
-
-
 def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
                    settings: RegistrationConfig = RegistrationConfig(),
                    platter_radius_mm: float = 100.0) -> Registration:
     """Register the views (see the module docstring)."""
-    reg = o3d.pipelines.registration
-    initial = [_model_pose(calibration, r.commanded_deg) for r in records]
-    raw = [transform(p, back_project(r.view)) for p, r in zip(initial, records)]
-    eyes = [p[:3, 3] for p in initial]
-    part_clouds = []
-    for pts, eye in zip(raw, eyes):
-        radius = np.linalg.norm(pts[:, :2], axis=1)
-        part = pts[(pts[:, 2] > settings.min_height_mm) & (radius < platter_radius_mm)]
-        part_clouds.append(to_o3d(part, voxel_mm=1.0, viewpoint=eye))
-    n = len(records)
-    graph = reg.PoseGraph()
-    for _ in range(n):
-        graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
-    rmses = []
-    strong = np.eye(6) * 1e6                       # the turntable model between neighbours
-    for i in range(n):
-        for k in range(1, min(settings.neighbours, n - 1) + 1):
-            j = (i + k) % n
-            result = reg.registration_icp(part_clouds[j], part_clouds[i], settings.icp_distance_mm,
-                                          np.eye(4), reg.TransformationEstimationPointToPlane(),
-                                          reg.ICPConvergenceCriteria(max_iteration=50))
-            if result.fitness < 0.2:
-                continue
-            info = reg.get_information_matrix_from_point_clouds(
-                part_clouds[j], part_clouds[i], settings.icp_distance_mm, result.transformation)
-            graph.edges.append(reg.PoseGraphEdge(j, i, result.transformation, info, uncertain=k > 1))
-            rmses.append(result.inlier_rmse)
-        if i + 1 < n:
-            graph.edges.append(reg.PoseGraphEdge(i + 1, i, np.eye(4), strong, uncertain=False))
-    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
-                            reg.GlobalOptimizationConvergenceCriteria(),
-                            reg.GlobalOptimizationOption(max_correspondence_distance=settings.icp_distance_mm,
-                                                         edge_prune_threshold=0.25, reference_node=0))
-    corrections = [np.asarray(node.pose) for node in graph.nodes]
-    mean = _mean_pose(corrections)
-    corrections = [np.linalg.inv(mean) @ c for c in corrections]
-    poses = [c @ p for c, p in zip(corrections, initial)]
+    c2t = calibration.matrix()
+    axis = np.asarray(calibration.axis_direction_camera)
+    origin = np.asarray(calibration.axis_point_camera)
+    platter = (axis, float(axis @ origin))                 # the platter top in the camera frame
+    clouds = [view_cloud(r.view, platter, settings.min_height_mm, seed=r.index) for r in records]
+    angles = [r.commanded_deg for r in records]
+    scale = calibration.angle_scale
+    fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
+                           distance_mm=settings.icp_distance_mm / 2)
+    # the refined axis through the point nearest the calibrated origin, same frame convention
+    new_origin = fit.point + ((origin - fit.point) @ fit.axis) * fit.axis
+    refined = table_frame(fit.axis if fit.axis @ axis > 0 else -fit.axis, new_origin)
+    sign = 1.0 if scale > 0 else -1.0
+    turns = [sign * (abs(scale) * a + o) for a, o in zip(angles, fit.offsets_deg)]
+    poses = [rz(-t) @ refined for t in turns]
+    corrections = [p @ np.linalg.inv(rz(-scale * a) @ c2t) for p, a in zip(poses, angles)]
     points, normals, view_index = _merge(records, poses, settings, platter_radius_mm)
     return Registration(
-        views=[r.index for r in records], angles_deg=[r.commanded_deg for r in records],
-        poses=poses,
+        views=[r.index for r in records], angles_deg=angles, poses=poses,
         corrections_deg=[float(np.degrees(np.linalg.norm(Rotation.from_matrix(c[:3, :3]).as_rotvec())))
                          for c in corrections],
         corrections_mm=[float(np.linalg.norm(c[:3, 3])) for c in corrections],
-        points=points, normals=normals, view_index=view_index,
-        icp_rmse_mm=float(np.mean(rmses)) if rmses else float("nan"))
-
-
-def _mean_pose(poses: list[np.ndarray]) -> np.ndarray:
-    rot = Rotation.from_matrix(np.stack([p[:3, :3] for p in poses])).mean().as_matrix()
-    out = np.eye(4)
-    out[:3, :3] = rot
-    out[:3, 3] = np.mean([p[:3, 3] for p in poses], axis=0)
-    return out
+        points=points, normals=normals, view_index=view_index, icp_rmse_mm=fit.rms_mm)
 
 
 def _merge(records, poses, settings, platter_radius_mm):
     """All views' points in the part frame (part and platter top), voxel-merged."""
     chunks, owners, eyes = [], [], []
     for record, pose in zip(records, poses):
-        pts = transform(pose, back_project(record.view))
+        pts = transform(pose, clean_points(record.view))
         radius = np.linalg.norm(pts[:, :2], axis=1)
         keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
         chunks.append(pts[keep])

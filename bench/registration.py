@@ -75,7 +75,7 @@ def main() -> None:
     print(f"calibration: axis error {np.degrees(np.arccos(min(1, abs(a @ a_true)))):.3f}° "
           f"(target 0.1°), position error {np.linalg.norm(d - (d @ a_true) * a_true):.3f} mm "
           f"(target 0.2 mm), angle scale {cal.angle_scale:.4f} (true 1), {t_cal:.1f} s")
-    for name, e, t in (("turntable model + ICP + pose graph", ours, t_reg),
+    for name, e, t in (("turntable bundle adjustment", ours, t_reg),
                        ("baseline: ICP alone from identity", base, t_base)):
         print(f"{name:<36} rotation max {e['rotation_deg'].max():.3f}° mean "
               f"{e['rotation_deg'].mean():.3f}° | translation max {e['translation_mm'].max():.3f} mm "

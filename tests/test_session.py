@@ -96,3 +96,29 @@ def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path)
     assert [v["view"] for v in truth["views"]] == list(range(24))
     assert (out / "merged.ply").is_file() and (out / "registration.json").is_file()
     assert not list(out.rglob("*.tmp"))
+    _check_against_truth(out, session, truth)
+
+
+def _check_against_truth(out, session, truth):
+    """The scan's self-calibration and registration against the simulator's ground truth."""
+    import open3d as o3d
+    from hardware_sim.depth_camera import DepthPhysics
+    from hardware_sim.evaluate import cloud_to_mesh, pose_errors
+    from hardware_sim.parts import load_part
+
+    table_to_camera = np.linalg.inv(np.asarray(truth["camera_to_part_at_zero"]))
+    a_true, p_true = table_to_camera[:3, 2], table_to_camera[:3, 3]
+    cal = session.manifest["calibration"]
+    a, p = np.asarray(cal["axis_direction_camera"]), np.asarray(cal["axis_point_camera"])
+    assert np.degrees(np.arccos(min(1.0, a @ a_true))) < 0.1          # axis direction
+    off = p - p_true
+    assert np.linalg.norm(off - (off @ a_true) * a_true) < 0.2          # axis position (mm)
+    errors = pose_errors(json.loads((out / "registration.json").read_text()), truth)
+    assert errors["translation_mm"].max() < 0.1
+    cloud = o3d.t.io.read_point_cloud(str(out / "merged.ply"))
+    assert {"normals", "label", "view"} <= set(cloud.point)
+    g = errors["alignment"]
+    points = cloud.point.positions.numpy().astype(float) @ g[:3, :3].T + g[:3, 3]
+    dist = cloud_to_mesh(points, load_part(truth["part"]), np.asarray(truth["part_to_platter"]))
+    # 95% of the merged points within two single-frame depth sigmas (at 300 mm) of the true mesh
+    assert np.percentile(dist, 95) < 2 * DepthPhysics().depth_sigma_mm(300.0)

@@ -1,0 +1,169 @@
+"""Turntable bundle adjustment: all views at once, constrained to the table's motion.
+
+Every view is the same object turned about one fixed axis, so the relative pose of any two
+views is a rotation about that axis by the difference of their table angles. Instead of a free
+6-DOF ICP per pair (which slides along planes and, with views that lose points at grazing
+incidence, underestimates rotations by a few percent), the axis (direction 2 DOF, position
+across it 2 DOF) and either the angle scale or each view's angle offset are fitted to every
+overlapping pair's point-to-plane distances at once: symmetric correspondences (both clouds move
+with the parameters), a Huber weight, Gauss-Newton, correspondences found anew each iteration.
+Millimetres and degrees; camera frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from fitting.unit_vectors import tangent_basis
+
+from .camera import View
+from .clouds import clean_points, transform
+
+__all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn"]
+
+
+@dataclass
+class ViewCloud:
+    """A view's points for adjustment: (n, 3) camera frame, their normals, the subsample used
+    as correspondence queries."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    queries: np.ndarray
+
+
+def view_cloud(view: View, above: tuple[np.ndarray, float] | None = None,
+               min_height_mm: float = 2.0, queries: int = 1500, seed: int = 0) -> ViewCloud:
+    """A view's clean points (:func:`acquisition.clouds.clean_points`), optionally only those
+    ``min_height_mm`` above a plane (n, d), with normals and a query subsample."""
+    points = clean_points(view)
+    if above is not None:
+        points = points[points @ above[0] - above[1] > min_height_mm]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5, max_nn=30))
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(points), min(len(points), queries), replace=False) if len(points) else \
+        np.zeros(0, int)
+    return ViewCloud(points, np.asarray(cloud.normals), pick)
+
+
+def axis_turn(axis: np.ndarray, point: np.ndarray, angle_deg: float) -> np.ndarray:
+    """4×4 rotation by ``angle_deg`` about the line (point, axis)."""
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_rotvec(np.radians(angle_deg) * axis).as_matrix()
+    pose[:3, 3] = point - pose[:3, :3] @ point
+    return pose
+
+
+@dataclass
+class AdjustmentResult:
+    """The axis (unit direction, a point on it; camera frame), the angle scale, per-view angle
+    offsets (deg; zero mean), the parameters' standard deviations, and the fit."""
+
+    axis: np.ndarray
+    point: np.ndarray
+    scale: float
+    offsets_deg: np.ndarray
+    axis_std_deg: float
+    point_std_mm: float
+    scale_std: float
+    rms_mm: float
+    residuals: int
+
+
+def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.ndarray,
+                     point: np.ndarray, scale: float = 1.0, per_view: bool = False,
+                     max_turn_deg: float = 45.0, distance_mm: float = 1.0,
+                     iterations: int = 8, offset_prior_deg: float = 0.05) -> AdjustmentResult:
+    """Fit the axis and the angle scale (``per_view=False``, calibration) or each view's angle
+    offset (``per_view=True``, registration; the scale is then held) to all view pairs turned by
+    at most ``max_turn_deg`` relative to each other.
+
+    ``offset_prior_deg``: how far a view's angle is expected to be off the commanded one (the
+    table's repeatability, about a microstep); views whose data say little stay near it, views
+    with clear evidence (missed steps) move as far as the data say."""
+    angles = np.asarray(angles_deg, float)
+    n = len(clouds)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)
+             if 1.0 < abs(_wrap(angles[j] - angles[i])) <= max_turn_deg]
+    if not pairs:
+        raise ValueError("no pair of views within the allowed turn of each other")
+    offsets = np.zeros(n)
+    n_params = 4 + (n if per_view else 1)
+    for _ in range(iterations):
+        basis = tangent_basis(axis)
+        state = (axis, point, scale, offsets, basis)
+        poses = _poses(state, np.zeros(n_params), angles, per_view)
+        moved = [transform(p, c.points) for p, c in zip(poses, clouds)]
+        trees = [cKDTree(m) for m in moved]
+        matches = []
+        for i, j in pairs:
+            q = clouds[j].queries
+            dist, idx = trees[i].query(moved[j][q], distance_upper_bound=distance_mm)
+            ok = np.isfinite(dist)
+            matches.append((i, j, q[ok], idx[ok]))
+
+        def residuals(theta):
+            ps = _poses(state, theta, angles, per_view)
+            out = []
+            for i, j, jj, ii in matches:
+                xi = transform(ps[i], clouds[i].points[ii])
+                xj = transform(ps[j], clouds[j].points[jj])
+                ni = clouds[i].normals[ii] @ ps[i][:3, :3].T
+                out.append(np.einsum("ij,ij->i", ni, xj - xi))
+            return np.concatenate(out)
+
+        r0 = residuals(np.zeros(n_params))
+        jac = np.zeros((len(r0), n_params))
+        for k in range(n_params):
+            e = np.zeros(n_params)
+            e[k] = 1e-6
+            jac[:, k] = (residuals(e) - residuals(-e)) / 2e-6
+        sigma = 1.4826 * np.median(np.abs(r0))
+        w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
+        if per_view:                               # gauge: offsets sum to zero
+            jac = np.hstack([jac[:, :4], jac[:, 4:] - jac[:, 4:].mean(axis=1, keepdims=True)])
+        a_mat, b_vec = jac * w[:, None], -r0 * w
+        if per_view:                               # prior rows: offsets near the commanded angles
+            scale_rows = sigma / offset_prior_deg
+            prior = np.zeros((n, n_params))
+            prior[:, 4:] = np.eye(n) * scale_rows
+            a_mat = np.vstack([a_mat, prior])
+            b_vec = np.concatenate([b_vec, -offsets * scale_rows])
+        step = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
+        if per_view:
+            step[4:] -= step[4:].mean()
+        axis, point, scale, offsets = _apply(state, step, per_view)
+    info = (jac * w[:, None]).T @ (jac * w[:, None])
+    cov = np.linalg.pinv(info) * float(np.mean((r0 * w) ** 2))
+    return AdjustmentResult(
+        axis=axis, point=point, scale=scale, offsets_deg=offsets,
+        axis_std_deg=float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0) / 2))),
+        point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
+        scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,
+        rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0))
+
+
+def _wrap(angle_deg: float) -> float:
+    return (angle_deg + 180.0) % 360.0 - 180.0
+
+
+def _apply(state, theta, per_view):
+    axis, point, scale, offsets, basis = state
+    new_axis = axis + basis @ theta[:2]
+    new_axis /= np.linalg.norm(new_axis)
+    new_point = point + basis @ theta[2:4]
+    if per_view:
+        return new_axis, new_point, scale, offsets + theta[4:]
+    return new_axis, new_point, scale + theta[4], offsets
+
+
+def _poses(state, theta, angles, per_view):
+    """Each view's camera → common (view at table angle 0) transform."""
+    axis, point, scale, offsets = _apply(state, theta, per_view)
+    return [axis_turn(axis, point, -(scale * a + o)) for a, o in zip(angles, offsets)]
