@@ -49,7 +49,11 @@ def fit_cloud(points: np.ndarray, labels: np.ndarray, normals: np.ndarray | None
 
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             units: str = "mm", solver: str = "slsqp", discover: bool = True) -> dict:
-    """The ``fit`` command: read, fit, write model.json; returns the model dict."""
+    """The ``fit`` command: read, fit, write model.json; returns the model dict.
+
+    ``discover`` (``--no-discover`` sets it False) is accepted so that scripts keep working when
+    relation discovery arrives with segmentation; until then only the given relations are used.
+    """
     data = read_cloud(cloud, units)
     if labels is not None:
         point_labels = read_labels(labels, len(data.points))

@@ -5,7 +5,7 @@ import time
 import pytest
 import serial
 
-from hardware_sim.firmware import BANNER, FirmwareFaults, GrblSimulator
+from hardware_sim.firmware import BANNER, GrblSimulator
 
 
 def _open(sim, timeout=1.0):

@@ -7,7 +7,7 @@ import pytest
 from acquisition.errors import (PortBusy, PortNotFound, TurntableAlarm, TurntableError,
                                 TurntableTimeout)
 from acquisition.turntable import GrblTurntable
-from hardware_sim.firmware import FirmwareFaults, GrblSimulator, TURNTABLE_SETTINGS
+from hardware_sim.firmware import TURNTABLE_SETTINGS, GrblSimulator
 
 
 @pytest.fixture
