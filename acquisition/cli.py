@@ -35,6 +35,19 @@ def _parser() -> argparse.ArgumentParser:
     cal = sub.add_parser("calibrate", help="find the turntable axis from a scan of any rigid object")
     cal.add_argument("--config", help="station config (default config/sim.toml)")
     cal.add_argument("--part", help="simulated part to calibrate with")
+    table = sub.add_parser("table", help="turntable bring-up: status, move, home, zero, ...")
+    table.add_argument("--port", help="device path, 'auto' or 'sim' (default: from the config)")
+    table.add_argument("--config", help="station config (default config/sim.toml)")
+    table.add_argument("action", choices=["status", "move", "home", "zero", "unlock", "reset",
+                                          "check-steps"])
+    table.add_argument("angle", nargs="?", type=float, help="target angle, degrees (move)")
+    table.add_argument("--relative", action="store_true", help="move by ANGLE from here")
+    table.add_argument("--feed", type=float, help="deg/min (capped at the firmware's $110)")
+    camera = sub.add_parser("camera", help="camera bring-up: info, snapshot")
+    camera.add_argument("--backend", choices=["depthai", "sim"], help="default: from the config")
+    camera.add_argument("--config", help="station config (default config/sim.toml)")
+    camera.add_argument("action", choices=["info", "snapshot"])
+    camera.add_argument("out", nargs="?", default="snapshot.png", help="PNG to write (snapshot)")
     sim = sub.add_parser("sim", help="the simulated bench")
     sim_sub = sim.add_subparsers(dest="sim_command", required=True)
     serve = sim_sub.add_parser("serve", help="run the simulated GRBL turntable on a pty and print its path")
@@ -69,6 +82,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"turntable axis: direction {c.axis_std_deg:.3f}° (1σ), position "
                   f"{c.point_std_mm:.3f} mm (1σ), angle scale {c.angle_scale:.4f}, "
                   f"{c.views} views")
+        elif args.command in ("table", "camera"):
+            from .bringup import camera_command, table_command
+            from .config import load_config
+
+            config = load_config(args.config)
+            if args.command == "table":
+                table_command(config, args.action, args.port, args.angle, args.relative, args.feed)
+            else:
+                camera_command(config, args.action, args.backend, args.out)
         elif args.command == "sim":
             # A simulated bench has no USB device: depthai's "USB protocol not available"
             # warning would only clutter the output a person reads the port from.

@@ -104,7 +104,10 @@ class GrblTurntable:
             self._serial = None
             text = str(exc)
             if "No such file" in text or "could not open port" in text and "Errno 2" in text:
-                raise PortNotFound(f"serial port {self.port} does not exist; {describe_ports()}")
+                raise PortNotFound(f"serial port {self.port} does not exist; {describe_ports()}; "
+                                   "if the board is not listed check its USB cable, if it is "
+                                   "listed but cannot be opened add your user to the dialout "
+                                   "group (sudo usermod -aG dialout $USER)")
             if "busy" in text.lower() or "Errno 16" in text or "lock" in text.lower():
                 raise PortBusy(f"serial port {self.port} is in use by another program "
                                "(close any serial terminal or sender using it)")
@@ -210,6 +213,27 @@ class GrblTurntable:
             lines.append(reply)
         raise TurntableTimeout(f"no 'ok' to {line!r} within {limit:.1f} s")
 
+    def _estimated_position(self) -> float | None:
+        """Where an interrupted move had got to: the trapezoidal profile ($110, $120) at the time
+        the port was lost (the board stops when it loses power)."""
+        if getattr(self, "_move_start", None) is None:
+            return None
+        t0, start, target, feed = self._move_start
+        distance = abs(target - start)
+        v = min(min(feed, self.max_rate_deg_min) / 60.0, (distance * self.acceleration_deg_s2) ** 0.5)
+        a = max(self.acceleration_deg_s2, 1e-6)
+        t, t_acc = time.monotonic() - t0, v / a
+        total = self.move_time_s(distance, feed)
+        if t >= total:
+            done = distance
+        elif t < t_acc:
+            done = 0.5 * a * t * t
+        elif t < total - t_acc:
+            done = 0.5 * v * t_acc + v * (t - t_acc)
+        else:
+            done = distance - 0.5 * a * (total - t) ** 2
+        return start + (1.0 if target >= start else -1.0) * done
+
     def _status_now(self) -> TableStatus:
         """Send ``?`` and parse its report (skipping unrelated lines)."""
         for _ in range(2):
@@ -291,6 +315,7 @@ class GrblTurntable:
         if start.state.startswith("Alarm"):
             raise TurntableAlarm(None, f"cannot move to {angle:.3f}°")
         self._last_target, self._in_flight = angle, True
+        self._move_start = (time.monotonic(), start.wpos, angle, feed)
         expected = self.move_time_s(angle - start.wpos, feed)
         self.command(f"G90 G1 X{angle:.4f} F{feed:.1f}")
         self.command("G4 P0.01", timeout_s=2.0 * expected + 5.0)
@@ -350,11 +375,14 @@ class GrblTurntable:
             return operation()
 
     def reconnect(self) -> None:
-        """Reopen a lost port (same path, for up to ``reconnect_s``) and restore the work position:
-        the board rebooted, so the work offset is set back to where the table was last known
-        (the last target if it had arrived, the last reported position if it was moving)."""
-        known = self._last_target if not self._in_flight else None
-        last_report = self._last_wpos
+        """Reopen a lost port (same path, for up to ``reconnect_s``) and restore the work position.
+
+        The board rebooted. With a home switch (``$22=1``) the table is homed and the old work
+        offset applies again exactly; without one, the work position is set back to where the
+        table was last known (the last target if it had arrived, the last reported position if
+        it was moving: then uncertain by what it turned between two status polls)."""
+        known = self._last_target if not self._in_flight else self._estimated_position()
+        last_report, old_wco = self._last_wpos, self._wco
         self.close()
         deadline = time.monotonic() + self.reconnect_s
         while True:
@@ -368,6 +396,11 @@ class GrblTurntable:
                                    f"power ({describe_ports()})")
                 time.sleep(0.25)
         self.reconnects += 1
+        if self.settings.get(22):
+            if not self.home_on_open:
+                self.home()
+            self.set_work_position(self.status().mpos - old_wco)
+            return
         position = known if known is not None else last_report
         if position is not None:
             self.set_work_position(position)

@@ -1,0 +1,120 @@
+"""``scan2model table`` and ``scan2model camera`` against the simulated bench over the pty."""
+
+import threading
+
+import pytest
+
+from acquisition.cli import main
+from hardware_sim.firmware import TURNTABLE_SETTINGS, GrblSimulator
+
+
+def _run(capsys, *args):
+    code = main(list(args))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.fixture
+def sim():
+    with GrblSimulator(settings={**TURNTABLE_SETTINGS, 22: 1.0, 25: 1800.0}, boot_delay_s=0.05,
+                       home_switch_deg=10.0, initial_angle_deg=100.0) as s:
+        yield s
+
+
+def test_status_names_banner_state_and_settings(sim, capsys):
+    code, out, _ = _run(capsys, "table", "--port", sim.port, "status")
+    assert code == 0
+    assert "Grbl 1.1h" in out and "$110 = 1800" in out and "$100 = 35.556" in out
+    assert "state Alarm" in out and "'scan2model table unlock'" in out
+
+
+def test_alarm_blocks_move_with_the_fix_named(sim, capsys):
+    code, _, err = _run(capsys, "table", "--port", sim.port, "move", "30")
+    assert code != 0 and "alarm" in err and "unlock" in err and len(err.strip().splitlines()) == 1
+
+
+def test_unlock_home_zero_reset(sim, capsys):
+    assert _run(capsys, "table", "--port", sim.port, "home")[0] == 0
+    assert sim.table_angle_deg % 360 == pytest.approx(10.0)
+    # each command opens the port, and the board reboots on open (DTR): locked again
+    assert _run(capsys, "table", "--port", sim.port, "unlock")[0] == 0
+    code, out, _ = _run(capsys, "table", "--port", sim.port, "reset")
+    assert code == 0 and "soft reset done" in out
+
+
+@pytest.mark.parametrize("rate,accel", [(900.0, 30.0), (3600.0, 120.0)])
+def test_move_timing_follows_the_firmware_settings(capsys, rate, accel):
+    settings = {**TURNTABLE_SETTINGS, 110: rate, 120: accel}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim:
+        code, out, _ = _run(capsys, "table", "--port", sim.port, "move", "90", "--feed", "100000")
+        assert code == 0
+        assert f"above the firmware's $110 = {rate:g}" in out
+        v = min(rate / 60, (90 * accel) ** 0.5)
+        expected = 90 / v + v / accel
+        took = float(out.split(" after ")[1].split(" s")[0])
+        assert expected <= took < expected + 0.5
+        assert f"F{rate:.1f}" in " ".join(sim.log)             # never above $110
+        assert sim.table_angle_deg == pytest.approx(90.0)
+        code, out, _ = _run(capsys, "table", "--port", sim.port, "move", "-30", "--relative")
+        assert code == 0 and "at -30.000°" in out                # the board rebooted: MPos 0
+
+
+def test_check_steps_reports_what_the_firmware_believes(capsys):
+    with GrblSimulator(settings={**TURNTABLE_SETTINGS, 110: 7200.0, 120: 360.0},
+                       boot_delay_s=0.05) as sim:
+        sim.faults.missed_steps_fraction = 0.02
+        code, out, _ = _run(capsys, "table", "--port", sim.port, "check-steps")
+        assert code == 0 and "360.000° there" in out and "+0.000° on return" in out
+        assert "$100 = 35.556" in out
+
+
+def test_missing_port_lists_ports_and_the_dialout_hint(capsys):
+    code, _, err = _run(capsys, "table", "--port", "/dev/ttyACM9", "status")
+    assert code != 0
+    assert "/dev/ttyACM9 does not exist" in err and "dialout" in err
+    assert "ports that exist" in err or "no serial ports" in err
+
+
+def test_silent_board_times_out_saying_what_was_awaited(capsys):
+    with GrblSimulator(boot_delay_s=0.05) as sim:
+        sim.faults.drop_probability = 1.0
+        code, _, err = _run(capsys, "table", "--port", sim.port, "status")
+    assert code != 0 and "no GRBL banner" in err
+
+
+def test_port_vanishing_mid_move_is_recovered(tmp_path, capsys):
+    link = tmp_path / "ttyTABLE"
+    with GrblSimulator(boot_delay_s=0.05, link=link) as sim:
+        threading.Timer(1.5, sim.disconnect, kwargs={"for_s": 0.5}).start()   # mid-move
+        code, out, err = _run(capsys, "table", "--port", str(link), "move", "90")
+        physical = sim.table_angle_deg
+    assert code == 0, err
+    assert "at 90.000°" in out
+    # without a home switch, where the move stopped is estimated from the motion profile
+    assert physical == pytest.approx(90.0, abs=0.5)
+
+
+def test_with_a_home_switch_a_lost_port_is_recovered_exactly(tmp_path):
+    from acquisition.turntable import GrblTurntable
+    link = tmp_path / "ttyTABLE"
+    settings = {**TURNTABLE_SETTINGS, 22: 1.0, 25: 1800.0}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05, link=link, home_switch_deg=0.0,
+                       initial_angle_deg=200.0) as sim:
+        table = GrblTurntable(str(link), home_on_open=True).open()
+        table.move_to(20.0)
+        table.zero()                                      # work zero at physical 20°
+        threading.Timer(0.5, sim.disconnect, kwargs={"for_s": 0.5}).start()
+        status = table.move_to(90.0)
+        table.close()
+        assert table.reconnects == 1
+        assert status.wpos == pytest.approx(90.0)
+        assert sim.table_angle_deg % 360 == pytest.approx(110.0, abs=0.01)   # physically right
+
+
+def test_camera_info_and_snapshot(tmp_path, capsys):
+    code, out, _ = _run(capsys, "camera", "--backend", "sim", "info")
+    assert code == 0 and "baseline 75.0 mm" in out and "minimum depth 174 mm" in out
+    target = tmp_path / "depth.png"
+    code, out, _ = _run(capsys, "camera", "--backend", "sim", "snapshot", str(target))
+    assert code == 0 and "% valid pixels" in out
+    assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
