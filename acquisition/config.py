@@ -61,13 +61,15 @@ class ScanConfig:
 
 @dataclass(frozen=True)
 class RegistrationConfig:
-    """voxel_mm: merged-cloud voxel size; icp_distance_mm: ICP correspondence distance;
-    min_height_mm: points this far above the platter belong to the part (below: platter)."""
+    """voxel_mm: merged-cloud voxel size; icp_distance_mm: correspondence distance of the
+    adjustment; min_height_mm: points this far above the platter belong to the part (below:
+    platter); min_correction_deg: a view's angle is corrected only when the data put it at least
+    this far from the table's (the table is trusted to better than one view can tell)."""
 
     voxel_mm: float = 0.75
     icp_distance_mm: float = 2.0
     min_height_mm: float = 1.5
-    neighbours: int = 2
+    min_correction_deg: float = 0.25
 
 
 @dataclass(frozen=True)

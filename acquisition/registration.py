@@ -2,11 +2,13 @@
 
 1. Start from the turntable model: ``camera_to_part(θ) = R_z(−s·θ) · camera_to_table`` (the
    calibrated axis, angle scale s, the commanded angle).
-2. Refine all views at once with the turntable bundle adjustment
-   (:mod:`acquisition.turntable_adjustment`): the axis and every view's angle offset fitted to the
-   point-to-plane distances of all overlapping view pairs, the loop closed across 360° (missed
-   steps and backlash become per-view angle corrections). The mean offset is zero: the part frame
-   stays the turntable frame at angle 0.
+2. Check every view's angle with the turntable bundle adjustment
+   (:mod:`acquisition.turntable_adjustment`): each view's angle offset is fitted to the
+   point-to-plane distances of all overlapping view pairs, the loop closed across 360°. A view is
+   corrected only where the data show the table was off by more than three standard deviations
+   of that estimate and by more than ``min_correction_deg`` (missed steps, backlash): one view's
+   data pin its angle to about 0.05–0.1° (biased by what that view happens to see), a stepper
+   table repeats to a microstep, so elsewhere the table's own angle is kept.
 3. Merge: points from all views in the part frame, voxel-merged (each voxel keeps the view that
    saw it first), normals estimated and oriented towards the cameras.
 """
@@ -21,7 +23,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .calibration import TurntableCalibration, table_frame
+from .calibration import TurntableCalibration
 from .clouds import clean_points, rz, to_o3d, transform
 from .config import RegistrationConfig
 from .session import ViewRecord, atomic_write
@@ -65,13 +67,12 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     angles = [r.commanded_deg for r in records]
     scale = calibration.angle_scale
     fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
-                           distance_mm=settings.icp_distance_mm / 2)
-    # the refined axis through the point nearest the calibrated origin, same frame convention
-    new_origin = fit.point + ((origin - fit.point) @ fit.axis) * fit.axis
-    refined = table_frame(fit.axis if fit.axis @ axis > 0 else -fit.axis, new_origin)
+                           distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0)
+    significant = np.abs(fit.offsets_deg) > np.maximum(3 * fit.offsets_std_deg,
+                                                       settings.min_correction_deg)
+    offsets = np.where(significant, fit.offsets_deg, 0.0)
     sign = 1.0 if scale > 0 else -1.0
-    turns = [sign * (abs(scale) * a + o) for a, o in zip(angles, fit.offsets_deg)]
-    poses = [rz(-t) @ refined for t in turns]
+    poses = [rz(-(scale * a + sign * o)) @ c2t for a, o in zip(angles, offsets)]
     corrections = [p @ np.linalg.inv(rz(-scale * a) @ c2t) for p, a in zip(poses, angles)]
     points, normals, view_index = _merge(records, poses, settings, platter_radius_mm)
     return Registration(

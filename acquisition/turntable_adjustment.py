@@ -69,6 +69,7 @@ class AdjustmentResult:
     point: np.ndarray
     scale: float
     offsets_deg: np.ndarray
+    offsets_std_deg: np.ndarray
     axis_std_deg: float
     point_std_mm: float
     scale_std: float
@@ -143,6 +144,7 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
     cov = np.linalg.pinv(info) * float(np.mean((r0 * w) ** 2))
     return AdjustmentResult(
         axis=axis, point=point, scale=scale, offsets_deg=offsets,
+        offsets_std_deg=np.sqrt(np.maximum(np.diag(cov)[4:], 0)) if per_view else np.zeros(n),
         axis_std_deg=float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0) / 2))),
         point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
         scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,

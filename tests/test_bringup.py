@@ -55,8 +55,9 @@ def test_move_timing_follows_the_firmware_settings(capsys, rate, accel):
         assert expected <= took < expected + 0.5
         assert f"F{rate:.1f}" in " ".join(sim.log)             # never above $110
         assert sim.table_angle_deg == pytest.approx(90.0)
+        before = sim.table_angle_deg
         code, out, _ = _run(capsys, "table", "--port", sim.port, "move", "-30", "--relative")
-        assert code == 0 and "at -30.000°" in out                # the board rebooted: MPos 0
+        assert code == 0 and sim.table_angle_deg == pytest.approx(before - 30.0)
 
 
 def test_check_steps_reports_what_the_firmware_believes(capsys):

@@ -114,7 +114,8 @@ def _check_against_truth(out, session, truth):
     off = p - p_true
     assert np.linalg.norm(off - (off @ a_true) * a_true) < 0.2          # axis position (mm)
     errors = pose_errors(json.loads((out / "registration.json").read_text()), truth)
-    assert errors["translation_mm"].max() < 0.1
+    assert errors["translation_mm"].max() < 0.1                        # per view, mm
+    assert errors["rotation_deg"].max() < 0.05                         # per view, degrees
     cloud = o3d.t.io.read_point_cloud(str(out / "merged.ply"))
     assert {"normals", "label", "view"} <= set(cloud.point)
     g = errors["alignment"]
