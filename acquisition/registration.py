@@ -84,7 +84,9 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
 
 
 def _merge(records, poses, settings, platter_radius_mm):
-    """All views' points in the part frame (part and platter top), voxel-merged."""
+    """All views' points in the part frame (part and platter top), voxel-merged. A voxel that
+    only one point fell into is dropped: surfaces collect several points from several views,
+    stray points (a flying pixel that survived cleaning) stay alone."""
     chunks, owners, eyes = [], [], []
     for record, pose in zip(records, poses):
         pts = transform(pose, clean_points(record.view))
@@ -101,6 +103,8 @@ def _merge(records, poses, settings, platter_radius_mm):
     merged = np.zeros((len(first), 3))
     np.add.at(merged, inverse, points)
     merged /= counts[:, None]
+    supported = counts >= 2
+    merged, first = merged[supported], first[supported]
     cloud = to_o3d(merged, normal_radius_mm=3 * settings.voxel_mm)
     normals = np.asarray(cloud.normals)
     towards = eye[first] - merged

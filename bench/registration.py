@@ -24,7 +24,8 @@ from acquisition.config import load_config  # noqa: E402
 from acquisition.registration import register_views  # noqa: E402
 from acquisition.scan import capture  # noqa: E402
 from acquisition.session import ScanSession  # noqa: E402
-from hardware_sim.evaluate import pose_errors  # noqa: E402
+from hardware_sim.evaluate import cloud_to_mesh, pose_errors  # noqa: E402
+from hardware_sim.parts import load_part  # noqa: E402
 
 
 def _icp_chain(records) -> dict:
@@ -81,6 +82,11 @@ def main() -> None:
               f"{e['rotation_deg'].mean():.3f}° | translation max {e['translation_mm'].max():.3f} mm "
               f"mean {e['translation_mm'].mean():.3f} mm | {t / n:.2f} s/view")
     print("targets: rotation < 0.05° and translation < 0.1 mm per view")
+    g = ours["alignment"]
+    points = result.points @ g[:3, :3].T + g[:3, 3]
+    dist = cloud_to_mesh(points, load_part(truth["part"]), np.asarray(truth["part_to_platter"]))
+    print(f"merged cloud to the true mesh: RMS {np.sqrt(np.mean(dist ** 2)):.3f} mm, "
+          f"95th percentile {np.percentile(dist, 95):.3f} mm, {len(dist)} points above the platter")
 
 
 if __name__ == "__main__":

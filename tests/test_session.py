@@ -121,5 +121,8 @@ def _check_against_truth(out, session, truth):
     g = errors["alignment"]
     points = cloud.point.positions.numpy().astype(float) @ g[:3, :3].T + g[:3, 3]
     dist = cloud_to_mesh(points, load_part(truth["part"]), np.asarray(truth["part_to_platter"]))
-    # 95% of the merged points within two single-frame depth sigmas (at 300 mm) of the true mesh
-    assert np.percentile(dist, 95) < 2 * DepthPhysics().depth_sigma_mm(300.0)
+    # the merged cloud (several frames and views per point) is closer to the true mesh than one
+    # frame's depth noise at 300 mm: RMS within σ_z, 95% within 2σ_z
+    sigma_z = DepthPhysics().depth_sigma_mm(300.0)
+    assert np.sqrt(np.mean(dist ** 2)) < sigma_z
+    assert np.percentile(dist, 95) < 2 * sigma_z
