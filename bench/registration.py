@@ -1,7 +1,8 @@
 """Registration accuracy on the simulator: per-view rotation and translation error of the
 camera → part poses against the sim's ground truth (after the one common rigid alignment the
-frame convention leaves free), time per view, and the same for ICP alone chained from identity
-as the baseline; plus the calibration's axis error.
+frame convention leaves free), time per view, and the same for two baselines: ICP and an open3d
+pose graph started from the calibrated turntable model, and ICP alone chained from identity;
+plus the calibration's axis error and the merged cloud's distance to the true mesh.
 
     python bench/registration.py [--part l_bracket] [--views 24]
 """
@@ -42,6 +43,47 @@ def _icp_chain(records) -> dict:
     return {"views": views}
 
 
+def _icp_pose_graph(records, calibration, settings) -> dict:
+    """The textbook recipe, as a second baseline: start from the calibrated turntable model,
+    point-to-plane ICP (open3d) between each view and its next two, the loop closed at 360°,
+    open3d multiway registration (pose graph, Levenberg-Marquardt), mean correction removed."""
+    from scipy.spatial.transform import Rotation
+
+    from acquisition.clouds import clean_points, rz, transform
+
+    reg = o3d.pipelines.registration
+    initial = [rz(-calibration.angle_scale * r.commanded_deg) @ calibration.matrix() for r in records]
+    clouds = []
+    for pose, record in zip(initial, records):
+        pts = transform(pose, clean_points(record.view))
+        pts = pts[(pts[:, 2] > settings.min_height_mm) & (np.linalg.norm(pts[:, :2], axis=1) < 100)]
+        clouds.append(to_o3d(pts, voxel_mm=1.0, viewpoint=pose[:3, 3]))
+    n = len(records)
+    graph = reg.PoseGraph()
+    for _ in range(n):
+        graph.nodes.append(reg.PoseGraphNode(np.eye(4)))
+    for i in range(n):
+        for k in (1, 2):
+            j = (i + k) % n
+            result = reg.registration_icp(clouds[j], clouds[i], settings.icp_distance_mm, np.eye(4),
+                                          reg.TransformationEstimationPointToPlane())
+            info = reg.get_information_matrix_from_point_clouds(
+                clouds[j], clouds[i], settings.icp_distance_mm, result.transformation)
+            graph.edges.append(reg.PoseGraphEdge(j, i, result.transformation, info,
+                                                 uncertain=not (k == 1 and i + 1 < n)))
+    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                            reg.GlobalOptimizationConvergenceCriteria(),
+                            reg.GlobalOptimizationOption(
+                                max_correspondence_distance=settings.icp_distance_mm,
+                                edge_prune_threshold=0.25, reference_node=0))
+    corrections = [np.asarray(node.pose) for node in graph.nodes]
+    mean = np.eye(4)
+    mean[:3, :3] = Rotation.from_matrix(np.stack([c[:3, :3] for c in corrections])).mean().as_matrix()
+    mean[:3, 3] = np.mean([c[:3, 3] for c in corrections], axis=0)
+    return {"views": [{"view": r.index, "camera_to_part": (np.linalg.inv(mean) @ c @ p).tolist()}
+                      for r, c, p in zip(records, corrections, initial)]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--part", default="l_bracket")
@@ -66,6 +108,9 @@ def main() -> None:
         start = time.perf_counter()
         base = pose_errors(_icp_chain(records), truth)
         t_base = time.perf_counter() - start
+        start = time.perf_counter()
+        graph = pose_errors(_icp_pose_graph(records, cal, config.registration), truth)
+        t_graph = time.perf_counter() - start
         true_c2t = np.asarray(truth["camera_to_part_at_zero"])
     t2c = np.linalg.inv(true_c2t)
     a_true, p_true = t2c[:3, 2], t2c[:3, 3]
@@ -77,6 +122,7 @@ def main() -> None:
           f"(target 0.1°), position error {np.linalg.norm(d - (d @ a_true) * a_true):.3f} mm "
           f"(target 0.2 mm), angle scale {cal.angle_scale:.4f} (true 1), {t_cal:.1f} s")
     for name, e, t in (("turntable bundle adjustment", ours, t_reg),
+                       ("ICP + open3d pose graph from it", graph, t_graph),
                        ("baseline: ICP alone from identity", base, t_base)):
         print(f"{name:<36} rotation max {e['rotation_deg'].max():.3f}° mean "
               f"{e['rotation_deg'].mean():.3f}° | translation max {e['translation_mm'].max():.3f} mm "
