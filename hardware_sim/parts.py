@@ -95,6 +95,16 @@ def _box_faces(prefix, lo, hi, skip=()):
     return [_plane(prefix + k, n, p) for k, (n, p) in faces.items() if k not in skip]
 
 
+def _box_relations(size) -> list[dict]:
+    """A box's designed relations: opposite faces parallel at its size, three faces orthogonal."""
+    x, y, z = size
+    return [_rel("parallel", "top", "bottom"), _rel("distance", "top", "bottom", value=z),
+            _rel("parallel", "left", "right"), _rel("distance", "left", "right", value=x),
+            _rel("parallel", "front", "back"), _rel("distance", "front", "back", value=y),
+            _rel("orthogonal", "top", "left"), _rel("orthogonal", "top", "front"),
+            _rel("orthogonal", "left", "front")]
+
+
 def _hole(x, y, z0, z1, r):
     """A cylinder along z from z0 to z1 at (x, y), to subtract."""
     return m3.Manifold.cylinder(z1 - z0, r, r, SEGMENTS).translate([x, y, z0])
@@ -111,14 +121,9 @@ def stepped_block() -> Part:
     solid = m3.Manifold.cube([60, 40, 30]) - m3.Manifold.cube([30, 41, 13]).translate([30, -0.5, 18])
     surfaces = _box_faces("", [0, 0, 0], [60, 40, 30]) + [_plane("step", [0, 0, 1], [45, 20, 18]),
                                                           _plane("riser", [1, 0, 0], [30, 20, 24])]
-    relations = [
-        _rel("parallel", "top", "bottom"), _rel("distance", "top", "bottom", value=30),
+    relations = _box_relations((60, 40, 30)) + [
         _rel("parallel", "step", "bottom"), _rel("distance", "step", "bottom", value=18),
-        _rel("parallel", "left", "right"), _rel("distance", "left", "right", value=60),
-        _rel("parallel", "front", "back"), _rel("distance", "front", "back", value=40),
         _rel("parallel", "riser", "left"), _rel("distance", "left", "riser", value=30),
-        _rel("orthogonal", "top", "left"), _rel("orthogonal", "top", "front"),
-        _rel("orthogonal", "left", "front"),
     ]
     return Part("stepped_block", *_mesh_of(solid), surfaces, relations)
 
@@ -131,12 +136,7 @@ def countersunk_block() -> Part:
     apex_z = 20 - sink_depth - 6.0
     surfaces = _box_faces("", [0, 0, 0], [50, 50, 20]) + [
         _cyl("bore", [25, 25, 0], [0, 0, 1], 6), _cone("sink", [25, 25, apex_z], [0, 0, 1], 45)]
-    relations = [
-        _rel("parallel", "top", "bottom"), _rel("distance", "top", "bottom", value=20),
-        _rel("parallel", "left", "right"), _rel("distance", "left", "right", value=50),
-        _rel("parallel", "front", "back"), _rel("distance", "front", "back", value=50),
-        _rel("orthogonal", "top", "left"), _rel("orthogonal", "top", "front"),
-        _rel("orthogonal", "left", "front"),
+    relations = _box_relations((50, 50, 20)) + [
         _rel("parallel", "top", "bore"), _rel("coaxial", "bore", "sink"),
         _rel("radius", "bore", value=6), _rel("half_angle", "sink", value_deg=45),
         _rel("distance", "left", "bore", value=25), _rel("distance", "front", "bore", value=25),
@@ -218,14 +218,8 @@ def chamfered_block() -> Part:
     point = np.array([25.0, 8.0, 25.0])
     solid = m3.Manifold.cube([50, 40, 25]) - _halfspace(normal, point)
     surfaces = _box_faces("", [0, 0, 0], [50, 40, 25]) + [_plane("chamfer", normal, point)]
-    relations = [
-        _rel("angle", "chamfer", "top", value_deg=30), _rel("orthogonal", "chamfer", "left"),
-        _rel("parallel", "top", "bottom"), _rel("distance", "top", "bottom", value=25),
-        _rel("parallel", "left", "right"), _rel("distance", "left", "right", value=50),
-        _rel("parallel", "front", "back"), _rel("distance", "front", "back", value=40),
-        _rel("orthogonal", "top", "left"), _rel("orthogonal", "top", "front"),
-        _rel("orthogonal", "left", "front"),
-    ]
+    relations = _box_relations((50, 40, 25)) + [
+        _rel("angle", "chamfer", "top", value_deg=30), _rel("orthogonal", "chamfer", "left")]
     return Part("chamfered_block", *_mesh_of(solid), surfaces, relations)
 
 
