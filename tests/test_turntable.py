@@ -133,3 +133,18 @@ def test_reset_in_motion_raises_the_alarm(sim):
         table._write(b"\x18")
         with pytest.raises(TurntableAlarm, match="ALARM:3|alarm"):
             table.command("G1 X0 F1800")
+
+
+@pytest.mark.parametrize("report_mask", [0, 1, 3])    # WPos; MPos; MPos with Bf: fields
+def test_stock_grbl_defaults_and_report_formats(report_mask):
+    from hardware_sim.firmware import STOCK_SETTINGS
+    settings = {**STOCK_SETTINGS, 10: float(report_mask)}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim, GrblTurntable(sim.port) as table:
+        assert table.settings[110] == 500.0 and table.settings[120] == 10.0
+        table.zero()
+        status = table.move_to(5.0, feed_deg_min=2000.0)           # capped at the stock 500
+        assert status.wpos == pytest.approx(5.0)
+        assert sim.table_angle_deg == pytest.approx(5.0)
+        assert "F500.0" in " ".join(sim.log)
+        if report_mask & 2:
+            assert "Bf:" in status.raw
