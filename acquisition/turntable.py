@@ -91,6 +91,7 @@ class GrblTurntable:
         self._wco = 0.0
         self._last_wpos: float | None = None
         self._last_target: float | None = None
+        self._move_start: tuple | None = None     # (time, start, target, feed) of the last move
         self._in_flight = False
         self.reconnects = 0
         self.banner = ""
@@ -216,7 +217,7 @@ class GrblTurntable:
     def _estimated_position(self) -> float | None:
         """Where an interrupted move had got to: the trapezoidal profile ($110, $120) at the time
         the port was lost (the board stops when it loses power)."""
-        if getattr(self, "_move_start", None) is None:
+        if self._move_start is None:
             return None
         t0, start, target, feed = self._move_start
         distance = abs(target - start)

@@ -111,8 +111,8 @@ class Problem:
         scale = 1.0 / self.objective_scale
         return f * scale, grad * scale, [b * scale for b in blocks]
 
-    def constraint_terms(self, delta: np.ndarray, scaled: bool = True, active_only: bool = True):
-        """Stacked constraint residuals (m,) and tangent Jacobian (m, dof)."""
+    def constraint_terms(self, delta: np.ndarray, active_only: bool = True):
+        """Stacked constraint residuals (m,) and tangent Jacobian (m, dof), scaled to order one."""
         thetas, charts = self.thetas_at(delta), self.chart_jacobians(delta)
         res, jac = [], []
         for k, (c, idx) in enumerate(self.constraints):
@@ -120,9 +120,8 @@ class Problem:
             j = np.zeros((len(r), self.dof))
             for i, b in zip(idx, blocks):
                 j[:, self.offsets[i]:self.offsets[i + 1]] += b @ charts[i]
-            if scaled:
-                w = self._row_weights(units)
-                r, j = r * w, j * w[:, None]
+            w = self._row_weights(units)
+            r, j = r * w, j * w[:, None]
             if active_only and k in self.row_mask:
                 r, j = r[self.row_mask[k]], j[self.row_mask[k]]
             res.append(r)
@@ -152,7 +151,7 @@ class Problem:
         return [k for k, r in enumerate(self.constraint_residuals()) for _ in r]
 
 
-def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float, float]:
+def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float]:
     """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares."""
     zero = np.zeros(problem.dof)
     f, g, blocks = problem.data_terms(zero, want_hessian=True)
@@ -165,7 +164,7 @@ def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float
     a = np.vstack([chol.T, np.sqrt(lam) * cj])
     b = np.r_[top_rhs, -np.sqrt(lam) * c]
     step = np.linalg.lstsq(a, b, rcond=None)[0]
-    return step, f + lam * c @ c, float(np.abs(c).max(initial=0.0))
+    return step, f + lam * c @ c
 
 
 def _penalised(problem: Problem, delta: np.ndarray, lam: float) -> float:
@@ -178,7 +177,7 @@ def _minimise_penalised(problem: Problem, lam: float, max_iter: int = 50) -> int
     """Levenberg-Marquardt on ``f + λ‖c‖²`` from the current chart; returns iterations used."""
     mu = 1e-3
     for it in range(max_iter):
-        step, e0, _ = _lm_step(problem, lam, mu)
+        step, e0 = _lm_step(problem, lam, mu)
         e1 = _penalised(problem, step, lam)
         if e1 <= e0:
             problem.recenter(step)

@@ -274,7 +274,7 @@ class GrblSimulator:
         elif byte == ord("!"):
             self._feed_hold()
         elif byte == ord("~"):
-            self._cycle_start(now)
+            self._cycle_start()
         elif byte == 0x18:
             self._soft_reset()
         elif byte == 0x85:            # jog cancel
@@ -328,7 +328,7 @@ class GrblSimulator:
         self._state.mpos += delta
         self._physical += delta * (1 - self.faults.missed_steps_fraction)
 
-    def _current_speed(self, now: float) -> float:
+    def _current_speed(self) -> float:
         return abs(self._state.speed) * 60.0
 
     def _abort_motion(self) -> None:
@@ -343,7 +343,7 @@ class GrblSimulator:
         if self._state.moves:
             self._state.hold = True
 
-    def _cycle_start(self, now: float) -> None:
+    def _cycle_start(self) -> None:
         self._state.hold = False
 
     def _soft_reset(self) -> None:
@@ -430,7 +430,7 @@ class GrblSimulator:
         if line.startswith("$J="):
             if s.alarm is not None:
                 return "error:9"
-            return self._jog(line[3:], now=time.monotonic())
+            return self._jog(line[3:])
         match = re.fullmatch(r"\$(\d+)=(-?\d*\.?\d+)", line)
         if match:
             key = int(match.group(1))
@@ -449,7 +449,7 @@ class GrblSimulator:
         s.moves.append(_Move(s.mpos + direction * travel, self.settings[25]))
         s.homing = True
 
-    def _jog(self, body: str, now: float) -> str:
+    def _jog(self, body: str) -> str:
         words = _words(body)
         if words is None or "F" not in words or "X" not in words:
             return "error:16"
@@ -527,7 +527,7 @@ class GrblSimulator:
         pos = s.mpos if int(self.settings[10]) & 1 else s.mpos - s.wco
         label = "MPos" if int(self.settings[10]) & 1 else "WPos"
         fields = [self._status_state(), f"{label}:{pos:.3f},0.000,0.000",
-                  f"FS:{self._current_speed(now):.0f},0"]
+                  f"FS:{self._current_speed():.0f},0"]
         if int(self.settings[10]) & 2:
             fields.insert(2, f"Bf:{PLANNER_BLOCKS - 1 - len(s.moves)},{RX_BUFFER_SIZE - 1 - len(self._rx)}")
         if s.reports % 10 == 1:
