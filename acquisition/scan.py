@@ -73,10 +73,12 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
             bar.set_postfix_str(f"{angle:.1f}°")
             status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
             view = devices.camera.capture_view()
-            session.write_view(index, view, angle, status.wpos)
             if devices.bench is not None:
+                # truth first: a kill between the two writes leaves a truth entry for a view
+                # that is captured again (and its entry replaced), never a view without truth
                 truth = _merge_truth(truth, devices.bench.truth([(index, view.sequences[0])]))
                 session.write_json("sim_truth.json", truth)
+            session.write_view(index, view, angle, status.wpos)
 
 
 def _merge_truth(old: dict | None, new: dict) -> dict:
