@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .primitives import Cone, Cylinder
+from .primitives import PRIMITIVES, Cone, Cylinder
 from .unit_vectors import tangent_basis
 
-__all__ = ["estimate_normals", "initial_theta", "fit_circle"]
+__all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit"]
 
 _INIT_SAMPLE = 4000  # points used for an initial estimate
 
@@ -89,3 +89,37 @@ def initial_theta(kind: str, points: np.ndarray, normals: np.ndarray | None = No
     if normals is None and kind in ("cylinder", "cone"):
         normals = estimate_normals(points)
     return _ESTIMATORS[kind](points, normals)
+
+
+def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
+              iterations: int = 6) -> np.ndarray:
+    """A fast robust fit of a small patch: the closed-form start, damped Gauss-Newton steps on the
+    geometric distances, one 3σ-MAD trim, more steps. For scoring candidate surfaces (segmentation),
+    where :class:`fitting.Model`'s full robust fit would cost too much. Frame of ``points``, mm."""
+    prim = PRIMITIVES[kind]
+    origin = points.mean(axis=0)
+    x = points - origin
+    theta = prim.canonical(initial_theta(kind, x, normals))
+    keep = np.ones(len(x), bool)
+    for stage in range(2):
+        xs, mu = x[keep], 1e-3
+        cost = float(np.sum(prim.distance(theta, xs) ** 2))
+        for _ in range(iterations):
+            basis = prim.chart_basis(theta)
+            r = prim.distance(theta, xs)
+            jac = prim.jacobian(theta, xs) @ prim.retract_jacobian(theta, basis, np.zeros(prim.dof))
+            a = jac.T @ jac
+            step = -np.linalg.solve(a + mu * np.diag(np.diag(a)) + 1e-12 * np.eye(prim.dof), jac.T @ r)
+            trial = prim.canonical(prim.retract(theta, basis, step))
+            trial_cost = float(np.sum(prim.distance(trial, xs) ** 2))
+            if trial_cost < cost:
+                theta, cost, mu = trial, trial_cost, mu / 3
+            else:
+                mu *= 10
+        if stage == 0:
+            r = prim.distance(theta, x)
+            spread = 1.4826 * np.median(np.abs(r - np.median(r)))
+            keep = np.abs(r - np.median(r)) <= 3 * max(spread, 1e-9)
+            if keep.sum() <= prim.dof + 1:
+                break
+    return prim.shifted(theta, -origin)

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from .parts import Part
 from .world import rz
 
-__all__ = ["pose_errors", "cloud_to_mesh"]
+__all__ = ["pose_errors", "cloud_to_mesh", "match_segments"]
 
 
 def _true_pose(truth: dict, angle_deg: float) -> np.ndarray:
@@ -53,3 +53,52 @@ def cloud_to_mesh(points_part: np.ndarray, part: Part, part_to_platter: np.ndarr
                         o3d.core.Tensor(part.triangles.astype(np.uint32)))
     above = points_part[points_part[:, 2] > 1.0]
     return scene.compute_distance(o3d.core.Tensor(above.astype(np.float32))).numpy()
+
+
+def match_segments(predicted: np.ndarray, predicted_kinds: list[str], truth: np.ndarray,
+                   part: Part, min_points: int = 500) -> dict:
+    """Segmentation against truth labels (both one integer per point, −1 unassigned).
+
+    A truth surface with at least ``min_points`` points is *found* by the patch holding most of
+    its points when that patch also draws most of its own points from it; *typed right* if the
+    patch's type is the designed one. Patches found for no surface are *spurious*. Returns counts,
+    the lists behind them and the mapping truth id → patch index."""
+    ids = [s["id"] for s in part.surfaces]
+    found, missed, wrong_type, mapping = [], [], [], {}
+    used = set()
+    for k, sid in enumerate(ids):
+        members = truth == k
+        if members.sum() < min_points:
+            continue
+        pred = predicted[members]
+        pred = pred[pred >= 0]
+        if len(pred) == 0:
+            missed.append(sid)
+            continue
+        values, counts = np.unique(pred, return_counts=True)
+        best = int(values[np.argmax(counts)])
+        overlap = counts.max()
+        purity = overlap / max(int((predicted == best).sum()), 1)
+        if overlap < 0.5 * members.sum() or purity < 0.5 or best in used:
+            missed.append(sid)
+            continue
+        used.add(best)
+        mapping[sid] = best
+        found.append(sid)
+        if predicted_kinds[best] != part.surfaces[k]["type"]:
+            wrong_type.append(f"{sid}: {predicted_kinds[best]} for {part.surfaces[k]['type']}")
+    spurious = [int(p) for p in range(len(predicted_kinds)) if p not in used
+                and not _belongs_to_small_truth(predicted == p, truth, ids, min_points)]
+    return {"found": found, "missed": missed, "wrong_type": wrong_type, "spurious": spurious,
+            "mapping": mapping}
+
+
+def _belongs_to_small_truth(patch: np.ndarray, truth: np.ndarray, ids, min_points) -> bool:
+    """A patch on a real designed surface below the size bar is not spurious (just unscored)."""
+    labels = truth[patch]
+    labels = labels[labels >= 0]
+    if len(labels) < 0.5 * patch.sum():
+        return False
+    values, counts = np.unique(labels, return_counts=True)
+    top = int(values[np.argmax(counts)])
+    return int((truth == top).sum()) < min_points

@@ -1,0 +1,519 @@
+"""Segmentation of an unlabelled cloud into surface patches: planes, spheres, cylinders, cones.
+
+Model-driven region growing seeded by local fits (in the spirit of Schnabel et al.'s Efficient
+RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
+
+1. Normals (given, or by PCA of neighbours), a noise estimate σ (mm) from the local PCA residuals,
+   refined by the robust RMS of the first surfaces found.
+2. Rounds: from a few seed points among the unassigned, fit each surface type to the seed's
+   neighbourhood, score each candidate by its compatible support near the seed (distance ≤ 3σ,
+   normal within ``max_normal_deg``, connected to the seed), take the simplest type within 10 %
+   of the best score; grow the best candidate over the whole graph, refit it by least squares
+   (robust, :class:`fitting.Model`) and regrow until its support is stable; choose its type by BIC
+   (:mod:`fitting.type_selection`); accept it when it holds ``min_points``.
+3. Adjacent patches of the same type that one surface explains as well are merged; ids ``S0``,
+   ``S1`` ... by decreasing size (the same cloud gives the same ids every run: the seeds come from
+   a fixed random stream). Points no patch explains (platter, fixtures, noise) keep label −1.
+
+Clouds above ``working_points`` are segmented on a fixed subsample; every point is then assigned
+to the surface of its nearest subsample neighbour if it lies within 3σ of it. Millimetres; the
+frame of the points given.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from .errors import FitError
+from .initial import estimate_normals, quick_fit
+from .model import Model
+from .primitives import PRIMITIVES
+from .type_selection import choose, fit_types
+
+__all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment",
+           "surface_normals"]
+
+_KINDS = ("plane", "sphere", "cylinder", "cone")
+_SIMPLER = {"plane": 0, "sphere": 1, "cylinder": 2, "cone": 3}
+
+
+@dataclass
+class SegmentationSettings:
+    """Knobs of :func:`segment` (mm, degrees).
+
+    noise_mm : σ of the points about their surfaces; None estimates it from the cloud.
+    distance_sigmas : a point belongs to a surface within this many σ.
+    max_normal_deg : ... and with its normal within this angle of the surface's.
+    min_points : smallest patch kept (on the working subsample).
+    neighbours : k of the k-nearest-neighbour graph.
+    seeds_per_round : seed points tried for each new surface.
+    working_points : clouds larger than this are segmented on a subsample of this size.
+    seed : the random stream of seeds (fixed: same cloud, same result).
+    """
+
+    noise_mm: float | None = None
+    distance_sigmas: float = 3.0
+    max_normal_deg: float = 25.0
+    min_points: int = 150
+    neighbours: int = 10
+    seeds_per_round: int = 12
+    working_points: int = 60_000
+    seed: int = 0
+
+
+@dataclass
+class Patch:
+    """One surface found: id, type, fitted parameter vector (input frame), member indices into
+    the input cloud, RMS distance (mm)."""
+
+    id: str
+    kind: str
+    theta: np.ndarray
+    indices: np.ndarray
+    rms: float
+
+    @property
+    def primitive(self):
+        return PRIMITIVES[self.kind].from_vector(self.theta)
+
+
+@dataclass
+class Adjacency:
+    """Two patches that meet: the number of neighbour-graph edges between them and where they
+    meet (``contact``: sample of contact points, mm; ``curve``: the analytic intersection where
+    it is a line, for two planes)."""
+
+    surfaces: tuple[str, str]
+    edges: int
+    contact: np.ndarray
+    curve: dict | None = None
+
+    def to_dict(self) -> dict:
+        out = {"surfaces": list(self.surfaces), "edges": self.edges,
+               "contact_centroid": self.contact.mean(axis=0).tolist(),
+               "contact_points": self.contact.tolist()}
+        if self.curve:
+            out["curve"] = self.curve
+        return out
+
+
+@dataclass
+class Segmentation:
+    """Labels (n,) per input point (−1 unassigned), the patches in id order, their adjacency,
+    the noise σ used (mm) and the time taken (s)."""
+
+    labels: np.ndarray
+    patches: list[Patch]
+    adjacency: list[Adjacency]
+    noise_mm: float
+    seconds: float
+    notes: list[str] = field(default_factory=list)
+
+    def patch(self, sid: str) -> Patch:
+        return next(p for p in self.patches if p.id == sid)
+
+
+def surface_normals(kind: str, theta: np.ndarray, points: np.ndarray, h: float = 1e-4) -> np.ndarray:
+    """Unit normals (n, 3) of surface ``kind``/``theta`` at (near-surface) ``points``: the
+    gradient of the signed distance, by central differences."""
+    dist = PRIMITIVES[kind].distance
+    grad = np.column_stack([(dist(theta, points + h * e) - dist(theta, points - h * e)) / (2 * h)
+                            for e in np.eye(3)])
+    return grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
+
+
+class _Graph:
+    """The working subsample: points, normals, kNN graph (CSR, symmetric) and a KD-tree."""
+
+    def __init__(self, points, normals, k):
+        self.points, self.normals = points, normals
+        self.tree = cKDTree(points)
+        dist, idx = self.tree.query(points, k=k + 1)
+        spacing = np.median(dist[:, 1])
+        self.spacing = float(spacing)
+        ok = dist[:, 1:] < 4 * spacing          # no edges across gaps (separate objects)
+        rows = np.repeat(np.arange(len(points)), k)[ok.ravel()]
+        cols = idx[:, 1:].ravel()[ok.ravel()]
+        a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
+        self.adj = (a + a.T).tocsr()
+
+    def component(self, mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """Indices of the points in ``mask`` connected (through ``mask``) to any of ``seeds``."""
+        idx = np.flatnonzero(mask)
+        if len(idx) == 0:
+            return idx
+        sub = self.adj[idx][:, idx]
+        _, comp = connected_components(sub, directed=False)
+        where = np.full(len(mask), -1)
+        where[idx] = comp
+        seed_comps = np.unique(where[seeds])
+        seed_comps = seed_comps[seed_comps >= 0]
+        if len(seed_comps) == 0:
+            return idx[:0]
+        return idx[np.isin(comp, seed_comps)]
+
+
+def _estimate_noise(points, tree, k=16) -> float:
+    """σ (mm) from the smallest PCA eigenvalue of each point's neighbourhood (median)."""
+    sample = points[:: max(1, len(points) // 5000)]
+    _, idx = tree.query(sample, k=k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)[:, 0]
+    return float(np.sqrt(np.median(lam) * k / (k - 3)))
+
+
+class _Segmenter:
+    def __init__(self, graph: _Graph, settings: SegmentationSettings, sigma: float):
+        self.g, self.s, self.sigma = graph, settings, sigma
+        self.cos_max = np.cos(np.radians(settings.max_normal_deg))
+        self.rng = np.random.default_rng(settings.seed)
+        self.free = np.ones(len(graph.points), bool)
+        self.dead_seed = np.zeros(len(graph.points), bool)
+        self.rms_found: list[float] = []
+
+    @property
+    def eps(self) -> float:
+        return self.s.distance_sigmas * self.sigma
+
+    def compatible(self, kind, theta, idx) -> np.ndarray:
+        """Boolean over ``idx``: within eps of the surface, normal within the angle."""
+        pts = self.g.points[idx]
+        with np.errstate(invalid="ignore"):
+            near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= self.eps
+            nrm = surface_normals(kind, theta, pts)
+            agree = np.abs(np.einsum("ij,ij->i", nrm, self.g.normals[idx])) >= self.cos_max
+        return near & agree
+
+    def grow(self, kind, theta, seeds) -> np.ndarray:
+        mask = np.zeros(len(self.free), bool)
+        idx = np.flatnonzero(self.free)
+        mask[idx[self.compatible(kind, theta, idx)]] = True
+        return self.g.component(mask, seeds)
+
+    def local_candidates(self, seed):
+        """(score, kind, theta) fitted to the seed's free neighbourhood, scored near the seed."""
+        _, near = self.g.tree.query(self.g.points[seed], k=min(400, len(self.free)))
+        near = near[self.free[near]]
+        if len(near) < 30:
+            return []
+        fit_idx = near[:96]
+        out = []
+        for kind in _KINDS:
+            try:
+                with np.errstate(all="ignore"):
+                    theta = quick_fit(kind, self.g.points[fit_idx], self.g.normals[fit_idx])
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+            if not np.all(np.isfinite(theta)):
+                continue
+            ok = self.compatible(kind, theta, near)
+            mask = np.zeros(len(self.free), bool)
+            mask[near[ok]] = True
+            score = len(self.g.component(mask, np.array([seed])))
+            out.append((score, kind, theta))
+        return out
+
+    def local_fit(self, kind, idx):
+        """A robust least-squares fit of ``kind`` to the points ``idx`` alone, or None."""
+        model = Model(trim_sigma=3.0)
+        try:
+            with np.errstate(all="ignore"):
+                model.add_surface("p", kind, self.g.points[idx], self.g.normals[idx])
+        except (FitError, np.linalg.LinAlgError):
+            return None
+        theta = model.surface("p").to_vector()
+        return theta if np.all(np.isfinite(theta)) else None
+
+    def refine(self, kind, theta, support, seeds):
+        """Least-squares refit on the support and regrow, until the support settles."""
+        for _ in range(5):
+            theta = self.local_fit(kind, support)
+            if theta is None:
+                return None
+            grown = self.grow(kind, theta, seeds)
+            if len(grown) == 0:
+                return None
+            changed = len(np.setxor1d(grown, support, assume_unique=True))
+            support = grown
+            if changed <= 0.01 * len(support):
+                break
+        return kind, theta, support
+
+    def kill(self, seed):
+        """A seed that found nothing: neither it nor its nearest neighbours are tried again."""
+        _, near = self.g.tree.query(self.g.points[seed], k=min(16, len(self.free)))
+        self.dead_seed[near] = True
+
+    def next_patch(self):
+        """The best surface among this round's seeds, refined, or None when none is big enough."""
+        free_seeds = np.flatnonzero(self.free & ~self.dead_seed)
+        if len(free_seeds) < self.s.min_points:
+            return None
+        seeds = self.rng.choice(free_seeds, min(self.s.seeds_per_round, len(free_seeds)), replace=False)
+        candidates = []
+        for seed in seeds:
+            local = self.local_candidates(seed)
+            if not local:
+                self.kill(seed)
+                continue
+            best = max(sc for sc, _, _ in local)
+            # the simplest type that explains nearly as much as the best
+            sc, kind, theta = min((c for c in local if c[0] >= 0.9 * best),
+                                  key=lambda c: _SIMPLER[c[1]])
+            candidates.append((sc, int(seed), kind, theta, local))
+        candidates.sort(key=lambda c: -c[0])
+        for sc, seed, kind, theta, local in candidates:
+            grown = []
+            for lsc, lkind, ltheta in local:       # every type that explains enough near the seed
+                if lsc < 0.5 * sc:
+                    continue
+                support = self.grow(lkind, ltheta, np.array([seed]))
+                if len(support) < self.s.min_points:
+                    continue
+                refined = self.refine(lkind, ltheta, support, np.array([seed]))
+                if refined is not None and len(refined[2]) >= self.s.min_points:
+                    grown.append(refined)
+            if not grown:
+                self.kill(seed)
+                continue
+            # the simplest type whose grown support is nearly the largest
+            most = max(len(g[2]) for g in grown)
+            kind, theta, support = min((g for g in grown if len(g[2]) >= 0.9 * most),
+                                       key=lambda g: _SIMPLER[g[0]])
+            return self.retype(kind, theta, support, seed=seed)
+        return "retry"
+
+    def retype(self, kind, theta, support, seed):
+        """Choose the type by BIC on the support; regrow with the winner if it changed."""
+        pts, nrm = self.g.points[support], self.g.normals[support]
+        fits = fit_types(pts, nrm)
+        best = choose(fits) if fits else kind
+        theta_best = self.local_fit(best, support) if best != kind else None
+        if theta_best is not None:
+            refined = self.refine(best, theta_best, support, np.array([seed]))
+            if refined is not None and len(refined[2]) >= 0.9 * len(support):
+                kind, theta, support = refined
+        return kind, theta, support
+
+    def accept(self, kind, theta, support):
+        self.free[support] = False
+        r = PRIMITIVES[kind].distance(theta, self.g.points[support])
+        self.rms_found.append(float(1.4826 * np.median(np.abs(r - np.median(r)))))
+        if self.s.noise_mm is None:       # refine σ from what the surfaces found so far say
+            self.sigma = max(min(self.sigma, float(np.median(self.rms_found)) * 1.2), 1e-6)
+
+    def detect(self, found: list, progress=None) -> list:
+        """Add surfaces found among the free points until rounds of seeds stop finding any."""
+        misses = 0
+        while misses < 8:
+            result = self.next_patch()
+            if result is None:
+                break
+            if result == "retry":
+                misses += 1
+                continue
+            misses = 0
+            self.accept(*result)
+            found.append(list(result))
+            if progress:
+                progress(len(found))
+        return found
+
+    def reclaim(self, found: list) -> list:
+        """Undo the greedy order's mistakes: largest first, each surface takes the compatible
+        points connected to it that smaller patches hold; a patch left below ``min_points``
+        dissolves (its points go free), the others are refitted."""
+        n = len(self.free)
+        owner = np.full(n, -1)
+        for k, (_, _, support) in enumerate(found):
+            owner[support] = k
+        size = np.array([len(f[2]) for f in found] + [0])      # index −1: free
+        everything = np.arange(n)
+        for k in np.argsort(-size[:-1], kind="stable"):
+            kind, theta, _ = found[k]
+            if not (owner == k).any():
+                continue
+            allowed = (owner == -1) | (size[owner] < size[k]) | (owner == k)
+            mask = np.zeros(n, bool)
+            mask[everything[allowed][self.compatible(kind, theta, everything[allowed])]] = True
+            owner[self.g.component(mask, np.flatnonzero(owner == k))] = k
+        kept = []
+        for k, (kind, theta, _) in enumerate(found):
+            support = np.flatnonzero(owner == k)
+            if len(support) < self.s.min_points:
+                continue
+            if len(support) != size[k]:
+                theta = self.local_fit(kind, support)
+                if theta is None:
+                    continue
+            kept.append([kind, theta, support])
+        self.free[:] = True
+        for _, _, support in kept:
+            self.free[support] = False
+        self.dead_seed[:] = False
+        return kept
+
+
+def segment(points: np.ndarray, normals: np.ndarray | None = None,
+            settings: SegmentationSettings | None = None, progress=None) -> Segmentation:
+    """Segment ``points`` (n, 3, mm) into surface patches (see the module docstring).
+
+    ``normals`` (n, 3), if given, need not be oriented. ``progress``: optional callable taking the
+    number of surfaces found so far (for a progress bar). Raises :class:`FitError` for an empty or
+    all-invalid cloud; a cloud with no surface in it (noise only) gives no patches.
+    """
+    start = time.perf_counter()
+    settings = settings or SegmentationSettings()
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise FitError(f"the cloud has shape {points.shape}, not (n, 3): one x, y, z row per point")
+    if len(points) == 0:
+        raise FitError("the cloud is empty: nothing to segment (check the file or the crop)")
+    valid = np.isfinite(points).all(axis=1)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=float)
+        valid &= np.isfinite(normals).all(axis=1) & (np.linalg.norm(normals, axis=1) > 0.5)
+    if not valid.any():
+        raise FitError(f"all {len(points)} points are NaN or infinite: the cloud holds no "
+                       "measurement (invalid depth everywhere?)")
+    notes = []
+    if not valid.all():
+        notes.append(f"{int((~valid).sum())} points with NaN/infinite coordinates or normals ignored")
+    labels = np.full(len(points), -1, np.int64)
+    usable = np.flatnonzero(valid)
+    if len(usable) < settings.min_points:
+        notes.append(f"only {len(usable)} valid points, fewer than min_points = "
+                     f"{settings.min_points}: no surface can be found")
+        return Segmentation(labels, [], [], float("nan"), time.perf_counter() - start, notes)
+    rng = np.random.default_rng(settings.seed)
+    work = usable if len(usable) <= settings.working_points else \
+        np.sort(rng.choice(usable, settings.working_points, replace=False))
+    wpts = points[work]
+    wnrm = normals[work] if normals is not None else estimate_normals(wpts, k=settings.neighbours + 6)
+    graph = _Graph(wpts, wnrm, settings.neighbours)
+    sigma = settings.noise_mm if settings.noise_mm is not None else \
+        max(_estimate_noise(wpts, graph.tree), 1e-3 * graph.spacing)
+    seg = _Segmenter(graph, settings, sigma)
+    found = seg.detect([], progress)
+    found = seg.reclaim(found)
+    found = seg.detect(found, progress)      # in the points the reclaiming freed
+    work_labels = np.full(len(work), -1)
+    for k, (_, _, support) in enumerate(found):
+        work_labels[support] = k
+    found, work_labels = _merge_patches(found, work_labels, graph, seg)
+    # order by size (stable ids), then assign the full cloud
+    order = sorted(range(len(found)), key=lambda k: (-len(found[k][2]), found[k][0]))
+    remap = np.full(len(found) + 1, -1)
+    remap[order] = np.arange(len(order))
+    work_labels = remap[work_labels]
+    found = [found[k] for k in order]
+    labels[usable] = _assign_all(points[usable], work_labels, graph, found, seg.eps)
+    patches = []
+    for k, (kind, theta, _) in enumerate(found):
+        members = np.flatnonzero(labels == k)
+        r = PRIMITIVES[kind].distance(theta, points[members])
+        patches.append(Patch(f"S{k}", kind, np.asarray(theta), members, float(np.sqrt(np.mean(r ** 2)))))
+    adjacency = _adjacency(graph, work_labels, patches)
+    return Segmentation(labels, patches, adjacency, float(seg.sigma), time.perf_counter() - start,
+                        notes)
+
+
+def _merge_patches(found, work_labels, graph, seg):
+    """Merge adjacent same-type patches that one surface fits as well as two (BIC)."""
+    merged = True
+    while merged:
+        merged = False
+        for a, b in _touching_pairs(graph, work_labels):
+            if found[a][0] != found[b][0]:
+                continue
+            kind = found[a][0]
+            union = np.concatenate([found[a][2], found[b][2]])
+            pts, nrm = graph.points[union], graph.normals[union]
+            joint = fit_types(pts, nrm, (kind,))
+            split = sum(fit_types(graph.points[found[k][2]], graph.normals[found[k][2]], (kind,))
+                        .get(kind, (np.inf,))[0] for k in (a, b))
+            if kind not in joint or joint[kind][0] > split:
+                continue
+            model = Model(trim_sigma=3.0)
+            model.add_surface("p", kind, pts, nrm)
+            theta = model.surface("p").to_vector()
+            found[a] = [kind, theta, union]
+            work_labels[found[b][2]] = a
+            found[b] = None
+            merged = True
+            break
+        if merged:
+            keep = [k for k, f in enumerate(found) if f is not None]
+            remap = np.full(len(found) + 1, -1)
+            remap[keep] = np.arange(len(keep))
+            work_labels = remap[work_labels]
+            found = [found[k] for k in keep]
+    return found, work_labels
+
+
+def _touching_pairs(graph, work_labels, min_edges=3):
+    """(a, b, edges) for label pairs joined by at least ``min_edges`` graph edges, most first."""
+    coo = graph.adj.tocoo()
+    la, lb = work_labels[coo.row], work_labels[coo.col]
+    keep = (la >= 0) & (lb >= 0) & (la < lb)
+    if not keep.any():
+        return []
+    pairs, counts = np.unique(np.column_stack([la[keep], lb[keep]]), axis=0, return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    return [(int(pairs[i, 0]), int(pairs[i, 1])) for i in order if counts[i] >= min_edges]
+
+
+def _assign_all(points, work_labels, graph, found, eps):
+    """Label of every point: its nearest working point's surface, if within eps of it."""
+    _, nearest = graph.tree.query(points, k=1)
+    labels = work_labels[nearest]
+    for k, (kind, theta, _) in enumerate(found):
+        members = np.flatnonzero(labels == k)
+        far = np.abs(PRIMITIVES[kind].distance(theta, points[members])) > eps
+        labels[members[far]] = -1
+    return labels
+
+
+def _adjacency(graph, work_labels, patches, samples=32) -> list[Adjacency]:
+    coo = graph.adj.tocoo()
+    la, lb = work_labels[coo.row], work_labels[coo.col]
+    keep = (la >= 0) & (lb >= 0) & (la < lb)
+    out = []
+    if not keep.any():
+        return out
+    pair_of_edge = np.column_stack([la[keep], lb[keep]])
+    mid = 0.5 * (graph.points[coo.row[keep]] + graph.points[coo.col[keep]])
+    pairs, inverse, counts = np.unique(pair_of_edge, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    for p, (a, b) in enumerate(pairs):
+        if counts[p] < 3:
+            continue
+        contact = mid[inverse == p]
+        contact = contact[np.linspace(0, len(contact) - 1, min(samples, len(contact))).astype(int)]
+        pa, pb = patches[a], patches[b]
+        curve = _plane_plane_line(pa.theta, pb.theta, contact) \
+            if pa.kind == pb.kind == "plane" else None
+        out.append(Adjacency((pa.id, pb.id), int(counts[p]), contact, curve))
+    return out
+
+
+def _plane_plane_line(ta, tb, contact) -> dict | None:
+    """The intersection line of two planes, clipped to the extent of their contact (mm)."""
+    na, nb = ta[:3], tb[:3]
+    direction = np.cross(na, nb)
+    norm = np.linalg.norm(direction)
+    if norm < 1e-6:
+        return None
+    direction /= norm
+    a = np.vstack([na, nb, direction])
+    centre = contact.mean(axis=0)
+    point = np.linalg.solve(a, np.array([ta[3], tb[3], direction @ centre]))
+    t = (contact - point) @ direction
+    return {"type": "line", "start": (point + t.min() * direction).tolist(),
+            "end": (point + t.max() * direction).tolist()}
