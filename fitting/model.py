@@ -46,6 +46,7 @@ class ConstraintRecord:
     residual: float = 0.0
     cost_rms: float = 0.0
     note: str | None = None
+    test: dict | None = None      # discovered relations: the statistics that admitted them
 
 
 @dataclass
@@ -85,6 +86,7 @@ class Model:
         self.seconds = 0.0
         self.last_report: SolveReport | None = None
         self._solved: Problem | None = None
+        self._covariance: tuple[Problem, np.ndarray] | None = None
 
     @classmethod
     def at_truth(cls, surfaces: dict[str, tuple[Primitive, np.ndarray]],
@@ -238,7 +240,7 @@ class Model:
             changed = [self._retrim(sid, min_change=0.005) for sid in sids]
             if not any(changed):
                 break
-        self.last_report, self._solved = report, problem
+        self.last_report, self._solved, self._covariance = report, problem, None
         residuals = problem.constraint_residuals()
         for k, record in enumerate(self.records):
             record.residual = float(np.abs(residuals[k]).max(initial=0.0))
@@ -290,10 +292,38 @@ class Model:
         return sq / max(n - (problem.dof - rank), 1)
 
     def tangent_covariance(self, sigma2: float | None = None) -> tuple[Problem, np.ndarray]:
-        """The solution's chart and its tangent covariance (σ² from the residuals by default)."""
+        """The solution's chart and its tangent covariance (σ² from the residuals by default;
+        that one is kept until the next solve)."""
+        if sigma2 is None and self._covariance is not None and self._solved is not None:
+            return self._covariance
         problem = self._solution_problem()
-        sigma2 = self.noise_variance() if sigma2 is None else sigma2
-        return problem, tangent_covariance(problem, sigma2)
+        result = problem, tangent_covariance(problem, self.noise_variance() if sigma2 is None else sigma2)
+        if sigma2 is None:
+            self._covariance = result
+        return result
+
+    def constraint_test(self, constraint: Constraint) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """A relation not (yet) in the model, at the current solution: its residual rows
+        (natural units: mm, or cosines/sines), their units, and their covariance (m, m) from the
+        parameters' covariance — what a χ² test of the relation needs."""
+        constraint = self._make(constraint)
+        problem, cov = self.tangent_covariance()
+        index = [self.surface_ids.index(sid) for sid in constraint.surfaces]
+        kinds = [problem.kinds[i] for i in index]
+        thetas = [problem.theta0[i] for i in index]
+        constraint.prepare(kinds, thetas, [problem.bases[i] for i in index])
+        r, blocks, units = constraint.evaluate(thetas)
+        charts = problem.chart_jacobians(np.zeros(problem.dof))
+        jac = np.zeros((len(r), problem.dof))
+        for i, block in zip(index, blocks):
+            jac[:, problem.offsets[i]:problem.offsets[i + 1]] += block @ charts[i]
+        return np.asarray(r, float), list(units), jac @ cov @ jac.T
+
+    def remove_constraint(self, index: int) -> ConstraintRecord:
+        """Take relation ``index`` out of the model and re-solve; returns its record."""
+        record = self.records.pop(index)
+        self.solve()
+        return record
 
     def quantity_std(self, quantity, sigma2: float | None = None) -> float:
         """Standard deviation of ``quantity(model_surfaces: dict[id, Primitive]) -> float``."""
@@ -337,6 +367,8 @@ class Model:
             entry.update(residual=rec.residual, source=c.source, cost_rms=rec.cost_rms)
             if rec.note:
                 entry["note"] = rec.note
+            if rec.test:
+                entry["test"] = rec.test
             constraints.append(entry)
         return {"units": "mm", "frame": "part", "surfaces": surfaces, "constraints": constraints,
                 "fit": {"rms": self.rms(), "solver": self.solver,

@@ -205,12 +205,8 @@ class _Segmenter:
         fit_idx = near[:96]
         out = []
         for kind in _KINDS:
-            try:
-                with np.errstate(all="ignore"):
-                    theta = quick_fit(kind, self.g.points[fit_idx], self.g.normals[fit_idx])
-            except (np.linalg.LinAlgError, ValueError):
-                continue
-            if not np.all(np.isfinite(theta)):
+            theta = self.local_fit(kind, fit_idx)
+            if theta is None:
                 continue
             ok = self.compatible(kind, theta, near)
             mask = np.zeros(len(self.free), bool)
@@ -219,15 +215,15 @@ class _Segmenter:
             out.append((score, kind, theta))
         return out
 
-    def local_fit(self, kind, idx):
-        """A robust least-squares fit of ``kind`` to the points ``idx`` alone, or None."""
-        model = Model(trim_sigma=3.0)
+    def local_fit(self, kind, idx, budget=4000):
+        """A robust fit of ``kind`` to the points ``idx`` (an even subsample of at most
+        ``budget``), or None."""
+        idx = idx[np.linspace(0, len(idx) - 1, min(budget, len(idx))).astype(int)]
         try:
             with np.errstate(all="ignore"):
-                model.add_surface("p", kind, self.g.points[idx], self.g.normals[idx])
-        except (FitError, np.linalg.LinAlgError):
+                theta = quick_fit(kind, self.g.points[idx], self.g.normals[idx])
+        except (np.linalg.LinAlgError, ValueError):
             return None
-        theta = model.surface("p").to_vector()
         return theta if np.all(np.isfinite(theta)) else None
 
     def refine(self, kind, theta, support, seeds):
@@ -311,7 +307,7 @@ class _Segmenter:
     def detect(self, found: list, progress=None) -> list:
         """Add surfaces found among the free points until rounds of seeds stop finding any."""
         misses = 0
-        while misses < 8:
+        while misses < 5:
             result = self.next_patch()
             if result is None:
                 break

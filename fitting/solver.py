@@ -332,9 +332,12 @@ def solve_exact(problem: Problem) -> SolveReport:
         # Not yet near the relations (a new constraint came in): penalty steps to get close.
         solve_penalty(problem, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7, report=report)
         _check_conflicts(problem)
-    _select_independent_rows(problem, report)
-    _slsqp(problem, report)
-    _kkt_polish(problem, report)
+    for _ in range(2):      # a second pass from where the first ended, with its rows re-chosen
+        _select_independent_rows(problem, report)
+        _slsqp(problem, report)
+        _kkt_polish(problem, report)
+        if _max_violation(problem) <= 1e3 * TOLERANCE:
+            break
     if _max_violation(problem) > 1e3 * TOLERANCE:
         raise FitError("the constrained solve did not converge to the relations "
                        f"(largest residual {_max_violation(problem):.3g}); check the constraints")

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from .parts import Part
 from .world import rz
 
-__all__ = ["pose_errors", "cloud_to_mesh", "match_segments"]
+__all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores"]
 
 
 def _true_pose(truth: dict, angle_deg: float) -> np.ndarray:
@@ -102,3 +102,53 @@ def _belongs_to_small_truth(patch: np.ndarray, truth: np.ndarray, ids, min_point
     values, counts = np.unique(labels, return_counts=True)
     top = int(values[np.argmax(counts)])
     return int((truth == top).sum()) < min_points
+
+
+def relation_residual(rtype: str, surfaces, value, primitives: dict) -> float:
+    """Largest residual row of a relation on the given primitives (id → fitting primitive)."""
+    from fitting import PRIMITIVES, make_constraint
+
+    kinds = {sid: p.kind for sid, p in primitives.items()}
+    c = make_constraint(rtype, surfaces, kinds, value)
+    thetas = [primitives[sid].to_vector() for sid in c.surfaces]
+    c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
+    return float(np.abs(c.residual(thetas)).max())
+
+
+def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Part,
+                    mapping: dict[str, str], tolerance: float = 1e-6) -> dict:
+    """Recall and precision of a model's relations against a part's designed ones.
+
+    ``mapping``: truth surface id → model surface id (from :func:`match_segments`). A designed
+    relation between found surfaces is *recalled* when it holds (to ``tolerance``) in the fitted
+    model, whether enforced directly or implied by others. A discovered relation is *correct*
+    when it holds on the true surfaces (it need not be on the designer's list: parallel faces of a
+    box that the list does not name are still parallel)."""
+    from .truth import truth_primitive
+
+    truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
+    back = {m: t for t, m in mapping.items()}
+    recalled, missed = [], []
+    for r in part.relations:
+        if not all(sid in mapping for sid in r["surfaces"]):
+            continue
+        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        ids = [mapping[sid] for sid in r["surfaces"]]
+        text = f"{r['type']}({', '.join(r['surfaces'])})"
+        try:
+            ok = relation_residual(r["type"], ids, value, model_surfaces) < tolerance
+        except ValueError:
+            ok = False
+        (recalled if ok else missed).append(text)
+    correct, wrong = [], []
+    for r in model_relations:
+        if r.get("source") != "discovered":
+            continue
+        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        text = f"{r['type']}({', '.join(r['surfaces'])})"
+        if not all(sid in back for sid in r["surfaces"]):
+            wrong.append(text + " [surface not on the part]")
+            continue
+        ok = relation_residual(r["type"], [back[sid] for sid in r["surfaces"]], value, truth) < tolerance
+        (correct if ok else wrong).append(text)
+    return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong}

@@ -1,0 +1,293 @@
+"""Relation discovery: the designer's relations found in the data, tested, then enforced.
+
+Candidates between well-supported surfaces come in four stages, each building on the ones before:
+
+1. orientation: parallel, orthogonal, or a round angle (multiples of ``angle_step_deg`` and the
+   configured values) between planes' normals and cylinders' / cones' axes;
+2. incidence: coplanar planes, coaxial axes, concentric spheres, an axis lying in a plane,
+   tangency, mirror symmetry about a third plane;
+3. equality: equal radii, equal distances between two pairs of parallel planes;
+4. dimensions: radii, cone half-angles, distances (parallel planes, plane to axis or centre,
+   parallel axes, centres) that sit on a round value (multiples of the steps, or configured).
+
+Each candidate is tested at the current constrained solution with the fitted covariance Σ:
+``χ² = cᵀ (C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
+station's systematic accuracy floor (calibration, registration) that no amount of points averages
+away; and its deviation must be within the practical tolerance. A candidate that already holds to
+1e-8 (implied by the relations before it) is not added. Accepted candidates are added one at a
+time, the most certain (smallest χ² per row) first, and each is kept only if the re-solved fit is
+not significantly worse than the linearised test predicted. Every decision is returned with its
+statistic and reason. Units: millimetres and degrees in the settings and records.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from .constraints import ANGLE_VALUED, CONSTRAINT_TYPES, Constraint
+from .errors import FitError
+from .model import Model
+
+__all__ = ["DiscoverySettings", "Decision", "discover", "STAGES"]
+
+STAGES = {
+    "orientation": ("parallel", "orthogonal", "angle"),
+    "incidence": ("coplanar", "coaxial", "concentric", "axis_in_plane", "tangent", "symmetric"),
+    "equality": ("equal_radius", "equal_distance"),
+    "dimension": ("radius", "half_angle", "distance"),
+}
+IMPLIED = 1e-8        # a relation whose residual is this small already holds
+
+
+@dataclass
+class DiscoverySettings:
+    """Knobs of :func:`discover` (mm, degrees).
+
+    angle_step_deg, angles_deg : round angles tried (multiples of the step, and these values).
+    distance_step_mm, radius_step_mm, values_mm : round lengths tried.
+    angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted whatever χ² says.
+    angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ.
+    confidence : of the χ² tests.
+    min_points : surfaces with fewer inliers take part in no candidate.
+    """
+
+    angle_step_deg: float = 15.0
+    angles_deg: tuple[float, ...] = ()
+    distance_step_mm: float = 1.0
+    radius_step_mm: float = 0.5
+    values_mm: tuple[float, ...] = ()
+    angle_tolerance_deg: float = 0.5
+    length_tolerance_mm: float = 0.1
+    angle_floor_deg: float = 0.05
+    length_floor_mm: float = 0.02
+    confidence: float = 0.999
+    min_points: int = 300
+
+
+@dataclass
+class Decision:
+    """One candidate relation and what became of it."""
+
+    type: str
+    surfaces: tuple[str, ...]
+    value: float | None               # mm, or radians for angle-valued types
+    accepted: bool
+    reason: str
+    chi2: float | None = None
+    dof: int = 0
+    deviation: float | None = None    # largest residual row, mm or degrees
+    stage: str = ""
+
+    def to_dict(self) -> dict:
+        out = {"type": self.type, "surfaces": list(self.surfaces), "stage": self.stage,
+               "accepted": self.accepted, "reason": self.reason}
+        if self.value is not None:
+            if self.type in ANGLE_VALUED:
+                out["value_deg"] = float(np.degrees(self.value))
+            else:
+                out["value"] = float(self.value)
+        if self.chi2 is not None:
+            out.update(chi2=float(self.chi2), dof=self.dof,
+                       p_value=float(chi2.sf(self.chi2, self.dof)))
+        if self.deviation is not None:
+            out["deviation"] = float(self.deviation)
+        return out
+
+
+@dataclass
+class _Test:
+    chi2: float
+    chi2_no_floor: float
+    dof: int
+    deviation_angle_deg: float
+    deviation_mm: float
+    implied: bool
+
+
+def discover(model: Model, settings: DiscoverySettings | None = None,
+             progress=None) -> list[Decision]:
+    """Find, test and add relations to ``model`` (solved, with its user constraints already in);
+    returns every decision, accepted and rejected, in the order taken. ``progress``: optional
+    callable taking the stage name."""
+    settings = settings or DiscoverySettings()
+    decisions: list[Decision] = []
+    supported = [sid for sid in model.surface_ids
+                 if int(model.inliers(sid).sum()) >= settings.min_points]
+    for stage, types in STAGES.items():
+        if progress:
+            progress(stage)
+        candidates = []
+        for constraint in _candidates(model, supported, types, settings):
+            if _already(model, constraint):
+                continue
+            try:
+                test = _test(model, constraint, settings)
+            except FitError:
+                continue
+            candidates.append((test.chi2 / max(test.dof, 1), constraint))
+        candidates.sort(key=lambda c: c[0])
+        for _, constraint in candidates:
+            decisions.append(_decide(model, constraint, settings, stage))
+    return decisions
+
+
+def _already(model: Model, c: Constraint) -> bool:
+    """The same type on the same surfaces is in the model (user constraints always win)."""
+    return any(r.constraint.type == c.type and set(r.constraint.surfaces) == set(c.surfaces)
+               for r in model.records)
+
+
+def _decide(model: Model, constraint: Constraint, s: DiscoverySettings, stage: str) -> Decision:
+    def decision(accepted, reason, test=None):
+        return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
+                        None if test is None else test.chi2, 0 if test is None else test.dof,
+                        None if test is None else max(test.deviation_angle_deg, test.deviation_mm),
+                        stage)
+
+    test = _test(model, constraint, s)       # at the current solution (earlier additions moved it)
+    if test.implied:
+        return decision(False, "implied by the relations already enforced", test)
+    limit = chi2.ppf(s.confidence, test.dof)
+    if test.chi2 > limit:
+        return decision(False, f"χ² = {test.chi2:.3g} above the {100 * s.confidence:g} % "
+                               f"quantile {limit:.3g} ({test.dof} rows)", test)
+    if test.deviation_angle_deg > s.angle_tolerance_deg:
+        return decision(False, f"off by {test.deviation_angle_deg:.3g}°, more than the tolerance "
+                               f"{s.angle_tolerance_deg:g}°", test)
+    if test.deviation_mm > s.length_tolerance_mm:
+        return decision(False, f"off by {test.deviation_mm:.3g} mm, more than the tolerance "
+                               f"{s.length_tolerance_mm:g} mm", test)
+    sigma2 = model.noise_variance()
+    rss_before = _rss(model)
+    try:
+        record = model.add_constraint(Constraint(constraint.type, constraint.surfaces,
+                                                 constraint.value, "discovered"))
+    except FitError as error:
+        return decision(False, f"not enforceable with the relations before it: {error}", test)
+    increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
+    allowed = limit + 2.0 * test.chi2_no_floor
+    if increase > allowed:
+        model.remove_constraint(len(model.records) - 1)
+        return decision(False, f"the fit got worse by {increase:.3g} σ² (the test allowed "
+                               f"{allowed:.3g})", test)
+    record.test = {"chi2": test.chi2, "dof": test.dof, "p_value": float(chi2.sf(test.chi2, test.dof)),
+                   "fit_increase_sigma2": float(increase), "stage": stage}
+    return decision(True, "consistent with the data", test)
+
+
+def _rss(model: Model) -> float:
+    return sum(float(np.sum(model.residuals(sid)[model.inliers(sid)] ** 2)) for sid in model.surface_ids)
+
+
+def _test(model: Model, constraint: Constraint, s: DiscoverySettings) -> _Test:
+    r, units, cov = model.constraint_test(constraint)
+    angle = np.array([u == "angle" for u in units])
+    floor = np.where(angle, np.radians(s.angle_floor_deg), s.length_floor_mm) ** 2
+    cov = 0.5 * (cov + cov.T)
+    stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
+    bare = float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r)
+    dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))
+    dev_mm = float(np.abs(r[~angle]).max(initial=0.0))
+    return _Test(stat, bare, len(r), dev_angle, dev_mm, bool(np.abs(r).max(initial=0.0) < IMPLIED))
+
+
+# --- candidates -----------------------------------------------------------------------------
+def _candidates(model: Model, sids: list[str], types: tuple[str, ...], s: DiscoverySettings):
+    kinds = {sid: model.kind(sid) for sid in sids}
+    surfaces = {sid: model.surface(sid) for sid in sids}
+    for rtype in types:
+        signatures, needs_value = CONSTRAINT_TYPES[rtype]
+        arity = len(next(iter(signatures)))
+        for combo in _combinations(sids, arity, rtype):
+            sig = tuple(kinds[c] for c in combo)
+            if sig not in signatures and not (arity == 2 and sig[::-1] in signatures):
+                continue
+            if arity == 2 and sig not in signatures:
+                combo = combo[::-1]
+            if not needs_value:
+                yield Constraint(rtype, combo)
+                continue
+            value = _round_value(rtype, [surfaces[c] for c in combo], s)
+            if value is not None:
+                yield Constraint(rtype, combo, value)
+
+
+def _combinations(sids, arity, rtype):
+    if rtype == "symmetric":              # (a, b, mirror): a, b unordered, the mirror any third
+        for a, b in itertools.combinations(sids, 2):
+            for m in sids:
+                if m not in (a, b):
+                    yield (a, b, m)
+    elif rtype == "equal_distance":       # two disjoint pairs, each unordered, pairs unordered
+        pairs = list(itertools.combinations(sids, 2))
+        for p, q in itertools.combinations(pairs, 2):
+            if not set(p) & set(q):
+                yield p + q
+    else:
+        yield from itertools.combinations(sids, arity)
+
+
+def _round_value(rtype: str, prims, s: DiscoverySettings) -> float | None:
+    """The round value the measured quantity sits near (mm, or radians), or None."""
+    if rtype == "angle":
+        u, v = (np.asarray(_direction(p)) for p in prims)
+        measured = np.degrees(np.arccos(np.clip(abs(u @ v), 0.0, 1.0)))
+        value = _nearest(measured, s.angle_step_deg, s.angles_deg)
+        if value is None or not 0.0 < value < 90.0 or abs(value - measured) > s.angle_tolerance_deg:
+            return None
+        return float(np.radians(value))
+    if rtype == "half_angle":
+        measured = np.degrees(prims[0].half_angle)
+        value = _nearest(measured, s.angle_step_deg, s.angles_deg)
+        if value is None or abs(value - measured) > s.angle_tolerance_deg or value <= 0:
+            return None
+        return float(np.radians(value))
+    measured = prims[0].radius if rtype == "radius" else _distance(*prims)
+    if measured is None:
+        return None
+    value = _nearest(measured, s.radius_step_mm if rtype == "radius" else s.distance_step_mm,
+                     s.values_mm)
+    if value is None or value <= 0 or abs(value - measured) > s.length_tolerance_mm:
+        return None
+    return float(value)
+
+
+def _nearest(measured: float, step: float, values) -> float | None:
+    options = list(values)
+    if step > 0:
+        options.append(step * round(measured / step))
+    return min(options, key=lambda v: abs(v - measured)) if options else None
+
+
+def _direction(p):
+    return p.normal if p.kind == "plane" else p.axis_direction
+
+
+def _distance(a, b, max_angle_deg: float = 2.0) -> float | None:
+    """The distance the ``distance`` relation measures between two fitted surfaces (mm), or None
+    where it is not defined (planes, or plane and axis, or axes, that are not parallel)."""
+    parallel = np.cos(np.radians(max_angle_deg))
+    if a.kind != "sphere" and b.kind != "sphere":
+        cos = abs(np.asarray(_direction(a)) @ np.asarray(_direction(b)))
+        if (a.kind == "plane") != (b.kind == "plane"):      # plane and axis: axis ∥ plane
+            if cos > np.sin(np.radians(max_angle_deg)):
+                return None
+        elif cos < parallel:
+            return None
+    if a.kind == "plane" and b.kind == "plane":
+        n1, n2 = np.asarray(a.normal), np.asarray(b.normal)
+        return float(abs(a.d - np.sign(n1 @ n2) * b.d))
+    if a.kind == "plane":
+        point = b.center if b.kind == "sphere" else b.axis_point
+        return float(abs(np.asarray(a.normal) @ np.asarray(point) - a.d))
+    if a.kind == "sphere" and b.kind == "sphere":
+        return float(np.linalg.norm(np.asarray(a.center) - np.asarray(b.center)))
+    if a.kind == "cylinder" and b.kind == "cylinder":
+        u = np.asarray(a.axis_direction)
+        w = np.asarray(b.axis_point) - np.asarray(a.axis_point)
+        return float(np.linalg.norm(w - (w @ u) * u))
+    return None

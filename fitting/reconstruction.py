@@ -1,0 +1,105 @@
+"""From a cloud to a constrained model: segmentation (unless labels are given), a type per
+patch, the user's relations, then relation discovery — the whole of ``scan2model fit``.
+Millimetres, the frame of the points."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .discovery import Decision, DiscoverySettings, discover
+from .errors import FitError
+from .model import Model
+from .segmentation import Segmentation, SegmentationSettings, segment
+from .type_selection import select_type
+
+__all__ = ["Reconstruction", "reconstruct"]
+
+
+@dataclass
+class Reconstruction:
+    """The model, the segmentation behind it (None when labels were given), every discovery
+    decision, and the seconds each stage took."""
+
+    model: Model
+    labels: np.ndarray
+    segmentation: Segmentation | None
+    decisions: list[Decision] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """model.json: DESIGN.md's structure plus ``discovery`` (every candidate and why) and,
+        after segmentation, ``adjacency`` and ``segmentation`` details."""
+        out = self.model.to_dict(seconds=sum(self.seconds.values()))
+        out["fit"]["stage_seconds"] = self.seconds
+        out["discovery"] = [d.to_dict() for d in self.decisions]
+        if self.segmentation is not None:
+            seg = self.segmentation
+            out["adjacency"] = [a.to_dict() for a in seg.adjacency]
+            out["segmentation"] = {"noise_mm": seg.noise_mm, "seconds": seg.seconds,
+                                   "unassigned_points": int((self.labels < 0).sum()),
+                                   "notes": seg.notes}
+        return out
+
+
+def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
+                labels: np.ndarray | None = None, surface_types: dict[str, str] | None = None,
+                constraints: list[dict] | None = None, discover_relations: bool = True,
+                segmentation: SegmentationSettings | None = None,
+                discovery: DiscoverySettings | None = None, solver: str = "slsqp",
+                progress=None) -> Reconstruction:
+    """Fit ``points`` (n, 3, mm). ``labels`` (one int per point, −1 unassigned) name surface
+    ``S<k>``; without them the cloud is segmented. ``constraints``: dicts with ``type``,
+    ``surfaces``, ``value`` (mm or radians), always enforced; discovery adds to them.
+    ``progress``: optional callable taking a stage description."""
+    seconds = {}
+    start = time.perf_counter()
+    seg = None
+    if labels is None:
+        if progress:
+            progress("segmenting")
+        seg = segment(points, normals, segmentation)
+        labels = seg.labels
+        if not seg.patches:
+            raise FitError("no surface found in the cloud: " + ("; ".join(seg.notes) or
+                           "it holds no plane, sphere, cylinder or cone patch of "
+                           f"{(segmentation or SegmentationSettings()).min_points} points or more "
+                           "(noise only?)"))
+    seconds["segmentation"] = time.perf_counter() - start
+    surface_types = dict(surface_types or {})
+    known = {p.id: p.kind for p in seg.patches} if seg else {}
+    ids = [int(k) for k in np.unique(labels) if k >= 0]
+    if not ids:
+        raise FitError("no point has a label ≥ 0: nothing to fit (label −1 means unassigned)")
+    named = {f"S{k}" for k in ids}
+    for sid in surface_types:
+        if sid not in named:
+            raise FitError(f"the constraint file types surface {sid}, but there is no surface "
+                           f"{sid}; surfaces: {', '.join(sorted(named, key=lambda x: int(x[1:])))}")
+    start = time.perf_counter()
+    model = Model(solver=solver)
+    for k in ids:
+        sid = f"S{k}"
+        mask = labels == k
+        pts = points[mask]
+        nrm = None if normals is None else normals[mask]
+        if progress:
+            progress(f"fitting {sid}")
+        kind = surface_types.get(sid) or known.get(sid) or select_type(pts, nrm)
+        model.add_surface(sid, kind, pts, nrm)
+    for c in constraints or []:
+        if progress:
+            progress(f"enforcing {c['type']}({', '.join(c['surfaces'])})")
+        model.add_constraint(c["type"], c["surfaces"], c.get("value"))
+    if not constraints:
+        model.solve()
+    seconds["fit"] = time.perf_counter() - start
+    decisions = []
+    if discover_relations:
+        start = time.perf_counter()
+        decisions = discover(model, discovery,
+                             progress=(lambda stage: progress(f"discovery: {stage}")) if progress else None)
+        seconds["discovery"] = time.perf_counter() - start
+    return Reconstruction(model, labels, seg, decisions, seconds)
