@@ -11,9 +11,13 @@ Candidates between well-supported surfaces come in four stages, each building on
    parallel axes, centres) that sit on a round value (multiples of the steps, or configured).
 
 Each candidate is tested at the current constrained solution with the fitted covariance Σ:
-``χ² = cᵀ (C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
+``χ² = cᵀ (κ² C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
 station's systematic accuracy floor (calibration, registration) that no amount of points averages
-away; and its deviation must be within the practical tolerance. A candidate that already holds to
+away, and κ² inflates Σ for noise that is not independent from point to point (a stereo camera's
+disparity noise is correlated over pixels; Σ assumes independence): κ² is measured on the
+residuals themselves as ``Σ_g n_g·r̄_g² / Σ r²`` over cells of ``correlation_cell_mm`` (1 for
+independent noise, the effective number of points per independent sample otherwise). The
+deviation must also be within the practical tolerance. A candidate that already holds to
 1e-8 (implied by the relations before it) is not added. Accepted candidates are added one at a
 time, the most certain (smallest χ² per row) first, and each is kept only if the re-solved fit is
 not significantly worse than the linearised test predicted. Every decision is returned with its
@@ -51,6 +55,7 @@ class DiscoverySettings:
     distance_step_mm, radius_step_mm, values_mm : round lengths tried.
     angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted whatever χ² says.
     angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ.
+    correlation_cell_mm : cell size over which noise correlation is measured (κ²).
     confidence : of the χ² tests.
     min_points : surfaces with fewer inliers take part in no candidate.
     """
@@ -60,12 +65,13 @@ class DiscoverySettings:
     distance_step_mm: float = 1.0
     radius_step_mm: float = 0.5
     values_mm: tuple[float, ...] = ()
-    angle_tolerance_deg: float = 0.5
+    angle_tolerance_deg: float = 1.0
     length_tolerance_mm: float = 0.1
-    angle_floor_deg: float = 0.05
-    length_floor_mm: float = 0.02
+    angle_floor_deg: float = 0.2
+    length_floor_mm: float = 0.05
     confidence: float = 0.999
     min_points: int = 300
+    correlation_cell_mm: float = 2.0
 
 
 @dataclass
@@ -117,6 +123,7 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
     decisions: list[Decision] = []
     supported = [sid for sid in model.surface_ids
                  if int(model.inliers(sid).sum()) >= settings.min_points]
+    settings = _with_inflation(model, supported, settings)
     for stage, types in STAGES.items():
         if progress:
             progress(stage)
@@ -133,6 +140,27 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
         for _, constraint in candidates:
             decisions.append(_decide(model, constraint, settings, stage))
     return decisions
+
+
+@dataclass
+class _Settings(DiscoverySettings):
+    inflation: float = 1.0
+
+
+def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
+    """The settings with κ², measured on the residuals (see the module docstring)."""
+    num = den = 0.0
+    for sid in sids:
+        keep = model.inliers(sid)
+        r = model.residuals(sid)[keep]
+        cells = np.floor(model.points(sid)[keep] / s.correlation_cell_mm).astype(np.int64)
+        _, group, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+        sums = np.bincount(group.ravel(), weights=r)
+        num += float(np.sum(sums ** 2 / counts))
+        den += float(r @ r)
+    kappa2 = max(num / den, 1.0) if den > 0 else 1.0
+    return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
+                     inflation=kappa2)
 
 
 def _already(model: Model, c: Constraint) -> bool:
@@ -187,7 +215,7 @@ def _test(model: Model, constraint: Constraint, s: DiscoverySettings) -> _Test:
     r, units, cov = model.constraint_test(constraint)
     angle = np.array([u == "angle" for u in units])
     floor = np.where(angle, np.radians(s.angle_floor_deg), s.length_floor_mm) ** 2
-    cov = 0.5 * (cov + cov.T)
+    cov = 0.5 * (cov + cov.T) * getattr(s, "inflation", 1.0)
     stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
     bare = float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r)
     dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))

@@ -265,6 +265,10 @@ class Model:
         s = self._surfaces[sid]
         return s.kind.distance(s.theta, s.points)
 
+    def points(self, sid: str) -> np.ndarray:
+        """The surface's points (n, 3, mm) in the frame of the input."""
+        return self._surfaces[sid].points + self.origin
+
     def inliers(self, sid: str) -> np.ndarray:
         return self._surfaces[sid].inliers.copy()
 

@@ -175,25 +175,36 @@ class _Segmenter:
         self.rng = np.random.default_rng(settings.seed)
         self.free = np.ones(len(graph.points), bool)
         self.dead_seed = np.zeros(len(graph.points), bool)
-        self.rms_found: list[float] = []
 
     @property
     def eps(self) -> float:
         return self.s.distance_sigmas * self.sigma
 
-    def compatible(self, kind, theta, idx) -> np.ndarray:
-        """Boolean over ``idx``: within eps of the surface, normal within the angle."""
+    def band(self, kind, theta, support) -> float:
+        """The surface's own inlier band (mm): ``distance_sigmas`` × the robust spread of its
+        residuals, kept within [0.5, 1.5] × the cloud's σ (noise differs between surfaces: one
+        seen square-on by many views is measured better than one seen at a slant); None when
+        the spread exceeds 1.5σ (points that no surface of this type explains)."""
+        r = PRIMITIVES[kind].distance(theta, self.g.points[support])
+        spread = 1.4826 * np.median(np.abs(r - np.median(r)))
+        if spread > 1.5 * self.sigma:     # not a surface of the part: edge and corner debris
+            return None
+        return self.s.distance_sigmas * float(np.clip(spread, 0.5 * self.sigma, 1.5 * self.sigma))
+
+    def compatible(self, kind, theta, idx, eps=None) -> np.ndarray:
+        """Boolean over ``idx``: within ``eps`` (default 3σ) of the surface, normal within the angle."""
         pts = self.g.points[idx]
+        eps = self.eps if eps is None else eps
         with np.errstate(invalid="ignore"):
-            near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= self.eps
+            near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
             nrm = surface_normals(kind, theta, pts)
             agree = np.abs(np.einsum("ij,ij->i", nrm, self.g.normals[idx])) >= self.cos_max
         return near & agree
 
-    def grow(self, kind, theta, seeds) -> np.ndarray:
+    def grow(self, kind, theta, seeds, eps=None) -> np.ndarray:
         mask = np.zeros(len(self.free), bool)
         idx = np.flatnonzero(self.free)
-        mask[idx[self.compatible(kind, theta, idx)]] = True
+        mask[idx[self.compatible(kind, theta, idx, eps)]] = True
         return self.g.component(mask, seeds)
 
     def local_candidates(self, seed):
@@ -232,14 +243,17 @@ class _Segmenter:
             theta = self.local_fit(kind, support)
             if theta is None:
                 return None
-            grown = self.grow(kind, theta, seeds)
+            eps = self.band(kind, theta, support)
+            if eps is None:
+                return None
+            grown = self.grow(kind, theta, seeds, eps)
             if len(grown) == 0:
                 return None
             changed = len(np.setxor1d(grown, support, assume_unique=True))
             support = grown
             if changed <= 0.01 * len(support):
                 break
-        return kind, theta, support
+        return kind, theta, support, eps
 
     def kill(self, seed):
         """A seed that found nothing: neither it nor its nearest neighbours are tried again."""
@@ -280,12 +294,11 @@ class _Segmenter:
                 continue
             # the simplest type whose grown support is nearly the largest
             most = max(len(g[2]) for g in grown)
-            kind, theta, support = min((g for g in grown if len(g[2]) >= 0.9 * most),
-                                       key=lambda g: _SIMPLER[g[0]])
-            return self.retype(kind, theta, support, seed=seed)
+            best = min((g for g in grown if len(g[2]) >= 0.9 * most), key=lambda g: _SIMPLER[g[0]])
+            return self.retype(*best, seed=seed)
         return "retry"
 
-    def retype(self, kind, theta, support, seed):
+    def retype(self, kind, theta, support, eps, seed):
         """Choose the type by BIC on the support; regrow with the winner if it changed."""
         pts, nrm = self.g.points[support], self.g.normals[support]
         fits = fit_types(pts, nrm)
@@ -294,15 +307,11 @@ class _Segmenter:
         if theta_best is not None:
             refined = self.refine(best, theta_best, support, np.array([seed]))
             if refined is not None and len(refined[2]) >= 0.9 * len(support):
-                kind, theta, support = refined
-        return kind, theta, support
+                kind, theta, support, eps = refined
+        return kind, theta, support, eps
 
-    def accept(self, kind, theta, support):
+    def accept(self, kind, theta, support, eps):
         self.free[support] = False
-        r = PRIMITIVES[kind].distance(theta, self.g.points[support])
-        self.rms_found.append(float(1.4826 * np.median(np.abs(r - np.median(r)))))
-        if self.s.noise_mm is None:       # refine σ from what the surfaces found so far say
-            self.sigma = max(min(self.sigma, float(np.median(self.rms_found)) * 1.2), 1e-6)
 
     def detect(self, found: list, progress=None) -> list:
         """Add surfaces found among the free points until rounds of seeds stop finding any."""
@@ -327,20 +336,20 @@ class _Segmenter:
         dissolves (its points go free), the others are refitted."""
         n = len(self.free)
         owner = np.full(n, -1)
-        for k, (_, _, support) in enumerate(found):
+        for k, (_, _, support, _) in enumerate(found):
             owner[support] = k
         size = np.array([len(f[2]) for f in found] + [0])      # index −1: free
         everything = np.arange(n)
         for k in np.argsort(-size[:-1], kind="stable"):
-            kind, theta, _ = found[k]
+            kind, theta, _, eps = found[k]
             if not (owner == k).any():
                 continue
             allowed = (owner == -1) | (size[owner] < size[k]) | (owner == k)
             mask = np.zeros(n, bool)
-            mask[everything[allowed][self.compatible(kind, theta, everything[allowed])]] = True
+            mask[everything[allowed][self.compatible(kind, theta, everything[allowed], eps)]] = True
             owner[self.g.component(mask, np.flatnonzero(owner == k))] = k
         kept = []
-        for k, (kind, theta, _) in enumerate(found):
+        for k, (kind, theta, _, eps) in enumerate(found):
             support = np.flatnonzero(owner == k)
             if len(support) < self.s.min_points:
                 continue
@@ -348,9 +357,9 @@ class _Segmenter:
                 theta = self.local_fit(kind, support)
                 if theta is None:
                     continue
-            kept.append([kind, theta, support])
+            kept.append([kind, theta, support, eps])
         self.free[:] = True
-        for _, _, support in kept:
+        for _, _, support, _ in kept:
             self.free[support] = False
         self.dead_seed[:] = False
         return kept
@@ -400,7 +409,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     found = seg.reclaim(found)
     found = seg.detect(found, progress)      # in the points the reclaiming freed
     work_labels = np.full(len(work), -1)
-    for k, (_, _, support) in enumerate(found):
+    for k, (_, _, support, _) in enumerate(found):
         work_labels[support] = k
     found, work_labels = _merge_patches(found, work_labels, graph, seg)
     # order by size (stable ids), then assign the full cloud
@@ -409,9 +418,9 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     remap[order] = np.arange(len(order))
     work_labels = remap[work_labels]
     found = [found[k] for k in order]
-    labels[usable] = _assign_all(points[usable], work_labels, graph, found, seg.eps)
+    labels[usable] = _assign_all(points[usable], work_labels, graph, found)
     patches = []
-    for k, (kind, theta, _) in enumerate(found):
+    for k, (kind, theta, _, _) in enumerate(found):
         members = np.flatnonzero(labels == k)
         r = PRIMITIVES[kind].distance(theta, points[members])
         patches.append(Patch(f"S{k}", kind, np.asarray(theta), members, float(np.sqrt(np.mean(r ** 2)))))
@@ -439,7 +448,7 @@ def _merge_patches(found, work_labels, graph, seg):
             model = Model(trim_sigma=3.0)
             model.add_surface("p", kind, pts, nrm)
             theta = model.surface("p").to_vector()
-            found[a] = [kind, theta, union]
+            found[a] = [kind, theta, union, max(found[a][3], found[b][3])]
             work_labels[found[b][2]] = a
             found[b] = None
             merged = True
@@ -465,11 +474,11 @@ def _touching_pairs(graph, work_labels, min_edges=3):
     return [(int(pairs[i, 0]), int(pairs[i, 1])) for i in order if counts[i] >= min_edges]
 
 
-def _assign_all(points, work_labels, graph, found, eps):
-    """Label of every point: its nearest working point's surface, if within eps of it."""
+def _assign_all(points, work_labels, graph, found):
+    """Label of every point: its nearest working point's surface, if within its band."""
     _, nearest = graph.tree.query(points, k=1)
     labels = work_labels[nearest]
-    for k, (kind, theta, _) in enumerate(found):
+    for k, (kind, theta, _, eps) in enumerate(found):
         members = np.flatnonzero(labels == k)
         far = np.abs(PRIMITIVES[kind].distance(theta, points[members])) > eps
         labels[members[far]] = -1
