@@ -1,73 +1,50 @@
-"""``scan2model fit``: a labelled cloud and a constraint file in, model.json out."""
+"""``scan2model fit``: a cloud (labelled or not) and an optional constraint file in, model.json
+out. Unlabelled clouds are segmented; relations are discovered unless ``--no-discover``."""
 
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
-from fitting import FitError, Model
-from fitting.type_selection import select_type
+from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels
+from .session import atomic_write
 
-__all__ = ["fit_cloud", "run_fit"]
-
-
-def fit_cloud(points: np.ndarray, labels: np.ndarray, normals: np.ndarray | None = None,
-              surface_types: dict[str, str] | None = None, constraints: list[dict] | None = None,
-              solver: str = "slsqp", progress: bool = True) -> Model:
-    """Fit surface ``S<k>`` to the points labelled k (−1: unassigned), then add the constraints
-    one at a time (each re-solved warm). Types not given in ``surface_types`` are chosen by BIC.
-    """
-    surface_types = dict(surface_types or {})
-    ids = [int(k) for k in np.unique(labels) if k >= 0]
-    if not ids:
-        raise FitError("no point has a label ≥ 0: nothing to fit (label −1 means unassigned)")
-    named = {f"S{k}" for k in ids}
-    for sid in surface_types:
-        if sid not in named:
-            raise FitError(f"the constraint file types surface {sid}, but no point is labelled "
-                           f"{sid[1:]}; labelled surfaces: {', '.join(sorted(named))}")
-    model = Model(solver=solver)
-    for k in tqdm(ids, desc="surfaces", unit="surface", disable=not progress):
-        sid = f"S{k}"
-        mask = labels == k
-        pts = points[mask]
-        nrm = None if normals is None else normals[mask]
-        kind = surface_types.get(sid) or select_type(pts, nrm)
-        model.add_surface(sid, kind, pts, nrm)
-    for c in tqdm(constraints or [], desc="constraints", unit="relation", disable=not progress):
-        model.add_constraint(c["type"], c["surfaces"], c["value"])
-    if not constraints:
-        model.solve()
-    return model
+__all__ = ["run_fit"]
 
 
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
-            units: str = "mm", solver: str = "slsqp", discover: bool = True) -> dict:
-    """The ``fit`` command: read, fit, write model.json; returns the model dict.
+            units: str = "mm", solver: str = "slsqp", discover: bool = True,
+            progress: bool = True) -> dict:
+    """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
-    ``discover`` (``--no-discover`` sets it False) is accepted so that scripts keep working when
-    relation discovery arrives with segmentation; until then only the given relations are used.
-    """
+    Labels come from ``labels`` (.npy), else from the PLY's ``label`` property when any point
+    carries one (≥ 0), else the cloud is segmented."""
     data = read_cloud(cloud, units)
     if labels is not None:
         point_labels = read_labels(labels, len(data.points))
-    elif data.labels is not None:
+    elif data.labels is not None and (data.labels >= 0).any():
         point_labels = data.labels
     else:
-        raise FitError(f"{cloud} has no per-point labels: give --labels FILE.npy (one integer "
-                       "per point, −1 unassigned) or a PLY with a 'label' property")
+        point_labels = None
     spec = read_constraint_file(constraints) if constraints else None
-    start = time.perf_counter()
-    model = fit_cloud(data.points, point_labels, data.normals,
-                      spec.surface_types if spec else None, spec.constraints if spec else None,
-                      solver=solver)
-    result = model.to_dict(seconds=time.perf_counter() - start)
+    bar = tqdm(desc="fit", bar_format="{desc}: {postfix}", disable=not progress)
+    try:
+        result = reconstruct(data.points, data.normals, point_labels,
+                             spec.surface_types if spec else None,
+                             spec.constraints if spec else None, discover_relations=discover,
+                             solver=solver, progress=lambda stage: bar.set_postfix_str(stage))
+    finally:
+        bar.close()
+    return write_model(result, out)
+
+
+def write_model(result: Reconstruction, out: str | Path) -> dict:
+    """Write model.json atomically (temp file + rename); returns the dict."""
+    model = result.to_dict()
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    Path(out).write_text(json.dumps(result, indent=2))
-    return result
+    atomic_write(Path(out), json.dumps(model, indent=2).encode())
+    return model

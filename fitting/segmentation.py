@@ -22,6 +22,7 @@ frame of the points given.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -40,6 +41,7 @@ __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segmen
            "surface_normals"]
 
 _KINDS = ("plane", "sphere", "cylinder", "cone")
+MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
 _SIMPLER = {"plane": 0, "sphere": 1, "cylinder": 2, "cone": 3}
 
 
@@ -85,9 +87,9 @@ class Patch:
 
 @dataclass
 class Adjacency:
-    """Two patches that meet: the number of neighbour-graph edges between them and where they
-    meet (``contact``: sample of contact points, mm; ``curve``: the analytic intersection where
-    it is a line, for two planes)."""
+    """Two patches that meet: how many of the first one's points lie within a few point spacings
+    of the second (``edges``), and where they meet (``contact``: sample of contact points along
+    the seam, mm; ``curve``: the analytic intersection where it is a line, for two planes)."""
 
     surfaces: tuple[str, str]
     edges: int
@@ -135,9 +137,9 @@ class _Graph:
         self.points, self.normals = points, normals
         self.tree = cKDTree(points)
         dist, idx = self.tree.query(points, k=k + 1)
-        spacing = np.median(dist[:, 1])
-        self.spacing = float(spacing)
-        ok = dist[:, 1:] < 4 * spacing          # no edges across gaps (separate objects)
+        reach = float(np.median(dist[:, -1]))   # the k-th neighbour: robust to duplicate points
+        self.spacing, self.reach = float(np.median(dist[:, 1])), reach
+        ok = dist[:, 1:] < 2.5 * reach          # no edges across gaps (separate objects)
         rows = np.repeat(np.arange(len(points)), k)[ok.ravel()]
         cols = idx[:, 1:].ravel()[ok.ravel()]
         a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
@@ -159,13 +161,15 @@ class _Graph:
         return idx[np.isin(comp, seed_comps)]
 
 
-def _estimate_noise(points, tree, k=16) -> float:
-    """σ (mm) from the smallest PCA eigenvalue of each point's neighbourhood (median)."""
+def _estimate_noise(points, tree, k=16) -> tuple[float, float]:
+    """σ (mm) from the smallest PCA eigenvalue of each point's neighbourhood, and the surface
+    variation λ₀/(λ₀+λ₁+λ₂) (0 on a surface, 1/3 for a volume of noise); medians."""
     sample = points[:: max(1, len(points) // 5000)]
     _, idx = tree.query(sample, k=k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)[:, 0]
-    return float(np.sqrt(np.median(lam) * k / (k - 3)))
+    lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)
+    variation = lam[:, 0] / np.maximum(lam.sum(axis=1), 1e-300)
+    return float(np.sqrt(np.median(lam[:, 0]) * k / (k - 3))), float(np.median(variation))
 
 
 class _Segmenter:
@@ -402,8 +406,12 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     wpts = points[work]
     wnrm = normals[work] if normals is not None else estimate_normals(wpts, k=settings.neighbours + 6)
     graph = _Graph(wpts, wnrm, settings.neighbours)
-    sigma = settings.noise_mm if settings.noise_mm is not None else \
-        max(_estimate_noise(wpts, graph.tree), 1e-3 * graph.spacing)
+    sigma, variation = _estimate_noise(wpts, graph.tree)
+    sigma = settings.noise_mm if settings.noise_mm is not None else max(sigma, 1e-6)
+    if variation > MAX_SURFACE_VARIATION:
+        notes.append(f"the points do not lie on surfaces (local surface variation "
+                     f"{variation:.2f}, a surface gives < {MAX_SURFACE_VARIATION}): noise only?")
+        return Segmentation(labels, [], [], sigma, time.perf_counter() - start, notes)
     seg = _Segmenter(graph, settings, sigma)
     found = seg.detect([], progress)
     found = seg.reclaim(found)
@@ -486,25 +494,26 @@ def _assign_all(points, work_labels, graph, found):
 
 
 def _adjacency(graph, work_labels, patches, samples=32) -> list[Adjacency]:
-    coo = graph.adj.tocoo()
-    la, lb = work_labels[coo.row], work_labels[coo.col]
-    keep = (la >= 0) & (lb >= 0) & (la < lb)
+    """Pairs of patches that come within a few point spacings of each other (the band of
+    unassigned points along a sharp edge included), with where they meet."""
+    reach = 3.0 * graph.reach
+    members = [np.flatnonzero(work_labels == k) for k in range(len(patches))]
+    trees = [cKDTree(graph.points[m]) if len(m) else None for m in members]
     out = []
-    if not keep.any():
-        return out
-    pair_of_edge = np.column_stack([la[keep], lb[keep]])
-    mid = 0.5 * (graph.points[coo.row[keep]] + graph.points[coo.col[keep]])
-    pairs, inverse, counts = np.unique(pair_of_edge, axis=0, return_inverse=True, return_counts=True)
-    inverse = inverse.ravel()
-    for p, (a, b) in enumerate(pairs):
-        if counts[p] < 3:
+    for a, b in itertools.combinations(range(len(patches)), 2):
+        if trees[a] is None or trees[b] is None:
             continue
-        contact = mid[inverse == p]
-        contact = contact[np.linspace(0, len(contact) - 1, min(samples, len(contact))).astype(int)]
+        dist, nearest = trees[b].query(graph.points[members[a]], distance_upper_bound=reach)
+        close = np.isfinite(dist)
+        if close.sum() < 3:
+            continue
+        contact = 0.5 * (graph.points[members[a][close]] + graph.points[members[b][nearest[close]]])
+        order = np.argsort(contact @ np.linalg.svd(contact - contact.mean(0))[2][0])
+        contact = contact[order][np.linspace(0, close.sum() - 1, min(samples, close.sum())).astype(int)]
         pa, pb = patches[a], patches[b]
         curve = _plane_plane_line(pa.theta, pb.theta, contact) \
             if pa.kind == pb.kind == "plane" else None
-        out.append(Adjacency((pa.id, pb.id), int(counts[p]), contact, curve))
+        out.append(Adjacency((pa.id, pb.id), int(close.sum()), contact, curve))
     return out
 
 

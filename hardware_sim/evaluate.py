@@ -121,14 +121,16 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
 
     ``mapping``: truth surface id → model surface id (from :func:`match_segments`). A designed
     relation between found surfaces is *recalled* when it holds (to ``tolerance``) in the fitted
-    model, whether enforced directly or implied by others. A discovered relation is *correct*
+    model, whether enforced directly or implied by others; ``dimensions`` gives, for each designed
+    relation with a value, the model's largest deviation from it (mm, or degrees). A discovered
+    relation is *correct*
     when it holds on the true surfaces (it need not be on the designer's list: parallel faces of a
     box that the list does not name are still parallel)."""
     from .truth import truth_primitive
 
     truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
     back = {m: t for t, m in mapping.items()}
-    recalled, missed = [], []
+    recalled, missed, dimensions = [], [], []
     for r in part.relations:
         if not all(sid in mapping for sid in r["surfaces"]):
             continue
@@ -136,10 +138,14 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
         ids = [mapping[sid] for sid in r["surfaces"]]
         text = f"{r['type']}({', '.join(r['surfaces'])})"
         try:
-            ok = relation_residual(r["type"], ids, value, model_surfaces) < tolerance
+            error = relation_residual(r["type"], ids, value, model_surfaces)
         except ValueError:
-            ok = False
-        (recalled if ok else missed).append(text)
+            error = np.inf
+        (recalled if error < tolerance else missed).append(text)
+        if value is not None:       # a designed dimension: how far the model is from it
+            angle = "value_deg" in r
+            dimensions.append({"relation": text, "unit": "deg" if angle else "mm",
+                               "error": float(np.degrees(np.arcsin(min(error, 1.0))) if angle else error)})
     correct, wrong = [], []
     for r in model_relations:
         if r.get("source") != "discovered":
@@ -151,4 +157,5 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
             continue
         ok = relation_residual(r["type"], [back[sid] for sid in r["surfaces"]], value, truth) < tolerance
         (correct if ok else wrong).append(text)
-    return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong}
+    return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong,
+            "dimensions": dimensions}

@@ -28,8 +28,9 @@ def test_shipped_demo_is_what_the_generator_writes(tmp_path):
 
 def test_fit_recovers_the_demo_part(tmp_path):
     out = tmp_path / "model.json"
-    assert main(["fit", str(CLOUD), "--constraints", str(TOML), "--out", str(out)]) == 0
+    assert main(["fit", str(CLOUD), "--constraints", str(TOML), "--no-discover", "--out", str(out)]) == 0
     model = json.loads(out.read_text())
+    assert model["discovery"] == [] and all(c["source"] == "user" for c in model["constraints"])
     truth = json.loads((DEMO_DIR / "bored_block_truth.json").read_text())
     assert [s["type"] for s in model["surfaces"]] == [truth["surfaces"][s["id"]]["type"]
                                                       for s in model["surfaces"]]
@@ -44,6 +45,25 @@ def test_fit_recovers_the_demo_part(tmp_path):
     assert abs(bore["radius"] - true_bore.radius) < 4 * bore["std"]["radius"]
     assert abs(sink["half_angle_deg"] - np.degrees(true_sink.half_angle)) < \
         4 * sink["std"]["half_angle_deg"]
+
+
+def test_discovery_adds_the_designed_dimensions_the_file_leaves_out(tmp_path):
+    """The demo's file gives the bore's axis relations; discovery finds the rest in the data
+    (the bore radius, the countersink angle at round values), each with its test statistic."""
+    out = tmp_path / "model.json"
+    assert main(["fit", str(CLOUD), "--constraints", str(TOML), "--out", str(out)]) == 0
+    model = json.loads(out.read_text())
+    truth = json.loads((DEMO_DIR / "bored_block_truth.json").read_text())
+    true_bore = PRIMITIVES["cylinder"].from_vector(np.array(truth["surfaces"]["S2"]["theta"]))
+    discovered = [c for c in model["constraints"] if c["source"] == "discovered"]
+    assert {"type": "radius", "surfaces": ["S2"], "value": true_bore.radius}.items() <= \
+        next(c for c in discovered if c["type"] == "radius").items()
+    assert all(c["test"]["p_value"] > 0.001 and c["residual"] < 1e-8 for c in discovered)
+    user = [c for c in model["constraints"] if c["source"] == "user"]
+    assert len(user) == 3             # the file's three, never duplicated by discovery
+    decisions = model["discovery"]
+    assert all(d["reason"] for d in decisions)
+    assert sum(d["accepted"] for d in decisions) == len(discovered)
 
 
 def test_labels_from_npy_and_penalty_solver(tmp_path):
@@ -79,12 +99,12 @@ def test_bad_constraint_files_give_one_clear_line(tmp_path, capsys, toml, messag
     assert message in err and "Traceback" not in err
 
 
-def test_missing_cloud_and_missing_labels(tmp_path, capsys):
+def test_missing_cloud_noise_only_cloud_and_short_labels(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "nothing.ply")]) == 2
     assert "does not exist" in capsys.readouterr().err
     np.savetxt(tmp_path / "pts.xyz", np.random.default_rng(0).normal(size=(50, 3)))
-    assert main(["fit", str(tmp_path / "pts.xyz")]) == 2
-    assert "no per-point labels: give --labels" in capsys.readouterr().err
+    assert main(["fit", str(tmp_path / "pts.xyz")]) == 2       # unlabelled: segmented, nothing in it
+    assert "no surface found in the cloud" in capsys.readouterr().err
     np.save(tmp_path / "short.npy", np.zeros(10, int))
     assert main(["fit", str(tmp_path / "pts.xyz"), "--labels", str(tmp_path / "short.npy")]) == 2
     assert "10 labels for 50 points" in capsys.readouterr().err
@@ -96,4 +116,4 @@ def test_console_script_runs(tmp_path):
                              "--constraints", str(TOML), "--out", str(out)],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
-    assert "4 surfaces, 3 constraints" in result.stdout
+    assert "4 surfaces, " in result.stdout

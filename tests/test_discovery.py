@@ -1,0 +1,73 @@
+"""Relation discovery: designed relations found, tested and enforced; near misses rejected with
+their reason; user constraints win; redundant ones not added."""
+
+import numpy as np
+
+from fitting import Model
+from fitting.discovery import discover
+from hardware_sim.surface_samples import sample_cylinder, sample_plane
+
+SIGMA = 0.1
+
+
+def _model(rng, tilt_deg=2.0):
+    """A plate 20 mm thick (S0 top, S1 bottom), a side face square to it (S2), a face tilted
+    ``tilt_deg`` from square (S3) and a bore of radius 6 square to the plate (S4)."""
+    t = np.radians(tilt_deg)
+    model = Model()
+    model.add_surface("S0", "plane", sample_plane(rng, [0, 0, 1], 20.0, 3000, size=(60, 60), sigma=SIGMA)[0])
+    model.add_surface("S1", "plane", sample_plane(rng, [0, 0, -1], 0.0, 3000, size=(60, 60), sigma=SIGMA)[0])
+    model.add_surface("S2", "plane", sample_plane(rng, [1, 0, 0], 30.0, 2000, centre=[30, 0, 10],
+                                                  size=(20, 60), sigma=SIGMA)[0])
+    model.add_surface("S3", "plane", sample_plane(rng, [0, -np.cos(t), np.sin(t)], 30.0, 2000,
+                                                  centre=[0, -30, 10], size=(20, 60), sigma=SIGMA)[0])
+    model.add_surface("S4", "cylinder", sample_cylinder(rng, [10, 5, 0], [0, 0, 1], 6.0, 3000,
+                                                        length=20, sigma=SIGMA, inward=True)[0])
+    model.solve()
+    return model
+
+
+def _found(model):
+    return {(r.constraint.type, frozenset(r.constraint.surfaces), r.constraint.value)
+            for r in model.records if r.constraint.source == "discovered"}
+
+
+def test_designed_relations_found_and_a_two_degree_miss_rejected_with_its_reason():
+    model = _model(np.random.default_rng(1))
+    decisions = discover(model)
+    found = _found(model)
+    assert ("parallel", frozenset({"S0", "S1"}), None) in found
+    assert ("orthogonal", frozenset({"S0", "S2"}), None) in found or \
+        ("orthogonal", frozenset({"S1", "S2"}), None) in found
+    assert ("distance", frozenset({"S0", "S1"}), 20.0) in found
+    assert ("radius", frozenset({"S4"}), 6.0) in found
+    # S3 is 2° off square to the plate and to S2: never made orthogonal
+    assert not any(t == "orthogonal" and "S3" in s and ("S0" in s or "S1" in s) for t, s, _ in found)
+    s3 = [d for d in decisions if d.type == "orthogonal" and set(d.surfaces) in ({"S0", "S3"}, {"S1", "S3"})]
+    assert s3 and all(not d.accepted and ("χ²" in d.reason or "tolerance" in d.reason) for d in s3)
+    # every relation enforced; the implied ones were not added twice
+    assert all(r.residual < 1e-8 for r in model.records)
+    assert sum(1 for r in model.records if r.constraint.type == "parallel"
+               and set(r.constraint.surfaces) <= {"S0", "S1", "S4"}) <= 2
+    implied = [d for d in decisions if d.reason.startswith("implied")]
+    assert implied and not any(d.accepted for d in implied)
+
+
+def test_the_fitted_dimension_is_the_designed_one_and_user_relations_win():
+    model = _model(np.random.default_rng(2))
+    model.add_constraint("distance", ["S0", "S1"], 20.5)      # the user says 20.5: it stays
+    discover(model)
+    user = [r for r in model.records if r.constraint.source == "user"]
+    assert len(user) == 1 and user[0].residual < 1e-8
+    assert not any(r.constraint.type == "distance" and set(r.constraint.surfaces) == {"S0", "S1"}
+                   for r in model.records if r.constraint.source == "discovered")
+    top, bottom = model.surface("S0"), model.surface("S1")
+    sign = np.sign(np.dot(top.normal, bottom.normal))
+    assert abs(abs(top.d - sign * bottom.d) - 20.5) < 1e-8
+
+
+def test_every_accepted_relation_carries_its_statistics():
+    model = _model(np.random.default_rng(3))
+    discover(model)
+    entries = [c for c in model.to_dict()["constraints"] if c["source"] == "discovered"]
+    assert entries and all({"chi2", "dof", "p_value", "stage"} <= set(c["test"]) for c in entries)

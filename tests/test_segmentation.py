@@ -1,0 +1,109 @@
+"""Segmentation and type selection: surfaces found and typed against the truth, stable ids,
+clutter left unassigned, and clear outcomes for empty, invalid, flat and noise-only clouds."""
+
+import numpy as np
+import pytest
+
+from fitting import FitError
+from fitting.segmentation import segment
+from fitting.type_selection import select_type
+from hardware_sim.evaluate import match_segments
+from hardware_sim.labelled_clouds import labelled_cloud
+from hardware_sim.surface_samples import sample_cylinder, sample_plane, sample_sphere
+
+SIGMA = 0.1
+
+
+def _scene(rng):
+    """A floor plane, a quarter of a bore (r 5) well away from it, a sphere cap, 3 % outliers."""
+    parts = [sample_plane(rng, [0, 0, 1], 0.0, 6000, centre=[0, 0, 0], size=(60, 60), sigma=SIGMA),
+             sample_cylinder(rng, [40, 0, 5], [0, 0, 1], 5.0, 2500, length=25,
+                             arc=(0.0, np.pi / 2), sigma=SIGMA, inward=True),
+             sample_sphere(rng, [-10, 40, 10], 8.0, 2500, max_polar=1.2, sigma=SIGMA)]
+    points = np.vstack([p[0] for p in parts])
+    labels = np.concatenate([np.full(len(p[0]), k) for k, p in enumerate(parts)])
+    outliers = rng.uniform([-30, -30, 1], [50, 50, 30], (int(0.03 * len(points)), 3))
+    return np.vstack([points, outliers]), np.r_[labels, np.full(len(outliers), -1)]
+
+
+class _Truth:
+    surfaces = [{"id": "floor", "type": "plane"}, {"id": "bore", "type": "cylinder"},
+                {"id": "cap", "type": "sphere"}]
+
+
+def test_mixed_scene_is_found_typed_and_outliers_left_out():
+    points, truth = _scene(np.random.default_rng(3))
+    seg = segment(points)
+    kinds = [p.kind for p in seg.patches]
+    match = match_segments(seg.labels, kinds, truth, _Truth, min_points=500)
+    assert match["found"] == ["floor", "bore", "cap"] and not match["wrong_type"]
+    assert not match["spurious"]
+    outliers = truth == -1
+    # outliers that happen to lie within 3σ of a surface may join it; the rest stay unassigned
+    assert (seg.labels[outliers] == -1).mean() > 0.9
+    for sid, k in match["mapping"].items():
+        members = seg.labels == k
+        index = [s["id"] for s in _Truth.surfaces].index(sid)
+        assert (truth[members] == index).mean() > 0.97          # purity
+        assert (seg.labels[truth == index] == k).mean() > 0.95  # completeness (3σ band: 99.7 %)
+
+
+def test_same_cloud_same_ids_and_types():
+    points, _ = _scene(np.random.default_rng(4))
+    a, b = segment(points), segment(points)
+    assert [(p.id, p.kind, len(p.indices)) for p in a.patches] == \
+        [(p.id, p.kind, len(p.indices)) for p in b.patches]
+    np.testing.assert_array_equal(a.labels, b.labels)
+    sizes = [len(p.indices) for p in a.patches]
+    assert sizes == sorted(sizes, reverse=True)      # S0 is the largest
+
+
+def test_plane_stays_a_plane_and_a_quarter_bore_stays_one_cylinder():
+    rng = np.random.default_rng(5)
+    plane = sample_plane(rng, [0.2, 0.1, 1.0], 3.0, 4000, size=(80, 50), sigma=SIGMA)[0]
+    assert select_type(plane) == "plane"
+    bore = sample_cylinder(rng, [0, 0, 0], [1, 0, 0], 4.0, 3000, length=30, arc=(0, np.pi / 2),
+                           sigma=SIGMA, inward=True)[0]
+    seg = segment(bore)
+    assert [p.kind for p in seg.patches] == ["cylinder"]
+    assert seg.patches[0].primitive.radius == pytest.approx(4.0, abs=0.05)
+
+
+def test_adjacency_of_two_faces_of_a_box_is_their_edge():
+    rng = np.random.default_rng(6)
+    top = np.column_stack([rng.uniform(-20, 20, (4000, 2)), rng.normal(20.0, SIGMA, 4000)])
+    side = np.column_stack([rng.normal(20.0, SIGMA, 2000), rng.uniform(-20, 20, 2000),
+                            rng.uniform(0, 20, 2000)])
+    seg = segment(np.vstack([top, side]))
+    assert len(seg.patches) == 2 and len(seg.adjacency) == 1
+    edge = seg.adjacency[0].curve
+    assert edge["type"] == "line"
+    start, end = np.array(edge["start"]), np.array(edge["end"])
+    np.testing.assert_allclose([start[0], start[2], end[0], end[2]], 20.0, atol=0.1)
+    assert abs(start[1] - end[1]) > 30                   # along most of the 40 mm edge
+
+
+def test_empty_nan_and_noise_only_clouds():
+    with pytest.raises(FitError, match="the cloud is empty"):
+        segment(np.zeros((0, 3)))
+    with pytest.raises(FitError, match="NaN or infinite"):
+        segment(np.full((100, 3), np.nan))
+    noise = np.random.default_rng(7).uniform(-20, 20, (5000, 3))
+    seg = segment(noise)
+    assert seg.patches == [] and (seg.labels == -1).all()
+    few = segment(np.random.default_rng(8).normal(size=(20, 3)))
+    assert few.patches == [] and "fewer than min_points" in few.notes[0]
+    points, _ = _scene(np.random.default_rng(9))
+    points[::50] = np.nan
+    seg = segment(points)
+    assert len(seg.patches) == 3 and (seg.labels[::50] == -1).all() and "ignored" in seg.notes[0]
+
+
+def test_sim_part_every_surface_of_500_points_found_and_typed():
+    """The chamfered block through the sim's depth camera (noise, quantisation, holes, grazing
+    losses) from eight table angles, with 2 % outliers."""
+    cloud = labelled_cloud("chamfered_block", angles_deg=np.arange(8) * 45.0, outlier_fraction=0.02)
+    seg = segment(cloud.points)
+    match = match_segments(seg.labels, [p.kind for p in seg.patches], cloud.labels, cloud.part)
+    assert len(match["found"]) == 6 and not match["missed"] and not match["wrong_type"]
+    assert not match["spurious"]
