@@ -32,6 +32,10 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--part", help="simulated part: library name or mesh file")
     scan.add_argument("--out", help="session directory to create (default scans/scan-<time>)")
     scan.add_argument("--resume", help="continue the session in this directory")
+    scan.add_argument("--repeat", type=int, help="scan N parts in a row, each in its own session "
+                      "under --out (on the sim: --part a,b,c cycles through parts)")
+    report = sub.add_parser("report", help="write a session's report.html again from its files")
+    report.add_argument("session", help="session directory (with model.json and merged.ply)")
     cal = sub.add_parser("calibrate", help="find the turntable axis from a scan of any rigid object")
     cal.add_argument("--config", help="station config (default config/sim.toml)")
     cal.add_argument("--part", help="simulated part to calibrate with")
@@ -72,9 +76,29 @@ def main(argv: list[str] | None = None) -> int:
         elif args.command == "scan":
             from .scan import run_scan
 
+            if args.repeat:
+                from .scan import run_batch
+
+                rows = run_batch(args.config, args.out, args.repeat,
+                                 args.part.split(",") if args.part else None)
+                print(f"{'session':<40} {'part':<18} {'status':<9} {'views':>5} {'surf':>4} "
+                      f"{'rel':>4} {'worst std mm':>12} {'time s':>7}")
+                for r in rows:
+                    print(f"{r['session']:<40} {str(r['part']):<18} {r['status']:<9} "
+                          f"{str(r.get('views', '')):>5} {str(r.get('surfaces', '')):>4} "
+                          f"{str(r.get('relations', '')):>4} {r.get('worst_std_mm') or 0:>12.4f} "
+                          f"{r['seconds']:>7.1f}  {r.get('error', r.get('stop_reason', ''))}")
+                return 0 if all(r["status"] == "complete" for r in rows) else 1
             session = run_scan(args.config, args.out, args.resume, args.part)
             print(f"session {session.path}: {session.manifest['status']} "
                   f"({session.manifest['runs'][-1]['reason']})")
+            if session.manifest["status"] == "complete":
+                print(f"model: {session.path / 'model.json'}, report: {session.path / 'report.html'}, "
+                      f"CAD: {session.path / 'model.step'}, mesh: {session.path / 'model.stl'}")
+        elif args.command == "report":
+            from .station import rewrite_report
+
+            print(f"report: {rewrite_report(args.session)}")
         elif args.command == "calibrate":
             from .calibrate_command import run_calibration
 

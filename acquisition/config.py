@@ -48,11 +48,18 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class ScanConfig:
-    """A fixed sweep: ``views`` table angles from ``start_deg`` evenly over ``sweep_deg``."""
+    """The first sweep: ``views`` table angles from ``start_deg`` evenly over ``sweep_deg``.
+    Then re-scans of ``rescan_batch`` views at a time, chosen where the uncertain surfaces are
+    seen best, while any surface's position/size standard deviation exceeds ``target_std_mm`` or
+    its direction's exceeds ``target_std_deg``, up to ``max_views`` in all (0: the sweep only)."""
 
     views: int = 24
     start_deg: float = 0.0
     sweep_deg: float = 360.0
+    max_views: int = 0
+    rescan_batch: int = 4
+    target_std_mm: float = 0.01
+    target_std_deg: float = 0.02
 
     def angles(self) -> list[float]:
         step = self.sweep_deg / self.views

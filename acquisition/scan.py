@@ -1,8 +1,13 @@
-"""``scan2model scan``, first form: a fixed sweep of views captured into a resumable session,
-registered and merged (``merged.ply``, ``registration.json``; ``sim_truth.json`` on the sim)."""
+"""``scan2model scan``: the station loop. A first sweep of views captured into a resumable
+session, registered and merged (``merged.ply``, ``registration.json``; ``sim_truth.json`` on the
+sim); the model built from it (segmentation, fit, relation discovery); re-scans where surfaces
+are still uncertain, until the config's targets are met or its view budget is spent; then the
+deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -12,10 +17,12 @@ from .calibration import TurntableCalibration, calibrate, load_calibration
 from .config import StationConfig, load_config
 from .devices import open_devices
 from .errors import SessionError
-from .registration import register_views, write_merged_ply
+from .clouds import rz
+from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
+from .station import Merged, deliver, model_cloud, next_views, worst_uncertainty
 
-__all__ = ["run_scan", "register_session"]
+__all__ = ["run_scan", "run_batch", "register_session"]
 
 
 def _default_dir() -> Path:
@@ -23,29 +30,59 @@ def _default_dir() -> Path:
 
 
 def run_scan(config_path: str | None = None, out: str | None = None, resume: str | None = None,
-             part: str | None = None, progress: bool = True) -> ScanSession:
-    """Capture (or continue capturing) a session, then register it."""
+             part: str | None = None, progress: bool = True, sim_seed: int | None = None) -> ScanSession:
+    """Capture (or continue capturing) a session, model it, re-scan while needed, deliver.
+
+    ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch)."""
     if resume:
         session = ScanSession.open(resume)
-        config = load_config(session.manifest["config"]["source"])
+        config = _seeded(load_config(session.manifest["config"]["source"]), session.manifest.get("sim_seed"))
         part = part or session.manifest.get("part")
-        if session.manifest["plan"]["angles_deg"] != config.scan.angles():
+        if session.manifest["plan"]["angles_deg"][:config.scan.views] != config.scan.angles():
             raise SessionError(f"{resume}: its plan differs from {config.source}'s [scan]; "
                                "resume with the config the scan was started with")
         session.begin_run()
     else:
-        config = load_config(config_path)
+        config = _seeded(load_config(config_path), sim_seed)
         calibration = (load_calibration(config.calibration_path).__dict__
                        if config.calibration_path.is_file() else None)
         session = ScanSession.create(out or _default_dir(), {"source": config.source},
                                      config.scan.angles(), {}, calibration)
         session.manifest["part"] = part or (config.sim.part if config.turntable.port == "sim" else None)
+        session.manifest["sim_seed"] = sim_seed
         session.save_manifest()
     status, reason = "failed", "interrupted"
     try:
-        capture(session, config, part, progress)
-        register_session(session, config)
-        status, reason = "complete", f"all {len(session.views_done())} views captured and registered"
+        summary = {"part": part, "seconds": {}}
+        while True:
+            start = time.perf_counter()
+            timings = capture(session, config, part, progress)
+            _add(summary, "capture", time.perf_counter() - start)
+            for key, value in timings.items():
+                _add(summary, key, value)
+            start = time.perf_counter()
+            registration = register_session(session, config)
+            _add(summary, "registration", time.perf_counter() - start)
+            start = time.perf_counter()
+            merged = Merged(registration.points, registration.normals, registration.view_index)
+            keep, result = model_cloud(merged, config)
+            _add(summary, "modelling", time.perf_counter() - start)
+            model = result.to_dict()
+            worst_mm, worst_deg, where = worst_uncertainty(model)
+            done = session.views_done()
+            more = _rescan(session, config, model, merged, keep, result, registration)
+            if progress:
+                print(f"model: {len(model['surfaces'])} surfaces, {len(model['constraints'])} "
+                      f"relations, worst std {worst_mm:.4f} mm ({where}) / {worst_deg:.4f}°, "
+                      f"{len(done)} views", flush=True)
+            if not more:
+                break
+        stop = _stop_reason(config, len(done), worst_mm, worst_deg)
+        summary.update(views=len(done), stop_reason=stop, worst_std_mm=worst_mm,
+                       worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
+                       relations=len(model["constraints"]))
+        deliver(session, merged, keep, result, summary)
+        status, reason = "complete", f"{len(done)} views; {stop}"
     except KeyboardInterrupt:
         reason = "stopped by the user (Ctrl-C); resume with --resume"
         raise
@@ -57,11 +94,81 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
     return session
 
 
-def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool) -> None:
-    """Capture every planned view not yet on disk."""
+def _seeded(config: StationConfig, sim_seed: int | None) -> StationConfig:
+    if sim_seed is None:
+        return config
+    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, seed=sim_seed))
+
+
+def run_batch(config_path: str | None, out: str | None, repeat: int, parts: list[str] | None,
+              progress: bool = True) -> list[dict]:
+    """``scan --repeat N``: N scans in a row, each in its own session ``<out>/NN-<part>``; on the
+    sim each puts the part (the next of ``parts``, cycling) down anew (placement seed k). A
+    failed scan is recorded and the batch goes on. Returns one summary row per scan."""
+    base = Path(out) if out else _default_dir()
+    rows = []
+    for k in range(repeat):
+        part = parts[k % len(parts)] if parts else None
+        where = base / f"{k:02d}-{part or 'part'}"
+        start = time.perf_counter()
+        try:
+            session = run_scan(config_path, str(where), None, part, progress, sim_seed=k)
+            model = session.read_json("model.json") or {}
+            scan = model.get("scan", {})
+            rows.append({"session": str(where), "part": part, "status": session.manifest["status"],
+                         "views": scan.get("views"), "surfaces": scan.get("surfaces"),
+                         "relations": scan.get("relations"), "worst_std_mm": scan.get("worst_std_mm"),
+                         "stop_reason": scan.get("stop_reason"), "seconds": time.perf_counter() - start})
+        except Exception as exc:          # noqa: BLE001 - the batch records it and goes on
+            rows.append({"session": str(where), "part": part, "status": "failed",
+                         "error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - start})
+    base.mkdir(parents=True, exist_ok=True)
+    (base / "batch.json").write_text(json.dumps(rows, indent=2))
+    return rows
+
+
+def _add(summary: dict, key: str, seconds: float) -> None:
+    summary["seconds"][key] = summary["seconds"].get(key, 0.0) + seconds
+
+
+def _rescan(session, config, model, merged, keep, result, registration) -> bool:
+    """Plan the next views (appended to the session's plan); False when the loop should stop."""
+    done = session.views_done()
+    budget = config.scan.max_views - len(done)
+    if budget <= 0:
+        return False
+    labels = result.labels
+    c2p = registration.poses[0]
+    at_zero = (rz(registration.angles_deg[0]) @ c2p)[:3, 3]
+    angles = next_views(model, merged.points[keep], merged.normals[keep], labels, at_zero,
+                        registration.angles_deg, config)[:budget]
+    if not angles:
+        return False
+    session.manifest["plan"]["angles_deg"] += angles
+    session.manifest.setdefault("rescans", []).append(
+        {"after_views": len(done), "angles_deg": angles, "time": time.time()})
+    session.save_manifest()
+    return True
+
+
+def _stop_reason(config, views, worst_mm, worst_deg) -> str:
+    met = worst_mm <= config.scan.target_std_mm and worst_deg <= config.scan.target_std_deg
+    if config.scan.max_views <= config.scan.views:
+        return f"fixed sweep of {views} views (no re-scan budget: [scan] max_views)"
+    if met:
+        return (f"targets met: worst std {worst_mm:.4f} mm ≤ {config.scan.target_std_mm} mm and "
+                f"{worst_deg:.4f}° ≤ {config.scan.target_std_deg}°")
+    if views >= config.scan.max_views:
+        return f"view budget of {config.scan.max_views} spent (worst std {worst_mm:.4f} mm, {worst_deg:.4f}°)"
+    return "no further view would see the uncertain surfaces better"
+
+
+def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool) -> dict:
+    """Capture every planned view not yet on disk; returns seconds spent moving and capturing."""
     todo = session.views_to_do()
+    timings = {"motion": 0.0, "camera": 0.0}
     if not todo:
-        return
+        return timings
     plan = session.manifest["plan"]["angles_deg"]
     with open_devices(config, part or session.manifest.get("part")) as devices:
         session.manifest["devices"] = devices.describe()
@@ -71,14 +178,19 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
         for index in bar:
             angle = plan[index]
             bar.set_postfix_str(f"{angle:.1f}°")
+            start = time.perf_counter()
             status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
+            timings["motion"] += time.perf_counter() - start
+            start = time.perf_counter()
             view = devices.camera.capture_view()
+            timings["camera"] += time.perf_counter() - start
             if devices.bench is not None:
                 # truth first: a kill between the two writes leaves a truth entry for a view
                 # that is captured again (and its entry replaced), never a view without truth
                 truth = _merge_truth(truth, devices.bench.truth([(index, view.sequences[0])]))
                 session.write_json("sim_truth.json", truth)
             session.write_view(index, view, angle, status.wpos)
+    return timings
 
 
 def _merge_truth(old: dict | None, new: dict) -> dict:
@@ -89,7 +201,7 @@ def _merge_truth(old: dict | None, new: dict) -> dict:
     return {**new, "views": [views[k] for k in sorted(views)]}
 
 
-def register_session(session: ScanSession, config: StationConfig) -> None:
+def register_session(session: ScanSession, config: StationConfig) -> Registration:
     """Register the session's views; write registration.json and merged.ply."""
     records = [session.load_view(i) for i in session.views_done()]
     if session.manifest.get("calibration"):
@@ -103,3 +215,4 @@ def register_session(session: ScanSession, config: StationConfig) -> None:
                             config.sim.world.platter_radius_mm + 10.0)
     session.write_json("registration.json", result.to_json())
     write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index)
+    return result

@@ -159,3 +159,38 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
         (correct if ok else wrong).append(text)
     return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong,
             "dimensions": dimensions}
+
+
+def score_session(directory) -> dict:
+    """A finished sim scan session against its truth: surfaces found and typed (merged.ply's
+    labels against truth labels), relations recalled / correct, and every designed dimension
+    between found surfaces with its error and the model's own standard deviation for it."""
+    import json
+    from pathlib import Path
+
+    from .labelled_clouds import truth_labels
+    from .parts import load_part
+
+    directory = Path(directory)
+    truth = json.loads((directory / "sim_truth.json").read_text())
+    registration = json.loads((directory / "registration.json").read_text())
+    model = json.loads((directory / "model.json").read_text())
+    cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
+    points = cloud.point.positions.numpy().astype(float)
+    labels = cloud.point.label.numpy().ravel().astype(int)
+    to_mesh = np.linalg.inv(np.asarray(truth["part_to_platter"])) @ pose_errors(registration, truth)["alignment"]
+    mesh_points = points @ to_mesh[:3, :3].T + to_mesh[:3, 3]
+    part = load_part(truth["part"])
+    true_labels = truth_labels(mesh_points, part)
+    kinds = [s["type"] for s in model["surfaces"]]
+    match = match_segments(labels, kinds, true_labels, part)
+    mapping = {t: f"S{k}" for t, k in match["mapping"].items()}
+    from fitting.primitives import from_fields
+
+    surfaces = {}
+    for s in model["surfaces"]:             # the model in the mesh frame, to compare with truth
+        from .truth import transform_surface
+        surfaces[s["id"]] = from_fields(transform_surface(s, to_mesh))
+    scores = relation_scores(surfaces, model["constraints"], part, mapping)
+    return {"match": match, "mapping": mapping, "relations": scores, "model": model,
+            "true_labels": true_labels}

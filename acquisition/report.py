@@ -1,0 +1,176 @@
+"""``report.html``: one self-contained page a person reads after a scan (pictures as inline PNG).
+
+The part with its surfaces coloured (two viewpoints), a deviation map of the points against the
+model, residual histograms per surface, coverage per view, the table of surfaces with their
+uncertainties, the table of relations (given, discovered, rejected and why), and timings.
+Pictures by matplotlib (Agg, no screen needed). Part frame, millimetres.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fitting.primitives import from_fields  # noqa: E402
+
+__all__ = ["write_report"]
+
+_MAX_POINTS = 40_000
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _sample(n: int) -> np.ndarray:
+    return np.linspace(0, n - 1, min(n, _MAX_POINTS)).astype(int)
+
+
+def _surfaces_figure(points, labels, ids):
+    pick = _sample(len(points))
+    p, lab = points[pick], labels[pick]
+    fig = plt.figure(figsize=(11, 5))
+    cmap = plt.get_cmap("tab20")
+    for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        ax.scatter(*p[lab < 0].T, s=0.3, c="lightgrey")
+        for i, sid in enumerate(ids):
+            sel = lab == i
+            ax.scatter(*p[sel].T, s=0.5, color=cmap(i % 20), label=sid if k == 0 else None)
+        ax.view_init(elev, azim)
+        ax.set_box_aspect(np.ptp(p, axis=0) + 1e-9)
+        ax.set_xlabel("x mm")
+        ax.set_ylabel("y mm")
+        ax.set_zlabel("z mm")
+    fig.legend(loc="center right", markerscale=12, fontsize=8)
+    fig.suptitle("surfaces found (grey: unassigned)")
+    return _png(fig)
+
+
+def _deviation_figure(points, deviation):
+    pick = _sample(len(points))
+    fig = plt.figure(figsize=(11, 5))
+    lim = max(float(np.percentile(np.abs(deviation), 99)), 1e-6)
+    for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        sc = ax.scatter(*points[pick].T, s=0.5, c=deviation[pick], cmap="coolwarm", vmin=-lim, vmax=lim)
+        ax.view_init(elev, azim)
+        ax.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
+    fig.colorbar(sc, ax=fig.axes, shrink=0.7, label="signed distance to its surface, mm")
+    fig.suptitle("deviation of the points from the fitted model")
+    return _png(fig)
+
+
+def _histograms(deviation, labels, ids):
+    cols = min(4, max(len(ids), 1))
+    rows = int(np.ceil(len(ids) / cols)) or 1
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.set_visible(False)
+    for i, sid in enumerate(ids):
+        ax = axes.ravel()[i]
+        ax.set_visible(True)
+        r = deviation[labels == i]
+        ax.hist(r, bins=60, color="steelblue")
+        ax.set_title(f"{sid}: rms {np.sqrt(np.mean(r ** 2)):.3f} mm", fontsize=9)
+        ax.set_xlabel("mm", fontsize=8)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def _coverage_figure(view_index, labels, ids, angles):
+    views = sorted(set(int(v) for v in view_index))
+    counts = np.array([[np.sum((view_index == v) & (labels == i)) for v in views] for i in range(len(ids))])
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    bottom = np.zeros(len(views))
+    cmap = plt.get_cmap("tab20")
+    for i, sid in enumerate(ids):
+        ax.bar(range(len(views)), counts[i], bottom=bottom, color=cmap(i % 20), label=sid)
+        bottom += counts[i]
+    ax.set_xticks(range(len(views)))
+    ax.set_xticklabels([f"{v}\n{angles.get(v, 0):.0f}°" for v in views], fontsize=7)
+    ax.set_ylabel("points kept in the merged cloud")
+    ax.set_title("coverage per view (which view contributed the points of each surface)")
+    ax.legend(fontsize=7, ncol=8)
+    return _png(fig)
+
+
+def _table(headers, rows) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.ndarray,
+                 view_index: np.ndarray, angles: dict[int, float], summary: dict) -> Path:
+    """Write the report for a model (model.json dict) and its labelled merged cloud."""
+    ids = [s["id"] for s in model["surfaces"]]
+    deviation = np.zeros(len(points))
+    for i, s in enumerate(model["surfaces"]):
+        sel = labels == i
+        deviation[sel] = from_fields(s).distances(points[sel])
+    surface_rows = []
+    for s in model["surfaces"]:
+        params = {k: v for k, v in s.items() if k not in ("id", "type", "points", "inliers", "rms", "std")}
+        surface_rows.append([s["id"], s["type"], s["points"], f"{s['rms']:.3f}",
+                             "; ".join(f"{k} {_fmt(v)}" for k, v in params.items()),
+                             "; ".join(f"{k} {_fmt(v)}" for k, v in s["std"].items())])
+    relation_rows = []
+    for c in model["constraints"]:
+        value = c.get("value", c.get("value_deg"))
+        unit = " mm" if "value" in c else (" °" if "value_deg" in c else "")
+        test = c.get("test") or {}
+        relation_rows.append([c["type"], ", ".join(c["surfaces"]),
+                              "" if value is None else f"{value:g}{unit}", c["source"],
+                              f"{c['residual']:.1e}",
+                              f"χ² {test['chi2']:.2f} / {test['dof']}" if test else "",
+                              c.get("note", "")])
+    rejected = [d for d in model.get("discovery", []) if not d["accepted"]
+                and not d["reason"].startswith("implied")]
+    rejected.sort(key=lambda d: d.get("deviation", np.inf))
+    rejected_rows = [[d["type"], ", ".join(d["surfaces"]),
+                      _fmt(d.get("value", d.get("value_deg", ""))), d["reason"]] for d in rejected[:60]]
+    timing_rows = [[k, f"{v:.2f} s"] for k, v in summary.get("seconds", {}).items()]
+    summary_rows = [[k, _fmt(v)] for k, v in summary.items() if k != "seconds"]
+    sections = [
+        "<h1>scan2model report</h1>",
+        _table(["", ""], summary_rows),
+        "<h2>Surfaces</h2>", f'<img alt="surfaces" src="{_surfaces_figure(points, labels, ids)}">',
+        _table(["id", "type", "points", "rms mm", "parameters (part frame, mm / deg)", "standard deviations"],
+               surface_rows),
+        "<h2>Deviation from the model</h2>",
+        f'<img alt="deviation map" src="{_deviation_figure(points, deviation)}">',
+        f'<img alt="residual histograms" src="{_histograms(deviation, labels, ids)}">',
+        "<h2>Relations enforced</h2>",
+        _table(["type", "surfaces", "value", "source", "residual", "test", "note"], relation_rows),
+        f"<h2>Candidates rejected ({len(rejected)}; the closest {len(rejected_rows)} shown)</h2>",
+        _table(["type", "surfaces", "value", "why not"], rejected_rows),
+        "<h2>Coverage</h2>",
+        f'<img alt="coverage per view" src="{_coverage_figure(view_index, labels, ids, angles)}">',
+        "<h2>Timings</h2>", _table(["stage", "time"], timing_rows),
+    ]
+    style = ("body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;"
+             "margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"
+             "th{background:#eee}img{max-width:100%}")
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>scan2model report</title>"
+            f"<style>{style}</style></head><body>{''.join(sections)}</body></html>")
+    path = Path(path)
+    path.write_text(page, encoding="utf-8")
+    return path

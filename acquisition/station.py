@@ -1,0 +1,150 @@
+"""The station's modelling and re-scan decisions, and the deliverables of a session.
+
+After a sweep is registered, the merged cloud (platter cropped) is segmented, fitted and its
+relations discovered (:func:`fitting.reconstruction.reconstruct`); then the loop looks at the
+uncertainty of every surface and chooses the next table angles where the uncertain surfaces face
+the camera best, until the targets of ``[scan]`` are met or its view budget is spent
+(:func:`next_views`). The session receives ``model.json``, ``merged.ply`` with labels,
+``model.stl``, ``model.step`` and ``report.html`` (:func:`deliver`). Part frame, millimetres.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from fitting.reconstruction import Reconstruction, reconstruct
+
+from .clouds import rz
+from .config import StationConfig, load_config
+from .exports import chart_for, write_stl, write_step
+from .registration import write_merged_ply
+from .report import write_report
+from .session import ScanSession, atomic_write
+
+__all__ = ["Merged", "model_cloud", "worst_uncertainty", "next_views", "deliver",
+           "rewrite_report"]
+
+
+@dataclass
+class Merged:
+    """The merged cloud of a session: points, normals, index of the view that gave each point."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    view_index: np.ndarray
+
+
+def model_cloud(merged: Merged, config: StationConfig) -> tuple[np.ndarray, Reconstruction]:
+    """Segment, fit and discover on the part's points (those above the platter); returns the
+    indices used and the reconstruction."""
+    keep = np.flatnonzero(merged.points[:, 2] > config.registration.min_height_mm)
+    result = reconstruct(merged.points[keep], merged.normals[keep])
+    return keep, result
+
+
+_LENGTH_KEYS = ("d", "radius", "axis_point", "center", "apex")
+_ANGLE_KEYS = ("normal", "axis_direction")
+
+
+def worst_uncertainty(model: dict) -> tuple[float, float, str]:
+    """The largest standard deviation of any surface's positions/sizes (mm) and directions
+    (degrees, from the unit vectors' component deviations), and the surface holding it."""
+    worst_mm, worst_deg, where = 0.0, 0.0, ""
+    for s in model["surfaces"]:
+        std = s["std"]
+        mm = max((float(np.max(std[k])) for k in _LENGTH_KEYS if k in std), default=0.0)
+        deg = max((float(np.degrees(np.max(std[k]))) for k in _ANGLE_KEYS if k in std), default=0.0)
+        if "half_angle_deg" in std:
+            deg = max(deg, float(std["half_angle_deg"]))
+        if mm > worst_mm:
+            worst_mm, where = mm, s["id"]
+        worst_deg = max(worst_deg, deg)
+    return worst_mm, worst_deg, where
+
+
+def next_views(model: dict, points: np.ndarray, normals: np.ndarray, labels: np.ndarray,
+               camera_at_zero: np.ndarray, captured_deg: list[float], config: StationConfig) -> list[float]:
+    """Table angles (degrees) to capture next: on a 7.5° grid, not yet captured, scored by how
+    many points of each surface still above the uncertainty target would face the camera
+    (within 65° of its line of sight), weighted by how far above the target the surface is.
+    ``camera_at_zero``: the camera centre in the part frame at table angle 0."""
+    scan = config.scan
+    weights = np.zeros(len(model["surfaces"]))
+    for i, s in enumerate(model["surfaces"]):
+        mm, deg, _ = worst_uncertainty({"surfaces": [s]})
+        weights[i] = max(mm / scan.target_std_mm, deg / scan.target_std_deg)
+    weights = np.where(weights > 1.0, weights, 0.0)
+    if not weights.any():
+        return []
+    taken = np.asarray(captured_deg, float)
+    options = [a for a in np.arange(0.0, 360.0, 7.5)
+               if np.min(np.abs((taken - a + 180.0) % 360.0 - 180.0), initial=360.0) > 3.0]
+    scores = []
+    for angle in options:
+        eye = rz(-angle)[:3, :3] @ camera_at_zero
+        sight = eye - points
+        facing = np.einsum("ij,ij->i", normals, sight) / np.linalg.norm(sight, axis=1) > np.cos(np.radians(65))
+        per_surface = np.bincount(labels[facing & (labels >= 0)], minlength=len(weights))
+        scores.append(float(per_surface @ weights))
+    chosen = []
+    for k in np.argsort(scores)[::-1]:
+        if scores[k] <= 0 or len(chosen) == scan.rescan_batch:
+            break
+        if all(abs((options[k] - c + 180.0) % 360.0 - 180.0) >= 15.0 for c in chosen):
+            chosen.append(float(options[k]))
+    return chosen
+
+
+def deliver(session: ScanSession, merged: Merged, keep: np.ndarray, result: Reconstruction,
+            summary: dict) -> dict:
+    """Write model.json, merged.ply (with labels), model.stl, model.step and report.html."""
+    start = time.perf_counter()
+    model = result.to_dict()
+    model["scan"] = summary
+    labels = np.full(len(merged.points), -1)
+    labels[keep] = result.labels
+    write_merged_ply(session.path / "merged.ply", merged.points, merged.normals, merged.view_index, labels)
+    ids = [s["id"] for s in model["surfaces"]]
+    members = {sid: merged.points[labels == i] for i, sid in enumerate(ids)}
+    charts = [chart_for(s["id"], s, members[s["id"]]) for s in model["surfaces"]]
+    write_stl(session.path / "model.stl", charts, members)
+    faces = write_step(session.path / "model.step", charts, members)
+    model["exports"] = {"step": "model.step", "step_faces": faces, "stl": "model.stl",
+                        "cloud": "merged.ply", "report": "report.html"}
+    summary.setdefault("seconds", {})["exports"] = time.perf_counter() - start
+    atomic_write(session.path / "model.json", json.dumps(model, indent=2).encode())
+    angles = {v["view"]: v["table_angle_deg"]
+              for v in (session.read_json("registration.json") or {"views": []})["views"]}
+    write_report(session.path / "report.html", model, merged.points[keep], result.labels,
+                 merged.view_index[keep], angles, summary)
+    return model
+
+
+def rewrite_report(directory: str | Path) -> Path:
+    """``scan2model report DIR``: report.html again from a session's model.json and merged.ply."""
+    from .errors import SessionError
+
+    directory = Path(directory)
+    for name in ("model.json", "merged.ply"):
+        if not (directory / name).is_file():
+            raise SessionError(f"{directory}: no {name}; run or resume the scan first "
+                               f"(scan2model scan --resume {directory})")
+    model = json.loads((directory / "model.json").read_text())
+    cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
+    points = cloud.point.positions.numpy().astype(float)
+    labels = cloud.point.label.numpy().ravel().astype(int)
+    views = cloud.point.view.numpy().ravel().astype(int)
+    registration = json.loads((directory / "registration.json").read_text()) \
+        if (directory / "registration.json").is_file() else {"views": []}
+    angles = {v["view"]: v["table_angle_deg"] for v in registration["views"]}
+    session = ScanSession.open(directory)
+    config = load_config(session.manifest["config"]["source"])
+    keep = points[:, 2] > config.registration.min_height_mm      # the part, not the platter
+    return write_report(directory / "report.html", model, points[keep], labels[keep], views[keep],
+                        angles, model.get("scan", {}))

@@ -1,0 +1,123 @@
+"""The station loop on the simulated bench: a short first sweep, re-scans chosen where surfaces
+are uncertain until the view budget is spent, and the deliverables a CAD user opens: model.json,
+merged.ply with labels, model.stl, model.step, and report.html looked at in headless Chromium."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _config(tmp_path) -> Path:
+    """config/sim.toml with a first sweep of 8 views, 2 views per re-scan, at most 12, and a
+    target no scan can meet (so the budget decides)."""
+    text = (REPO / "config" / "sim.toml").read_text()
+    lines = []
+    for line in text.splitlines():
+        key = line.split("=")[0].strip()
+        lines.append({"views": "views = 8", "max_views": "max_views = 12", "rescan_batch": "rescan_batch = 2",
+                      "target_std_mm": "target_std_mm = 0.0001"}.get(key, line))
+    path = tmp_path / "station.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("station")
+    out = tmp / "scan"
+    env = {**os.environ, "DEPTHAI_LEVEL": "error"}
+    result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(_config(tmp)),
+                             "--part", "chamfered_block", "--out", str(out)], cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out, result.stdout
+
+
+def test_rescans_until_the_budget_and_says_why(session):
+    out, stdout = session
+    manifest = json.loads((out / "manifest.json").read_text())
+    plan = manifest["plan"]["angles_deg"]
+    assert plan[:8] == [45.0 * i for i in range(8)] and len(plan) == 12
+    extra = plan[8:]
+    # new angles, each away from every view already taken when it was chosen
+    for k, angle in enumerate(extra):
+        before = plan[:8 + 2 * (k // 2)]
+        assert min(abs((angle - a + 180) % 360 - 180) for a in before) > 3.0
+    assert [r["after_views"] for r in manifest["rescans"]] == [8, 10]
+    model = json.loads((out / "model.json").read_text())
+    assert model["scan"]["views"] == 12
+    assert model["scan"]["stop_reason"].startswith("view budget of 12 spent")
+    assert stdout.count("model: ") >= 3         # a model line after each round
+    seconds = model["scan"]["seconds"]
+    assert {"capture", "motion", "camera", "registration", "modelling", "exports"} <= set(seconds)
+
+
+def test_model_finds_the_block_and_its_designed_relations(session):
+    from hardware_sim.evaluate import score_session
+
+    out, _ = session
+    score = score_session(out)
+    match, relations = score["match"], score["relations"]
+    assert len(match["found"]) == 6 and not match["wrong_type"] and not match["spurious"]
+    assert relations["recalled"] and not relations["missed"] and not relations["wrong"]
+    for dim in relations["dimensions"]:        # every designed dimension, mm or degrees
+        assert dim["error"] < 0.05, dim
+
+
+def test_exports_open_as_cad_files(session):
+    import trimesh
+    from OCP.STEPControl import STEPControl_Reader
+    from OCP.TopAbs import TopAbs_FACE
+    from OCP.TopExp import TopExp_Explorer
+
+    out, _ = session
+    model = json.loads((out / "model.json").read_text())
+    mesh = trimesh.load_mesh(out / "model.stl")
+    assert len(mesh.faces) > 100
+    # the mesh lies on the fitted surfaces: distances of its vertices to the nearest surface
+    from fitting.primitives import from_fields
+    surfaces = [from_fields(s) for s in model["surfaces"]]
+    gap = np.min([np.abs(s.distances(mesh.vertices)) for s in surfaces], axis=0)
+    assert np.max(gap) < 1e-4                  # STL stores float32 coordinates
+    reader = STEPControl_Reader()
+    assert int(reader.ReadFile(str(out / "model.step"))) == 1       # IFSelect_RetDone
+    reader.TransferRoots()
+    explorer, faces = TopExp_Explorer(reader.OneShape(), TopAbs_FACE), 0
+    while explorer.More():
+        faces += 1
+        explorer.Next()
+    assert faces == len(model["surfaces"]) == model["exports"]["step_faces"]
+    import open3d as o3d
+    cloud = o3d.t.io.read_point_cloud(str(out / "merged.ply"))
+    labels = cloud.point.label.numpy().ravel()
+    assert set(np.unique(labels[labels >= 0])) == set(range(len(model["surfaces"])))
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="Debian chromium is installed by .ci/install")
+def test_report_renders_in_headless_chromium(session, tmp_path):
+    from PIL import Image
+
+    out, _ = session
+    subprocess.run([sys.executable, "-m", "acquisition.cli", "report", str(out)], check=True,
+                   capture_output=True, timeout=300)
+    page = (out / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == 4 and "src=\"http" not in page   # self-contained
+    shot = tmp_path / "report.png"
+    subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                    "--window-size=1280,2400", f"--screenshot={shot}", (out / "report.html").as_uri()],
+                   check=True, capture_output=True, timeout=120)
+    image = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    assert image.shape[:2] == (2400, 1280)
+    # the pictures rendered: plenty of saturated colour (the surface colours, the deviation map)
+    saturation = image.max(axis=2) - image.min(axis=2)
+    assert (saturation > 80).mean() > 0.02
+    # and text rendered: dark pixels of the headings and tables
+    assert (image.max(axis=2) < 60).mean() > 0.002
