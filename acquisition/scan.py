@@ -53,7 +53,7 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
         session.save_manifest()
     status, reason = "failed", "interrupted"
     try:
-        summary = {"part": part, "seconds": {}}
+        summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
             start = time.perf_counter()
             timings = capture(session, config, part, progress)

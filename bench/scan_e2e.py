@@ -1,0 +1,88 @@
+"""End-to-end scans on the simulated station, per library part: the station loop (default config:
+a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
+against a fixed 36-view sweep, with the time per view split into motion, capture, registration
+and modelling, and the model scored against the sim's truth.
+
+Prints per part and run: views, wall time, seconds per view (motion, camera, registration,
+modelling; processing = registration + modelling must stay under motion), worst standard deviation
+(mm), surfaces found / scorable, designed relations recalled, worst designed-dimension error.
+
+    python bench/scan_e2e.py [--parts l_bracket flange ...] [--out /tmp/scan_e2e]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from hardware_sim.evaluate import score_session
+from hardware_sim.parts import PART_LIBRARY
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fixed_config(directory: Path, views: int) -> Path:
+    lines = []
+    for line in (REPO / "config" / "sim.toml").read_text().splitlines():
+        key = line.split("=")[0].strip()
+        lines.append({"views": f"views = {views}", "max_views": "max_views = 0"}.get(key, line))
+    path = directory / f"fixed{views}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _scan(config: Path | None, part: str, out: Path) -> tuple[dict, float]:
+    shutil.rmtree(out, ignore_errors=True)
+    cmd = [sys.executable, "-m", "acquisition.cli", "scan", "--part", part, "--out", str(out)]
+    if config:
+        cmd += ["--config", str(config)]
+    start = time.perf_counter()
+    subprocess.run(cmd, cwd=REPO, env={**os.environ, "DEPTHAI_LEVEL": "error"}, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return json.loads((out / "model.json").read_text()), time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="*", default=list(PART_LIBRARY))
+    parser.add_argument("--out", default="/tmp/scan_e2e")
+    args = parser.parse_args()
+    base = Path(args.out)
+    base.mkdir(parents=True, exist_ok=True)
+    fixed = _fixed_config(base, 36)
+    print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
+          f"{'regist':>6} {'model':>6} {'proc<mot':>8} | {'worst std':>9} {'found':>6} {'recall':>7} "
+          f"{'dim mm':>7} {'dim °':>6}  stop")
+    for part in args.parts:
+        for run, config in (("loop", None), ("fixed36", fixed)):
+            out = base / f"{part}-{run}"
+            model, wall = _scan(config, part, out)
+            scan = model["scan"]
+            n = scan["views"]
+            sec = {k: v / n for k, v in scan["seconds"].items()}
+            processing = sec.get("registration", 0) + sec.get("modelling", 0)
+            score = score_session(out)
+            match, rel = score["match"], score["relations"]
+            dims = rel["dimensions"]
+            dim_mm = max((d["error"] for d in dims if d["unit"] == "mm"), default=0.0)
+            dim_deg = max((d["error"] for d in dims if d["unit"] == "deg"), default=0.0)
+            scored = len(match["found"]) + len(match["missed"])
+            designed = len(rel["recalled"]) + len(rel["missed"])
+            print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} | {sec.get('motion', 0):>6.2f} "
+                  f"{sec.get('camera', 0):>6.2f} {sec.get('registration', 0):>6.2f} "
+                  f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} | "
+                  f"{scan['worst_std_mm']:>9.4f} {len(match['found']):>3}/{scored:<2} "
+                  f"{len(rel['recalled']):>3}/{designed:<3} {dim_mm:>7.3f} {dim_deg:>6.3f}  "
+                  f"{scan['stop_reason']}")
+            for text in rel["missed"]:
+                print(f"{'':<18} not recalled: {text}")
+
+
+if __name__ == "__main__":
+    main()
