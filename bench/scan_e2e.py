@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from hardware_sim.evaluate import score_session
+from hardware_sim.evaluate import score_session, worst_dimension_errors
 from hardware_sim.parts import PART_LIBRARY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -69,9 +69,7 @@ def main() -> None:
             processing = sec.get("registration", 0) + sec.get("modelling", 0)
             score = score_session(out)
             match, rel = score["match"], score["relations"]
-            dims = rel["dimensions"]
-            dim_mm = max((d["error"] for d in dims if d["unit"] == "mm"), default=0.0)
-            dim_deg = max((d["error"] for d in dims if d["unit"] == "deg"), default=0.0)
+            dim_mm, dim_deg = worst_dimension_errors(rel["dimensions"])
             scored = len(match["found"]) + len(match["missed"])
             designed = len(rel["recalled"]) + len(rel["missed"])
             print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} | {sec.get('motion', 0):>6.2f} "

@@ -23,7 +23,7 @@ import open3d as o3d
 from fitting import Model
 from fitting.reconstruction import reconstruct
 from fitting.segmentation import segment
-from hardware_sim.evaluate import match_segments, relation_scores
+from hardware_sim.evaluate import match_segments, relation_scores, worst_dimension_errors
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
 from hardware_sim.truth import truth_constraints
@@ -82,9 +82,7 @@ def main() -> None:
         mapping = {t: f"S{k}" for t, k in match["mapping"].items()}
         surfaces = {sid: rec.model.surface(sid) for sid in rec.model.surface_ids}
         scores = relation_scores(surfaces, rec.model.to_dict()["constraints"], cloud.part, mapping)
-        dims = scores["dimensions"]
-        dim_mm = max((d["error"] for d in dims if d["unit"] == "mm"), default=0.0)
-        dim_deg = max((d["error"] for d in dims if d["unit"] == "deg"), default=0.0)
+        dim_mm, dim_deg = worst_dimension_errors(scores["dimensions"])
         ceil_rms = ceiling(cloud)
         o3d_labels, o3d_kinds = open3d_planes(cloud.points, 3 * seg.noise_mm)
         o3d_match = match_segments(o3d_labels, o3d_kinds, cloud.labels, cloud.part)

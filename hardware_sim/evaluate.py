@@ -4,14 +4,23 @@ mesh. Reads only JSON and arrays (never the pipeline's code)."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .parts import Part
+from fitting import PRIMITIVES, make_constraint
+from fitting.primitives import from_fields
+
+from .labelled_clouds import truth_labels
+from .parts import Part, load_part
+from .truth import transform_surface, truth_primitive
 from .world import rz
 
-__all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores"]
+__all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores",
+           "score_session", "worst_dimension_errors"]
 
 
 def _true_pose(truth: dict, angle_deg: float) -> np.ndarray:
@@ -106,8 +115,6 @@ def _belongs_to_small_truth(patch: np.ndarray, truth: np.ndarray, ids, min_point
 
 def relation_residual(rtype: str, surfaces, value, primitives: dict) -> float:
     """Largest residual row of a relation on the given primitives (id → fitting primitive)."""
-    from fitting import PRIMITIVES, make_constraint
-
     kinds = {sid: p.kind for sid, p in primitives.items()}
     c = make_constraint(rtype, surfaces, kinds, value)
     thetas = [primitives[sid].to_vector() for sid in c.surfaces]
@@ -126,8 +133,6 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
     relation is *correct*
     when it holds on the true surfaces (it need not be on the designer's list: parallel faces of a
     box that the list does not name are still parallel)."""
-    from .truth import truth_primitive
-
     truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
     back = {m: t for t, m in mapping.items()}
     recalled, missed, dimensions = [], [], []
@@ -165,12 +170,6 @@ def score_session(directory) -> dict:
     """A finished sim scan session against its truth: surfaces found and typed (merged.ply's
     labels against truth labels), relations recalled / correct, and every designed dimension
     between found surfaces with its error and the model's own standard deviation for it."""
-    import json
-    from pathlib import Path
-
-    from .labelled_clouds import truth_labels
-    from .parts import load_part
-
     directory = Path(directory)
     truth = json.loads((directory / "sim_truth.json").read_text())
     registration = json.loads((directory / "registration.json").read_text())
@@ -185,12 +184,14 @@ def score_session(directory) -> dict:
     kinds = [s["type"] for s in model["surfaces"]]
     match = match_segments(labels, kinds, true_labels, part)
     mapping = {t: f"S{k}" for t, k in match["mapping"].items()}
-    from fitting.primitives import from_fields
-
-    surfaces = {}
-    for s in model["surfaces"]:             # the model in the mesh frame, to compare with truth
-        from .truth import transform_surface
-        surfaces[s["id"]] = from_fields(transform_surface(s, to_mesh))
+    # the model in the mesh frame, to compare with the truth
+    surfaces = {s["id"]: from_fields(transform_surface(s, to_mesh)) for s in model["surfaces"]}
     scores = relation_scores(surfaces, model["constraints"], part, mapping)
     return {"match": match, "mapping": mapping, "relations": scores, "model": model,
             "true_labels": true_labels}
+
+
+def worst_dimension_errors(dimensions: list[dict]) -> tuple[float, float]:
+    """The largest designed-dimension errors of :func:`relation_scores`: (mm, degrees)."""
+    return (max((d["error"] for d in dimensions if d["unit"] == "mm"), default=0.0),
+            max((d["error"] for d in dimensions if d["unit"] == "deg"), default=0.0))
