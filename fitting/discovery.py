@@ -19,8 +19,11 @@ residuals themselves as ``Σ_g n_g·r̄_g² / Σ r²`` over cells of ``correlati
 independent noise, the effective number of points per independent sample otherwise). The
 deviation must also be within the practical tolerance. A candidate that already holds to
 1e-8 (implied by the relations before it) is not added. Accepted candidates are added one at a
-time, the most certain (smallest χ² per row) first, and each is kept only if the re-solved fit is
-not significantly worse than the linearised test predicted. Every decision is returned with its
+time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
+two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
+degenerate intersection the solver should not be asked to find), then the most certain (smallest
+χ² per row) first; each is kept only if the re-solved fit is not significantly worse than the
+linearised test predicted. Every decision is returned with its
 statistic and reason. Units: millimetres and degrees in the settings and records.
 """
 
@@ -135,7 +138,7 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
                 test = _test(model, constraint, settings)
             except FitError:
                 continue
-            candidates.append((test.chi2 / max(test.dof, 1), constraint))
+            candidates.append(((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint))
         candidates.sort(key=lambda c: c[0])
         for _, constraint in candidates:
             decisions.append(_decide(model, constraint, settings, stage))
