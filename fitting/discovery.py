@@ -13,7 +13,8 @@ Candidates between well-supported surfaces come in four stages, each building on
 Each candidate is tested at the current constrained solution with the fitted covariance Σ:
 ``χ² = cᵀ (κ² C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
 station's systematic accuracy floor (calibration, registration) that no amount of points averages
-away, and κ² inflates Σ for noise that is not independent from point to point (a stereo camera's
+away — for a direction, the larger of the angular floor and the length floor over the surface's
+half-extent, per surface involved — and κ² inflates Σ for noise that is not independent from point to point (a stereo camera's
 disparity noise is correlated over pixels; Σ assumes independence): κ² is measured on the
 residuals themselves as ``Σ_g n_g·r̄_g² / Σ r²`` over cells of ``correlation_cell_mm`` (1 for
 independent noise, the effective number of points per independent sample otherwise). The
@@ -57,7 +58,10 @@ class DiscoverySettings:
     angle_step_deg, angles_deg : round angles tried (multiples of the step, and these values).
     distance_step_mm, radius_step_mm, values_mm : round lengths tried.
     angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted whatever χ² says.
-    angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ.
+    angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ. The
+        defaults are what the simulated OAK-D station shows: surfaces fitted to truth-labelled
+        points of its clouds sit up to 0.07 mm off where the depth noise would allow 0.01 (a Ø8
+        bore seen over 8 mm of its length comes out tilted by up to 1°).
     correlation_cell_mm : cell size over which noise correlation is measured (κ²).
     confidence : of the χ² tests.
     min_points : surfaces with fewer inliers take part in no candidate.
@@ -68,10 +72,10 @@ class DiscoverySettings:
     distance_step_mm: float = 1.0
     radius_step_mm: float = 0.5
     values_mm: tuple[float, ...] = ()
-    angle_tolerance_deg: float = 1.0
+    angle_tolerance_deg: float = 2.0
     length_tolerance_mm: float = 0.1
     angle_floor_deg: float = 0.2
-    length_floor_mm: float = 0.05
+    length_floor_mm: float = 0.08
     confidence: float = 0.999
     min_points: int = 300
     correlation_cell_mm: float = 2.0
@@ -148,6 +152,7 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
 @dataclass
 class _Settings(DiscoverySettings):
     inflation: float = 1.0
+    extents: dict = field(default_factory=dict)
 
 
 def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
@@ -163,7 +168,23 @@ def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Set
         den += float(r @ r)
     kappa2 = max(num / den, 1.0) if den > 0 else 1.0
     return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
-                     inflation=kappa2)
+                     inflation=kappa2, extents={sid: _half_extent(model, sid) for sid in sids})
+
+
+def _half_extent(model: Model, sid: str) -> float:
+    """Half the shorter extent (mm) over which the surface's direction is measured: along the
+    axis for a cylinder or cone, the narrower in-plane side for a plane (uniform spread:
+    length = √12·std)."""
+    pts = model.points(sid)[model.inliers(sid)]
+    if model.kind(sid) == "sphere":
+        return np.inf
+    centred = pts - pts.mean(axis=0)
+    if model.kind(sid) == "plane":
+        spread = np.sqrt(np.linalg.eigvalsh(centred.T @ centred / len(pts))[1])
+    else:
+        axis = np.asarray(model.surface(sid).axis_direction)
+        spread = float(np.std(centred @ axis))
+    return max(0.5 * np.sqrt(12.0) * spread, 1e-3)
 
 
 def _already(model: Model, c: Constraint) -> bool:
@@ -217,7 +238,12 @@ def _rss(model: Model) -> float:
 def _test(model: Model, constraint: Constraint, s: DiscoverySettings) -> _Test:
     r, units, cov = model.constraint_test(constraint)
     angle = np.array([u == "angle" for u in units])
-    floor = np.where(angle, np.radians(s.angle_floor_deg), s.length_floor_mm) ** 2
+    extents = getattr(s, "extents", {})
+    # a direction's systematic floor: the station's angular one, or its length floor over the
+    # surface's own extent, whichever is larger (a short bore's axis is only as good as its ends)
+    angle_floor2 = sum(max(np.radians(s.angle_floor_deg), s.length_floor_mm / extents.get(sid, np.inf)) ** 2
+                       for sid in constraint.surfaces)
+    floor = np.where(angle, angle_floor2, s.length_floor_mm ** 2)
     cov = 0.5 * (cov + cov.T) * getattr(s, "inflation", 1.0)
     stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
     bare = float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r)
