@@ -80,6 +80,16 @@ class RegistrationConfig:
 
 
 @dataclass(frozen=True)
+class ModelConfig:
+    """How the merged cloud becomes a model: the smallest surface patch kept (mm² of the
+    merged cloud, one point per ``registration.voxel_mm``² of surface), and whether relations
+    are discovered."""
+
+    min_patch_mm2: float = 45.0
+    discover: bool = True
+
+
+@dataclass(frozen=True)
 class StationConfig:
     """The whole station. ``calibration_file``: the turntable-axis calibration, relative to the
     config file (written by ``scan2model calibrate``)."""
@@ -90,6 +100,7 @@ class StationConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
     scan: ScanConfig = field(default_factory=ScanConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
     sim: SimSettings = field(default_factory=SimSettings)
     source: str = ""
 

@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from fitting.discovery import DiscoverySettings
 from fitting.reconstruction import Reconstruction, reconstruct
+from fitting.segmentation import SegmentationSettings
 
 from .clouds import rz
 from .config import StationConfig, load_config
@@ -44,7 +46,11 @@ def model_cloud(merged: Merged, config: StationConfig) -> tuple[np.ndarray, Reco
     """Segment, fit and discover on the part's points (those above the platter); returns the
     indices used and the reconstruction."""
     keep = np.flatnonzero(merged.points[:, 2] > config.registration.min_height_mm)
-    result = reconstruct(merged.points[keep], merged.normals[keep])
+    min_points = max(30, int(config.model.min_patch_mm2 / config.registration.voxel_mm ** 2))
+    result = reconstruct(merged.points[keep], merged.normals[keep],
+                         discover_relations=config.model.discover,
+                         segmentation=SegmentationSettings(min_points=min_points),
+                         discovery=DiscoverySettings(min_points=min_points))
     return keep, result
 
 

@@ -117,14 +117,19 @@ def main() -> None:
           f"({t['recalled']}/{t['designed']}), precision {t['correct'] / max(t['discovered'], 1):.3f} "
           f"({t['correct']}/{t['discovered']}); open3d segment_plane found {t['o3d_found']}/"
           f"{t['scored']} (planes only), spurious {t['o3d_spurious']}")
-    # time per 10⁶ points: the largest cloud, resampled to a million points with 0.01 mm jitter
+    # time per 10⁶ points: the largest cloud resampled to a million points, each drawn point
+    # moved by 0.1 mm noise (about the scan's own), as a denser scan of the same part would be
     rng = np.random.default_rng(0)
     pick = rng.choice(len(timing_cloud.points), 1_000_000)
-    million = timing_cloud.points[pick] + rng.normal(0, 0.01, (1_000_000, 3))
+    million = timing_cloud.points[pick] + rng.normal(0, 0.1 / np.sqrt(3), (1_000_000, 3))
     start = time.perf_counter()
     result = segment(million)
+    elapsed = time.perf_counter() - start
+    match = match_segments(result.labels, [p.kind for p in result.patches],
+                           timing_cloud.labels[pick], timing_cloud.part)
     print(f"segmentation of 10⁶ points ({timing_cloud.part.name} resampled): "
-          f"{time.perf_counter() - start:.1f} s, {len(result.patches)} surfaces")
+          f"{elapsed:.1f} s, {len(result.patches)} surfaces, "
+          f"{len(match['found'])} of {len(match['found']) + len(match['missed'])} found")
 
 
 if __name__ == "__main__":

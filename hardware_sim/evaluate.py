@@ -183,7 +183,9 @@ def score_session(directory) -> dict:
     true_labels = truth_labels(mesh_points, part)
     kinds = [s["type"] for s in model["surfaces"]]
     match = match_segments(labels, kinds, true_labels, part)
-    mapping = {t: f"S{k}" for t, k in match["mapping"].items()}
+    # relations are scored on every surface matched, however small (not just the 500-point ones)
+    small = match_segments(labels, kinds, true_labels, part, min_points=30)
+    mapping = {t: f"S{k}" for t, k in small["mapping"].items()}
     # the model in the mesh frame, to compare with the truth
     surfaces = {s["id"]: from_fields(transform_surface(s, to_mesh)) for s in model["surfaces"]}
     scores = relation_scores(surfaces, model["constraints"], part, mapping)
