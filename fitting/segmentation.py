@@ -11,7 +11,9 @@ RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
    of the best score; grow the best candidate over the whole graph, refit it by least squares
    (robust, :class:`fitting.Model`) and regrow until its support is stable; choose its type by BIC
    (:mod:`fitting.type_selection`); accept it when it holds ``min_points``.
-3. Adjacent patches of the same type that one surface explains as well are merged; ids ``S0``,
+3. Patches that are mostly the edge band of larger surfaces (points kept out of their faces by
+   normals blurred at the edge) are dissolved; adjacent patches of the same type that one
+   surface explains as well are merged; ids ``S0``,
    ``S1`` ... by decreasing size (the same cloud gives the same ids every run: the seeds come from
    a fixed random stream). Points no patch explains (platter, fixtures, noise) keep label −1.
 
@@ -184,13 +186,17 @@ class _Segmenter:
     def eps(self) -> float:
         return self.s.distance_sigmas * self.sigma
 
+    def spread(self, kind, theta, support) -> float:
+        """Robust spread (1.4826·MAD, mm) of the support's distances to the surface."""
+        r = PRIMITIVES[kind].distance(theta, self.g.points[support])
+        return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
     def band(self, kind, theta, support) -> float:
         """The surface's own inlier band (mm): ``distance_sigmas`` × the robust spread of its
         residuals, kept within [0.5, 1.5] × the cloud's σ (noise differs between surfaces: one
         seen square-on by many views is measured better than one seen at a slant); None when
         the spread exceeds 1.5σ (points that no surface of this type explains)."""
-        r = PRIMITIVES[kind].distance(theta, self.g.points[support])
-        spread = 1.4826 * np.median(np.abs(r - np.median(r)))
+        spread = self.spread(kind, theta, support)
         if spread > 1.5 * self.sigma:     # not a surface of the part: edge and corner debris
             return None
         return self.s.distance_sigmas * float(np.clip(spread, 0.5 * self.sigma, 1.5 * self.sigma))
@@ -233,6 +239,8 @@ class _Segmenter:
     def local_fit(self, kind, idx, budget=4000):
         """A robust fit of ``kind`` to the points ``idx`` (an even subsample of at most
         ``budget``), or None."""
+        if len(idx) < 2 * PRIMITIVES[kind].dim:
+            return None
         idx = idx[np.linspace(0, len(idx) - 1, min(budget, len(idx))).astype(int)]
         try:
             with np.errstate(all="ignore"):
@@ -258,6 +266,28 @@ class _Segmenter:
             if changed <= 0.01 * len(support):
                 break
         return kind, theta, support, eps
+
+    def drop_debris(self, found: list) -> list:
+        """Dissolve patches made of the edges of larger ones: a patch most of whose points lie
+        within a larger surface's band, next to that surface's points, is the seam where
+        blurred normals kept points out of their faces (a cone fitted into a box corner), not a
+        surface of its own."""
+        order = sorted(range(len(found)), key=lambda k: -len(found[k][2]))
+        trees = {k: cKDTree(self.g.points[found[k][2]]) for k in order}
+        keep = []
+        for rank, k in enumerate(order):
+            pts = self.g.points[found[k][2]]
+            covered = np.zeros(len(pts), bool)
+            for j in order[:rank]:
+                kind, theta, _, eps = found[j]
+                near_surface = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
+                near_points = np.isfinite(trees[j].query(pts, distance_upper_bound=3 * self.g.reach)[0])
+                covered |= near_surface & near_points
+            if covered.mean() <= 0.5:
+                keep.append(k)
+            else:
+                self.free[found[k][2]] = True
+        return [found[k] for k in sorted(keep)]
 
     def kill(self, seed):
         """A seed that found nothing: neither it nor its nearest neighbours are tried again."""
@@ -296,10 +326,12 @@ class _Segmenter:
             if not grown:
                 self.kill(seed)
                 continue
-            # the simplest type whose grown support is nearly the largest
+            # among the types whose grown support is nearly the largest, the tightest fit, unless
+            # a type it degenerates to is within 10 % of its spread (then that simpler one)
             most = max(len(g[2]) for g in grown)
-            best = min((g for g in grown if len(g[2]) >= 0.9 * most), key=lambda g: _SIMPLER[g[0]])
-            return self.retype(*best, seed=seed)
+            close = {g[0]: g for g in grown if len(g[2]) >= 0.9 * most}
+            spreads = {kind: (self.spread(*g[:3]),) * 2 for kind, g in close.items()}
+            return self.retype(*close[choose(spreads)], seed=seed)
         return "retry"
 
     def retype(self, kind, theta, support, eps, seed):
@@ -416,6 +448,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     found = seg.detect([], progress)
     found = seg.reclaim(found)
     found = seg.detect(found, progress)      # in the points the reclaiming freed
+    found = seg.drop_debris(found)
     work_labels = np.full(len(work), -1)
     for k, (_, _, support, _) in enumerate(found):
         work_labels[support] = k

@@ -160,7 +160,11 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
         if not all(sid in back for sid in r["surfaces"]):
             wrong.append(text + " [surface not on the part]")
             continue
-        ok = relation_residual(r["type"], [back[sid] for sid in r["surfaces"]], value, truth) < tolerance
+        try:
+            ok = relation_residual(r["type"], [back[sid] for sid in r["surfaces"]], value, truth) < tolerance
+        except ValueError:       # the model typed a surface otherwise than the design
+            wrong.append(text + " [a surface of another type in the design]")
+            continue
         (correct if ok else wrong).append(text)
     return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong,
             "dimensions": dimensions}
