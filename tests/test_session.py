@@ -15,8 +15,7 @@ import pytest
 from acquisition.camera import View
 from acquisition.errors import SessionError
 from acquisition.session import ScanSession
-
-REPO = Path(__file__).resolve().parent.parent
+from conftest import REPO, station_config
 
 
 def _view(seed=0):
@@ -69,7 +68,9 @@ def _scan_cmd(*args):
 def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path):
     out = tmp_path / "scan"
     env = {**os.environ, "DEPTHAI_LEVEL": "error"}
-    proc = subprocess.Popen(_scan_cmd("--out", str(out), "--part", "l_bracket"), cwd=REPO, env=env,
+    config = station_config(tmp_path, max_views=0)        # the fixed 24-view sweep
+    proc = subprocess.Popen(_scan_cmd("--config", str(config), "--out", str(out), "--part", "l_bracket"),
+                            cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline:

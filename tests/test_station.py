@@ -7,26 +7,10 @@ import os
 import shutil
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _config(tmp_path) -> Path:
-    """config/sim.toml with a first sweep of 8 views, 2 views per re-scan, at most 12, and a
-    target no scan can meet (so the budget decides)."""
-    text = (REPO / "config" / "sim.toml").read_text()
-    lines = []
-    for line in text.splitlines():
-        key = line.split("=")[0].strip()
-        lines.append({"views": "views = 8", "max_views": "max_views = 12", "rescan_batch": "rescan_batch = 2",
-                      "target_std_mm": "target_std_mm = 0.0001"}.get(key, line))
-    path = tmp_path / "station.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+from conftest import REPO, station_config
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +18,9 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("station")
     out = tmp / "scan"
     env = {**os.environ, "DEPTHAI_LEVEL": "error"}
-    result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(_config(tmp)),
+        # a first sweep of 8 views, 2 per re-scan, at most 12, and a target no scan can meet
+    config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.0001)
+    result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                              "--part", "chamfered_block", "--out", str(out)], cwd=REPO, env=env,
                             capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
