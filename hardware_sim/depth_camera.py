@@ -244,6 +244,13 @@ class _DepthSource(dai.node.ThreadedHostNode):
                 continue
             if cam._rng.random() < faults.zero_probability:
                 depth = np.zeros_like(depth)
+            queue = cam.queue
+            if queue is not None and queue.getSize() >= queue.getMaxSize() - 1:
+                # The reader is behind: drop this frame here, as the full queue would. A frame
+                # dropped inside depthai's queue is freed there, under the queue's lock, and a
+                # frame made in Python needs the GIL to be freed: with the reader holding the
+                # GIL and waiting for that lock, both would wait for ever (seen in a bench run).
+                continue
             self.depth.send(_img_frame(depth, seq, stamp))
             sent += 1
 
