@@ -193,7 +193,7 @@ def _already(model: Model, c: Constraint) -> bool:
                for r in model.records)
 
 
-def _decide(model: Model, constraint: Constraint, s: DiscoverySettings, stage: str) -> Decision:
+def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) -> Decision:
     def decision(accepted, reason, test=None):
         return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
                         None if test is None else test.chi2, 0 if test is None else test.dof,
@@ -235,16 +235,16 @@ def _rss(model: Model) -> float:
     return sum(float(np.sum(model.residuals(sid)[model.inliers(sid)] ** 2)) for sid in model.surface_ids)
 
 
-def _test(model: Model, constraint: Constraint, s: DiscoverySettings) -> _Test:
+def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
     r, units, cov = model.constraint_test(constraint)
     angle = np.array([u == "angle" for u in units])
-    extents = getattr(s, "extents", {})
+    extents = s.extents
     # a direction's systematic floor: the station's angular one, or its length floor over the
     # surface's own extent, whichever is larger (a short bore's axis is only as good as its ends)
     angle_floor2 = sum(max(np.radians(s.angle_floor_deg), s.length_floor_mm / extents.get(sid, np.inf)) ** 2
                        for sid in constraint.surfaces)
     floor = np.where(angle, angle_floor2, s.length_floor_mm ** 2)
-    cov = 0.5 * (cov + cov.T) * getattr(s, "inflation", 1.0)
+    cov = 0.5 * (cov + cov.T) * s.inflation
     stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
     bare = float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r)
     dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))
