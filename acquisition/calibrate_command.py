@@ -26,6 +26,7 @@ def run_calibration(config_path: str | None = None, part: str | None = None,
             status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
             records.append(ViewRecord(index, devices.camera.capture_view(), angle, status.wpos,
                                       time.time()))
-    result = calibrate(records, icp_distance_mm=config.registration.icp_distance_mm * 1.5)
+    result = calibrate(records, icp_distance_mm=config.registration.icp_distance_mm * 1.5,
+                       min_correction_deg=config.registration.min_correction_deg)
     result.save(config.calibration_path)
     return result

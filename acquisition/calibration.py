@@ -6,8 +6,10 @@ clouds is a rotation about that axis. A start comes from ICP between neighbourin
 relative rotations' axes and ``(I − R_i) p = t_i``); the turntable bundle adjustment
 (:mod:`acquisition.turntable_adjustment`) then fits the axis and the angle scale to all
 overlapping pairs at once (1 when the steps per degree are right: a wrong ``$100`` twists scans),
-with the parameters' standard deviations from its Gauss-Newton covariance. The platter plane fixes
-the origin (the axis at the platter's top) and orients the axis upwards.
+with the parameters' standard deviations from its Gauss-Newton covariance, scaled by the measured
+scatter of the views' angles about the table's (the covariance alone, which takes the residuals
+for independent, is 3–6 times too small). The platter plane fixes the origin (the axis at the
+platter's top) and orients the axis upwards.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from scipy.spatial.transform import Rotation
 from .clouds import back_project, plane_fit, to_o3d
 from .errors import StationError
 from .session import ViewRecord, atomic_write
-from .turntable_adjustment import adjust_turntable, axis_turn, view_cloud
+from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
+                                   correction_threshold, view_cloud)
 
 __all__ = ["TurntableCalibration", "calibrate", "load_calibration", "table_frame"]
 
@@ -43,6 +46,9 @@ class TurntableCalibration:
     point_std_mm: float
     views: int
     icp_rmse_mm: float
+    scale_std: float = 0.0
+    angle_scale_measured: float = 1.0
+    error_inflation: float = 1.0
 
     def matrix(self) -> np.ndarray:
         return np.asarray(self.camera_to_table, dtype=float)
@@ -63,8 +69,13 @@ def load_calibration(path: str | Path) -> TurntableCalibration:
 
 
 def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
-              min_height_mm: float = 2.0) -> TurntableCalibration:
-    """Estimate the turntable axis from views of a rigid object at their commanded angles."""
+              min_height_mm: float = 2.0, min_correction_deg: float = 0.25) -> TurntableCalibration:
+    """Estimate the turntable axis from views of a rigid object at their commanded angles.
+
+    The angle scale is measured too, but the table's own (1: the firmware's steps per degree) is
+    kept unless the measured one differs by more than its error can explain and turns some view
+    by more than ``min_correction_deg`` away from the commanded angle (a wrong ``$100``): the
+    same evidence :func:`acquisition.registration.register_views` asks of one view's correction."""
     if len(records) < 3:
         raise StationError("calibration needs at least 3 views at different table angles")
     first = back_project(records[0].view)
@@ -86,13 +97,22 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
     axis, point = _axis_from(start, normal)
     # ... then the turntable bundle adjustment over all overlapping pairs.
     fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0)
+    # How far the views' angles scatter about the table's sets the errors' true size.
+    inflation = angle_error_inflation(adjust_turntable(clouds, angles_cmd, fit.axis, fit.point,
+                                                       scale=fit.scale, per_view=True,
+                                                       offset_prior_deg=30.0))
+    scale_std = inflation * fit.scale_std
+    half_turn_error_deg = abs(fit.scale - 1.0) * 180.0
+    scale = fit.scale if (abs(fit.scale - 1.0) > correction_threshold(len(records)) * scale_std
+                          and half_turn_error_deg > min_correction_deg) else 1.0
     axis, direction = (fit.axis, 1.0) if fit.axis @ normal > 0 else (-fit.axis, -1.0)
     origin = fit.point + (offset - normal @ fit.point) / (normal @ axis) * axis  # on the platter
     return TurntableCalibration(
         camera_to_table=table_frame(axis, origin).tolist(), axis_direction_camera=axis.tolist(),
-        axis_point_camera=origin.tolist(), angle_scale=direction * fit.scale,
-        axis_std_deg=fit.axis_std_deg, point_std_mm=fit.point_std_mm, views=len(records),
-        icp_rmse_mm=fit.rms_mm)
+        axis_point_camera=origin.tolist(), angle_scale=direction * scale,
+        axis_std_deg=inflation * fit.axis_std_deg, point_std_mm=inflation * fit.point_std_mm,
+        views=len(records), icp_rmse_mm=fit.rms_mm, scale_std=scale_std,
+        angle_scale_measured=direction * fit.scale, error_inflation=inflation)
 
 
 def _wrap(angle_deg: float) -> float:

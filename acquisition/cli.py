@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
 
             c = run_calibration(args.config, args.part)
             print(f"turntable axis: direction {c.axis_std_deg:.3f}° (1σ), position "
-                  f"{c.point_std_mm:.3f} mm (1σ), angle scale {c.angle_scale:.4f}, "
+                  f"{c.point_std_mm:.3f} mm (1σ), angle scale {c.angle_scale:.4f} (measured "
+                  f"{c.angle_scale_measured:.5f} ± {c.scale_std:.5f}), "
                   f"{c.views} views")
         elif args.command in ("table", "camera"):
             from .bringup import camera_command, table_command

@@ -5,10 +5,13 @@
 2. Check every view's angle with the turntable bundle adjustment
    (:mod:`acquisition.turntable_adjustment`): each view's angle offset is fitted to the
    point-to-plane distances of all overlapping view pairs, the loop closed across 360°. A view is
-   corrected only where the data show the table was off by more than three standard deviations
-   of that estimate and by more than ``min_correction_deg`` (missed steps, backlash): one view's
-   data pin its angle to about 0.05–0.1° (biased by what that view happens to see), a stepper
-   table repeats to a microstep, so elsewhere the table's own angle is kept.
+   corrected only where the data show the table was off by more than ``min_correction_deg``
+   (missed steps, backlash) and by more than the estimate's error can explain: its standard
+   deviation scaled by the measured spread of all views' estimates
+   (:func:`~acquisition.turntable_adjustment.angle_error_inflation`; one view's data pin its
+   angle to 0.04–0.1° on a prismatic part, 0.2–0.4° on a round one, where only small features
+   fix the angle), at a z that keeps false corrections below 1 % of scans. A stepper table
+   repeats to a microstep, so elsewhere the table's own angle is kept.
 3. Merge: points from all views in the part frame, voxel-merged (each voxel keeps the view that
    saw it first), normals estimated and oriented towards the cameras.
 """
@@ -27,15 +30,19 @@ from .calibration import TurntableCalibration
 from .clouds import clean_points, rz, to_o3d, transform
 from .config import RegistrationConfig
 from .session import ViewRecord, atomic_write
-from .turntable_adjustment import adjust_turntable, view_cloud
+from .turntable_adjustment import (adjust_turntable, angle_error_inflation, correction_threshold,
+                                   view_cloud)
 
 __all__ = ["Registration", "register_views", "write_merged_ply"]
 
 
 @dataclass
 class Registration:
-    """Per view: final camera → part pose, correction from the turntable model (deg, mm); the
-    merged cloud (points, normals, view index) and the mean ICP residual (mm)."""
+    """Per view: final camera → part pose, correction from the turntable model (deg, mm), the
+    standard deviation of the view's angle as its own data measure it (deg); the merged cloud
+    (points, normals, view index), the mean adjustment residual (mm) and the factor by which
+    the views' angle errors exceed the adjustment's covariance
+    (:func:`acquisition.turntable_adjustment.angle_error_inflation`)."""
 
     views: list[int]
     angles_deg: list[float]
@@ -46,13 +53,17 @@ class Registration:
     normals: np.ndarray
     view_index: np.ndarray
     icp_rmse_mm: float
+    angle_std_deg: list[float]
+    angle_error_inflation: float
 
     def to_json(self) -> dict:
         return {"views": [{"view": v, "table_angle_deg": a, "camera_to_part": p.tolist(),
-                           "correction_deg": c, "correction_mm": m}
-                          for v, a, p, c, m in zip(self.views, self.angles_deg, self.poses,
-                                                   self.corrections_deg, self.corrections_mm)],
-                "icp_rmse_mm": self.icp_rmse_mm, "points": int(len(self.points))}
+                           "correction_deg": c, "correction_mm": m, "angle_std_deg": s}
+                          for v, a, p, c, m, s in zip(self.views, self.angles_deg, self.poses,
+                                                      self.corrections_deg, self.corrections_mm,
+                                                      self.angle_std_deg)],
+                "icp_rmse_mm": self.icp_rmse_mm, "angle_error_inflation": self.angle_error_inflation,
+                "points": int(len(self.points))}
 
 
 def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
@@ -68,7 +79,9 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     scale = calibration.angle_scale
     fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
                            distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0)
-    significant = np.abs(fit.offsets_deg) > np.maximum(3 * fit.offsets_std_deg,
+    inflation = angle_error_inflation(fit)
+    angle_std = inflation * fit.offsets_std_deg
+    significant = np.abs(fit.offsets_deg) > np.maximum(correction_threshold(len(records)) * angle_std,
                                                        settings.min_correction_deg)
     offsets = np.where(significant, fit.offsets_deg, 0.0)
     sign = 1.0 if scale > 0 else -1.0
@@ -80,7 +93,8 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
         corrections_deg=[float(np.degrees(np.linalg.norm(Rotation.from_matrix(c[:3, :3]).as_rotvec())))
                          for c in corrections],
         corrections_mm=[float(np.linalg.norm(c[:3, 3])) for c in corrections],
-        points=points, normals=normals, view_index=view_index, icp_rmse_mm=fit.rms_mm)
+        points=points, normals=normals, view_index=view_index, icp_rmse_mm=fit.rms_mm,
+        angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation)
 
 
 def _merge(records, poses, settings, platter_radius_mm):

@@ -6,8 +6,10 @@ deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``).""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -23,6 +25,24 @@ from .session import ScanSession
 from .station import Merged, deliver, model_cloud, next_views, worst_uncertainty
 
 __all__ = ["run_scan", "run_batch", "register_session"]
+
+log = logging.getLogger("scan2model.scan")
+
+
+@contextlib.contextmanager
+def _session_log(session: ScanSession):
+    """Append this run's record to ``scan.log`` in the session (views, calibration,
+    registration, each model, re-scan plans, the stop, any error with its traceback)."""
+    handler = logging.FileHandler(session.path / "scan.log", encoding="utf-8")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    root = logging.getLogger("scan2model")
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        handler.close()
 
 
 def _default_dir() -> Path:
@@ -51,12 +71,21 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
         session.manifest["part"] = part or (config.sim.part if config.turntable.port == "sim" else None)
         session.manifest["sim_seed"] = sim_seed
         session.save_manifest()
+    with _session_log(session):
+        log.info("run %d of %s: config %s, part %s", len(session.manifest["runs"]), session.path,
+                 config.source, part or session.manifest.get("part"))
+        return _scan_loop(session, config, part, progress)
+
+
+def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
+               progress: bool) -> ScanSession:
     status, reason = "failed", "interrupted"
+    connection = Connection(session, config, part)
     try:
         summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
             start = time.perf_counter()
-            timings = capture(session, config, part, progress)
+            timings = capture(session, config, part, progress, connection)
             _add(summary, "capture", time.perf_counter() - start)
             for key, value in timings.items():
                 _add(summary, key, value)
@@ -71,10 +100,12 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
             worst_mm, worst_deg, where = worst_uncertainty(model)
             done = session.views_done()
             more = _rescan(session, config, model, merged, keep, result, registration)
+            line = (f"model: {len(model['surfaces'])} surfaces, {len(model['constraints'])} "
+                    f"relations, worst std {worst_mm:.4f} mm ({where}) / {worst_deg:.4f}°, "
+                    f"{len(done)} views")
+            log.info(line)
             if progress:
-                print(f"model: {len(model['surfaces'])} surfaces, {len(model['constraints'])} "
-                      f"relations, worst std {worst_mm:.4f} mm ({where}) / {worst_deg:.4f}°, "
-                      f"{len(done)} views", flush=True)
+                print(line, flush=True)
             if not more:
                 break
         stop = _stop_reason(config, len(done), worst_mm, worst_deg)
@@ -88,9 +119,14 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
         raise
     except Exception as exc:
         reason = f"{type(exc).__name__}: {exc}"
+        log.exception("the scan failed")
         raise
     finally:
-        session.finish(status, reason)
+        try:
+            connection.close()
+        finally:
+            session.finish(status, reason)
+            log.info("run ended: %s (%s)", status, reason)
     return session
 
 
@@ -144,6 +180,7 @@ def _rescan(session, config, model, merged, keep, result, registration) -> bool:
                         registration.angles_deg, config)[:budget]
     if not angles:
         return False
+    log.info("re-scan after %d views at %s", len(done), ", ".join(f"{a:g}°" for a in angles))
     session.manifest["plan"]["angles_deg"] += angles
     session.manifest.setdefault("rescans", []).append(
         {"after_views": len(done), "angles_deg": angles, "time": time.time()})
@@ -163,16 +200,44 @@ def _stop_reason(config, views, worst_mm, worst_deg) -> str:
     return "no further view would see the uncertain surfaces better"
 
 
-def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool) -> dict:
-    """Capture every planned view not yet on disk; returns seconds spent moving and capturing."""
+class Connection:
+    """The station's devices, connected when the first view is to be taken and kept until
+    :meth:`close` (a re-scan does not reconnect and home the table again)."""
+
+    def __init__(self, session: ScanSession, config: StationConfig, part: str | None):
+        self.session, self.config, self.part = session, config, part
+        self._stack = contextlib.ExitStack()
+        self._devices = None
+
+    def devices(self):
+        if self._devices is None:
+            start = time.perf_counter()
+            part = self.part or self.session.manifest.get("part")
+            self._devices = self._stack.enter_context(open_devices(self.config, part))
+            self.session.manifest["devices"] = self._devices.describe()
+            self.session.save_manifest()
+            log.info("devices connected in %.1f s: %s", time.perf_counter() - start,
+                     self.session.manifest["devices"])
+        return self._devices
+
+    def close(self) -> None:
+        self._devices = None
+        self._stack.close()
+
+
+def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool,
+            connection: Connection | None = None) -> dict:
+    """Capture every planned view not yet on disk; returns seconds spent moving and capturing.
+    Uses ``connection``'s devices, or connects for this call only."""
     todo = session.views_to_do()
     timings = {"motion": 0.0, "camera": 0.0}
     if not todo:
         return timings
     plan = session.manifest["plan"]["angles_deg"]
-    with open_devices(config, part or session.manifest.get("part")) as devices:
-        session.manifest["devices"] = devices.describe()
-        session.save_manifest()
+    own = connection is None
+    connection = connection or Connection(session, config, part)
+    try:
+        devices = connection.devices()
         truth = session.read_json("sim_truth.json") if devices.bench else None
         bar = tqdm(todo, desc="views", unit="view", disable=not progress)
         for index in bar:
@@ -190,6 +255,10 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
                 truth = _merge_truth(truth, devices.bench.truth([(index, view.sequences[0])]))
                 session.write_json("sim_truth.json", truth)
             session.write_view(index, view, angle, status.wpos)
+            log.info("view %d at %.3f° (table reports %.3f°)", index, angle, status.wpos)
+    finally:
+        if own:
+            connection.close()
     return timings
 
 
@@ -207,12 +276,23 @@ def register_session(session: ScanSession, config: StationConfig) -> Registratio
     if session.manifest.get("calibration"):
         calibration = TurntableCalibration(**session.manifest["calibration"])
     else:
-        calibration = calibrate(records)       # self-calibration from this very scan
+        # self-calibration from this very scan
+        calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg)
         session.manifest["calibration"] = calibration.__dict__
         session.manifest["calibration_source"] = "self (from this scan's views)"
         session.save_manifest()
+        log.info("self-calibration from %d views: axis ±%.4f° (1σ), angle scale %.5f "
+                 "(measured %.5f ± %.5f), errors ×%.1f the adjustment's covariance", len(records),
+                 calibration.axis_std_deg, calibration.angle_scale,
+                 calibration.angle_scale_measured, calibration.scale_std,
+                 calibration.error_inflation)
     result = register_views(records, calibration, config.registration,
                             config.sim.world.platter_radius_mm + 10.0)
     session.write_json("registration.json", result.to_json())
     write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index)
+    moved = [(v, c) for v, c in zip(result.views, result.corrections_deg) if c > 1e-9]
+    log.info("registered %d views (%d merged points); angle errors ×%.1f the covariance; %s",
+             len(records), len(result.points), result.angle_error_inflation,
+             "corrected: " + ", ".join(f"view {v} by {c:.3f}°" for v, c in moved) if moved
+             else "every view at the table's angle")
     return result

@@ -24,7 +24,8 @@ from fitting.unit_vectors import tangent_basis
 from .camera import View
 from .clouds import clean_points, transform
 
-__all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn"]
+__all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn",
+           "angle_error_inflation", "correction_threshold"]
 
 
 @dataclass
@@ -149,6 +150,27 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
         scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,
         rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0))
+
+
+def angle_error_inflation(per_view: AdjustmentResult) -> float:
+    """How much larger the errors of the views' angle estimates really are than the adjustment's
+    covariance says (≥ 1): the robust spread (1.4826 × MAD) of the per-view offsets over their
+    median model standard deviation. A stepper table repeats to a microstep, so most views' true
+    offsets are nil and their estimates' spread is the estimator's own error; the covariance
+    assumes independent residuals, but a view's residuals share its correlated disparity noise
+    and its artefacts (flying pixels on a hole's rim stay with the camera), by a factor of 3–6 in
+    the simulator. Multiplies every standard deviation the adjustment reports."""
+    offsets = per_view.offsets_deg
+    spread = 1.4826 * float(np.median(np.abs(offsets - np.median(offsets))))
+    return max(1.0, spread / max(float(np.median(per_view.offsets_std_deg)), 1e-9))
+
+
+def correction_threshold(views: int, family_rate: float = 0.01) -> float:
+    """z above which one of ``views`` angle estimates counts as a real table error: a false
+    correction in at most ``family_rate`` of scans (two-sided, Bonferroni over the views)."""
+    from scipy.stats import norm
+
+    return float(norm.isf(family_rate / (2 * max(views, 1))))
 
 
 def _wrap(angle_deg: float) -> float:

@@ -111,12 +111,22 @@ def _check_against_truth(out, session, truth):
     a_true, p_true = table_to_camera[:3, 2], table_to_camera[:3, 3]
     cal = session.manifest["calibration"]
     a, p = np.asarray(cal["axis_direction_camera"]), np.asarray(cal["axis_point_camera"])
-    assert np.degrees(np.arccos(min(1.0, a @ a_true))) < 0.1          # axis direction
+    # within 3.5 of the reported σ (per component; a 2-D error beyond it: 0.2 %), and within
+    # what the station needs of 24 views
+    axis_error = np.degrees(np.arccos(min(1.0, a @ a_true)))
+    assert axis_error < 3.5 * cal["axis_std_deg"] and axis_error < 0.1
     off = p - p_true
-    assert np.linalg.norm(off - (off @ a_true) * a_true) < 0.2          # axis position (mm)
-    errors = pose_errors(json.loads((out / "registration.json").read_text()), truth)
+    point_error = np.linalg.norm(off - (off @ a_true) * a_true)
+    assert point_error < 3.5 * cal["point_std_mm"] and point_error < 0.2
+    assert cal["angle_scale"] == 1.0            # the sim table turns as commanded: scale held
+    registration = json.loads((out / "registration.json").read_text())
+    assert all(v["correction_deg"] < 1e-9 for v in registration["views"])   # nor any view moved
+    errors = pose_errors(registration, truth)
     assert errors["translation_mm"].max() < 0.1                        # per view, mm
-    assert errors["rotation_deg"].max() < 0.05                         # per view, degrees
+    # a view's rotation error is the axis tilt the calibration leaves (camera side) plus the scale
+    # error it could not rule out (at most half a turn's worth)
+    bound = 3.5 * (cal["axis_std_deg"] + 180.0 * cal["scale_std"])
+    assert errors["rotation_deg"].max() < bound
     cloud = o3d.t.io.read_point_cloud(str(out / "merged.ply"))
     assert {"normals", "label", "view"} <= set(cloud.point)
     g = errors["alignment"]

@@ -44,6 +44,12 @@ def test_rescans_until_the_budget_and_says_why(session):
     assert stdout.count("model: ") >= 3         # a model line after each round
     seconds = model["scan"]["seconds"]
     assert {"capture", "motion", "camera", "registration", "modelling", "exports"} <= set(seconds)
+    # the session's log keeps the record: every view, the calibration, each model, each re-scan
+    log = (out / "scan.log").read_text()
+    assert all(f"view {i} at {a:.3f}°" in log for i, a in enumerate(plan))
+    assert "self-calibration from 8 views" in log
+    assert log.count("relations, worst std") == stdout.count("relations, worst std") >= 3
+    assert log.count("re-scan after") == 2 and "run ended: complete (12 views; view budget" in log
 
 
 def test_model_finds_the_block_and_its_designed_relations(session):
