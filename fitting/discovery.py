@@ -18,7 +18,9 @@ half-extent, per surface involved — and κ² inflates Σ for noise that is not
 disparity noise is correlated over pixels; Σ assumes independence): κ² is measured on the
 residuals themselves as ``Σ_g n_g·r̄_g² / Σ r²`` over cells of ``correlation_cell_mm`` (1 for
 independent noise, the effective number of points per independent sample otherwise). The
-deviation must also be within the practical tolerance. A candidate that already holds to
+deviation must also be within the practical tolerance, unless the data cannot resolve that
+tolerance but do rule out the nearest other round value (a poorly seen surface keeps the relation
+the designer most probably meant, and the record says so). A candidate that already holds to
 1e-8 (implied by the relations before it) is not added. Accepted candidates are added one at a
 time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
 two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
@@ -57,7 +59,12 @@ class DiscoverySettings:
 
     angle_step_deg, angles_deg : round angles tried (multiples of the step, and these values).
     distance_step_mm, radius_step_mm, values_mm : round lengths tried.
-    angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted whatever χ² says.
+    angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted as it stands.
+    alternative_confidence : a larger deviation is still accepted where the data cannot resolve
+        the tolerance (it lies within this confidence's z of σ) but do rule out, at the same
+        confidence, the nearest other round value (one ``angle_step_deg``, ``distance_step_mm``
+        or ``radius_step_mm`` away): a Ø8 hole seen over 3 mm of its depth is parallel to the
+        bore within its 3° error, and not 15° off.
     angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ. The
         defaults are what the simulated OAK-D station shows: surfaces fitted to truth-labelled
         points of its clouds sit up to 0.07 mm off where the depth noise would allow 0.01 (a Ø8
@@ -74,6 +81,7 @@ class DiscoverySettings:
     values_mm: tuple[float, ...] = ()
     angle_tolerance_deg: float = 2.0
     length_tolerance_mm: float = 0.1
+    alternative_confidence: float = 0.99
     angle_floor_deg: float = 0.2
     length_floor_mm: float = 0.08
     confidence: float = 0.999
@@ -119,6 +127,8 @@ class _Test:
     deviation_angle_deg: float
     deviation_mm: float
     implied: bool
+    sigma_angle_deg: float
+    sigma_mm: float
 
 
 def discover(model: Model, settings: DiscoverySettings | None = None,
@@ -207,12 +217,23 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     if test.chi2 > limit:
         return decision(False, f"χ² = {test.chi2:.3g} above the {100 * s.confidence:g} % "
                                f"quantile {limit:.3g} ({test.dof} rows)", test)
-    if test.deviation_angle_deg > s.angle_tolerance_deg:
-        return decision(False, f"off by {test.deviation_angle_deg:.3g}°, more than the tolerance "
-                               f"{s.angle_tolerance_deg:g}°", test)
-    if test.deviation_mm > s.length_tolerance_mm:
-        return decision(False, f"off by {test.deviation_mm:.3g} mm, more than the tolerance "
-                               f"{s.length_tolerance_mm:g} mm", test)
+    unresolved = []         # beyond the tolerance, but the data cannot tell it from exact
+    step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
+    for deviation, sigma, tolerance, step, unit in (
+            (test.deviation_angle_deg, test.sigma_angle_deg, s.angle_tolerance_deg, s.angle_step_deg, "°"),
+            (test.deviation_mm, test.sigma_mm, s.length_tolerance_mm, step_mm, " mm")):
+        if deviation <= tolerance:
+            continue
+        # accepted still if the data cannot resolve the tolerance (it is within z σ of exact)
+        # but do rule out the nearest other value the designer could have meant, a step away
+        z_limit = _z(s.alternative_confidence)
+        z = (step - deviation) / max(sigma, 1e-300)
+        if tolerance >= z_limit * sigma or z < z_limit:
+            return decision(False, f"off by {deviation:.3g}{unit}, more than the tolerance "
+                                   f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})", test)
+        unresolved.append(f"off by {deviation:.3g}{unit} (σ = {sigma:.2g}{unit}): beyond the "
+                          f"tolerance {tolerance:g}{unit}, but the next round value, {step:g}{unit} "
+                          f"away, is {z:.1f} σ off")
     sigma2 = model.noise_variance()
     rss_before = _rss(model)
     try:
@@ -228,7 +249,12 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
                                f"{allowed:.3g})", test)
     record.test = {"chi2": test.chi2, "dof": test.dof, "p_value": float(chi2.sf(test.chi2, test.dof)),
                    "fit_increase_sigma2": float(increase), "stage": stage}
-    return decision(True, "consistent with the data", test)
+    return decision(True, "; ".join(["consistent with the data"] + unresolved), test)
+
+
+def _z(confidence: float) -> float:
+    """Two-sided normal quantile of ``confidence``."""
+    return float(np.sqrt(chi2.ppf(confidence, 1)))
 
 
 def _rss(model: Model) -> float:
@@ -246,10 +272,23 @@ def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
     floor = np.where(angle, angle_floor2, s.length_floor_mm ** 2)
     cov = 0.5 * (cov + cov.T) * s.inflation
     stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
-    bare = float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r)
+    bare = max(float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r), 0.0)
     dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))
     dev_mm = float(np.abs(r[~angle]).max(initial=0.0))
-    return _Test(stat, bare, len(r), dev_angle, dev_mm, bool(np.abs(r).max(initial=0.0) < IMPLIED))
+    full = cov + np.diag(floor)
+    return _Test(stat, bare, len(r), dev_angle, dev_mm, bool(np.abs(r).max(initial=0.0) < IMPLIED),
+                 _sigma_along(r[angle], full[np.ix_(angle, angle)], np.degrees(1.0)),
+                 _sigma_along(r[~angle], full[np.ix_(~angle, ~angle)], 1.0))
+
+
+def _sigma_along(r: np.ndarray, cov: np.ndarray, unit: float) -> float:
+    """Standard deviation of the residual rows ``r`` along their own direction (``unit`` per
+    residual unit): the size a deviation like this one has from noise alone."""
+    norm = float(np.linalg.norm(r))
+    if norm == 0.0:
+        return 0.0
+    along = r / norm
+    return unit * float(np.sqrt(max(along @ cov @ along, 0.0)))
 
 
 # --- candidates -----------------------------------------------------------------------------
@@ -289,18 +328,19 @@ def _combinations(sids, arity, rtype):
 
 
 def _round_value(rtype: str, prims, s: DiscoverySettings) -> float | None:
-    """The round value the measured quantity sits near (mm, or radians), or None."""
+    """The round value nearest the measured quantity (mm, or radians), or None; whether it is
+    close enough is for the test to say."""
     if rtype == "angle":
         u, v = (np.asarray(_direction(p)) for p in prims)
         measured = np.degrees(np.arccos(np.clip(abs(u @ v), 0.0, 1.0)))
         value = _nearest(measured, s.angle_step_deg, s.angles_deg)
-        if value is None or not 0.0 < value < 90.0 or abs(value - measured) > s.angle_tolerance_deg:
+        if value is None or not 0.0 < value < 90.0:
             return None
         return float(np.radians(value))
     if rtype == "half_angle":
         measured = np.degrees(prims[0].half_angle)
         value = _nearest(measured, s.angle_step_deg, s.angles_deg)
-        if value is None or abs(value - measured) > s.angle_tolerance_deg or value <= 0:
+        if value is None or value <= 0:
             return None
         return float(np.radians(value))
     measured = prims[0].radius if rtype == "radius" else _distance(*prims)
@@ -308,7 +348,7 @@ def _round_value(rtype: str, prims, s: DiscoverySettings) -> float | None:
         return None
     value = _nearest(measured, s.radius_step_mm if rtype == "radius" else s.distance_step_mm,
                      s.values_mm)
-    if value is None or value <= 0 or abs(value - measured) > s.length_tolerance_mm:
+    if value is None or value <= 0:
         return None
     return float(value)
 

@@ -301,7 +301,9 @@ def _slsqp(problem: Problem, report: SolveReport, max_eval: int = 400) -> None:
 def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> None:
     """Constrained Gauss-Newton: [H Cᵀ; C 0] [δ; ν] = [−g; −c] until the relations hold.
 
-    A step that makes neither the relations nor the fit better is not taken.
+    A step is taken only if it leaves every relation (the rows set aside as dependent too) no
+    further from holding than before or than the tolerance, and makes the fit or the relations
+    better: a linear step that gains on the fit can cost the relations at second order.
     """
     for _ in range(max_steps):
         zero = np.zeros(problem.dof)
@@ -311,9 +313,10 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> No
         kkt = np.block([[scipy.linalg.block_diag(*blocks), cj.T], [cj, np.zeros((m, m))]])
         step = np.linalg.lstsq(kkt, -np.r_[g, c], rcond=None)[0][:problem.dof]
         f1 = problem.data_terms(step)[0]
-        c1 = problem.constraint_terms(step)[0]
+        before = np.abs(problem.constraint_terms(zero, active_only=False)[0]).max(initial=0)
+        after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
         worse_fit = f1 > f * (1 + 1e-12) + 1e-15
-        if worse_fit and np.abs(c1).max(initial=0) >= np.abs(c).max(initial=0):
+        if after > max(before, TOLERANCE) or (worse_fit and after >= before):
             break
         problem.recenter(step)
         report.polish_steps += 1
