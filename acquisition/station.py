@@ -54,13 +54,14 @@ def model_cloud(merged: Merged, config: StationConfig) -> tuple[np.ndarray, Reco
     return keep, result
 
 
-_LENGTH_KEYS = ("d", "radius", "axis_point", "center", "apex")
+_LENGTH_KEYS = ("location_mm", "radius")     # where the surface is, at its own points; its size
 _ANGLE_KEYS = ("normal", "axis_direction")
 
 
 def worst_uncertainty(model: dict) -> tuple[float, float, str]:
-    """The largest standard deviation of any surface's positions/sizes (mm) and directions
-    (degrees, from the unit vectors' component deviations), and the surface holding it."""
+    """The largest standard deviation of any surface's position where its points are, or size
+    (mm), and of directions (degrees, from the unit vectors' component deviations), and the
+    surface holding the worst length."""
     worst_mm, worst_deg, where = 0.0, 0.0, ""
     for s in model["surfaces"]:
         std = s["std"]

@@ -335,8 +335,9 @@ class Model:
         grad = _tangent_gradient(problem, self.surface_ids, self.origin, quantity)
         return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
 
-    def parameter_std(self) -> dict[str, np.ndarray]:
-        """Per surface, the standard deviation of each entry of its parameter vector."""
+    def parameter_covariance(self) -> dict[str, np.ndarray]:
+        """Per surface, the covariance of its parameter vector in the part frame (mm, and the
+        vector's own units)."""
         problem, cov = self.tangent_covariance()
         out = {}
         for i, sid in enumerate(self.surface_ids):
@@ -344,20 +345,44 @@ class Model:
             sl = slice(problem.offsets[i], problem.offsets[i + 1])
             g = _to_part_jacobian(kind, problem.theta0[i], self.origin) @ \
                 kind.retract_jacobian(problem.theta0[i], problem.bases[i], np.zeros(kind.dof))
-            out[sid] = np.sqrt(np.maximum(np.diag(g @ cov[sl, sl] @ g.T), 0.0))
+            out[sid] = g @ cov[sl, sl] @ g.T
+        return out
+
+    def parameter_std(self) -> dict[str, np.ndarray]:
+        """Per surface, the standard deviation of each entry of its parameter vector."""
+        return {sid: np.sqrt(np.maximum(np.diag(c), 0.0)) for sid, c in self.parameter_covariance().items()}
+
+    def location_std(self, covariances: dict[str, np.ndarray] | None = None) -> dict[str, float]:
+        """Per surface, how well its position is known where its points are (mm, the worst
+        direction): the foot of its points' centroid on the plane, on the axis of a cylinder or
+        cone, or a sphere's centre. Unlike ``d`` or ``axis_point`` (taken at the part origin),
+        it carries no lever arm of the direction's error over the distance to the origin."""
+        covariances = covariances or self.parameter_covariance()
+        out = {}
+        for sid, cov in covariances.items():
+            kind = self._surfaces[sid].kind
+            theta = self.surface(sid).to_vector()
+            centroid = self.points(sid)[self._surfaces[sid].inliers].mean(axis=0)
+            h = 1e-6
+            jac = np.column_stack([(_anchor(kind.kind, theta + e, centroid) -
+                                    _anchor(kind.kind, theta - e, centroid)) / (2 * h)
+                                   for e in h * np.eye(kind.dim)])
+            out[sid] = float(np.sqrt(max(np.linalg.eigvalsh(jac @ cov @ jac.T).max(), 0.0)))
         return out
 
     def to_dict(self, seconds: float | None = None) -> dict:
         """The model as DESIGN.md's model.json structure."""
-        std = self.parameter_std() if self._surfaces else {}
+        covariances = self.parameter_covariance() if self._surfaces else {}
+        location = self.location_std(covariances) if self._surfaces else {}
         surfaces = []
         for sid, s in self._surfaces.items():
             entry = {"id": sid, "type": s.kind.kind}
             entry.update(to_fields(s.kind.kind, self.surface(sid).to_vector()))
             r = self.residuals(sid)[s.inliers]
+            std = to_fields(s.kind.kind, np.sqrt(np.maximum(np.diag(covariances[sid]), 0.0)))
+            std["location_mm"] = location[sid]
             entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
-                         rms=float(np.sqrt(np.mean(r ** 2))),
-                         std=to_fields(s.kind.kind, std[sid]))
+                         rms=float(np.sqrt(np.mean(r ** 2))), std=std)
             surfaces.append(entry)
         constraints = []
         for rec in self.records:
@@ -409,6 +434,19 @@ def _checked_points(sid: str, primitive: type[Primitive], points) -> np.ndarray:
                                      f"a {primitive.kind} needs points off a plane; "
                                      "fit it as a plane instead")
     return points
+
+
+def _anchor(kind: str, theta: np.ndarray, centroid: np.ndarray) -> np.ndarray:
+    """Where a surface (part-frame parameter vector) is at its points' centroid: the foot of the
+    centroid on the plane or on the axis, or the centre (mm)."""
+    if kind == "plane":
+        n = theta[:3] / np.linalg.norm(theta[:3])
+        return centroid - (n @ centroid - theta[3]) * n
+    if kind == "sphere":
+        return theta[:3]
+    axis, point = (theta[:3], theta[3:6]) if kind == "cylinder" else (theta[3:6], theta[:3])
+    axis = axis / np.linalg.norm(axis)
+    return point + ((centroid - point) @ axis) * axis
 
 
 def _to_part_jacobian(kind: type[Primitive], theta: np.ndarray, origin: np.ndarray) -> np.ndarray:
