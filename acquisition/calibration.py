@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .clouds import back_project, plane_fit, to_o3d
+from .clouds import back_project, clean_points, plane_fit, to_o3d
 from .errors import StationError
 from .session import ViewRecord, atomic_write
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
@@ -69,13 +69,15 @@ def load_calibration(path: str | Path) -> TurntableCalibration:
 
 
 def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
-              min_height_mm: float = 2.0, min_correction_deg: float = 0.25) -> TurntableCalibration:
+              min_height_mm: float = 2.0, min_correction_deg: float = 0.25,
+              clean: list[np.ndarray] | None = None) -> TurntableCalibration:
     """Estimate the turntable axis from views of a rigid object at their commanded angles.
 
     The angle scale is measured too, but the table's own (1: the firmware's steps per degree) is
     kept unless the measured one differs by more than its error can explain and turns some view
     by more than ``min_correction_deg`` away from the commanded angle (a wrong ``$100``): the
-    same evidence :func:`acquisition.registration.register_views` asks of one view's correction."""
+    same evidence :func:`acquisition.registration.register_views` asks of one view's correction.
+    ``clean``: each record's :func:`~acquisition.clouds.clean_points`, if already at hand."""
     if len(records) < 3:
         raise StationError("calibration needs at least 3 views at different table angles")
     first = back_project(records[0].view)
@@ -83,7 +85,8 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
     normal, offset, on_plane = plane_fit(first, distance_mm=1.0)
     if normal[1] > 0:                     # point up, towards the camera (camera y points down)
         normal, offset = -normal, -offset
-    clouds = [view_cloud(r.view, (normal, offset), min_height_mm, seed=r.index) for r in records]
+    clean = clean if clean is not None else [clean_points(r.view) for r in records]
+    clouds = [view_cloud(c, (normal, offset), min_height_mm, seed=r.index) for c, r in zip(clean, records)]
     if min(len(c.points) for c in clouds) < 200:
         raise StationError("too few points above the platter: put an object on the table "
                            "(any rigid, not rotationally symmetric object) and calibrate again")

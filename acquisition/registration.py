@@ -68,13 +68,16 @@ class Registration:
 
 def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
                    settings: RegistrationConfig = RegistrationConfig(),
-                   platter_radius_mm: float = 100.0) -> Registration:
-    """Register the views (see the module docstring)."""
+                   platter_radius_mm: float = 100.0,
+                   clean: list[np.ndarray] | None = None) -> Registration:
+    """Register the views (see the module docstring). ``clean``: each record's
+    :func:`~acquisition.clouds.clean_points`, if already at hand (camera frame, mm)."""
     c2t = calibration.matrix()
     axis = np.asarray(calibration.axis_direction_camera)
     origin = np.asarray(calibration.axis_point_camera)
     platter = (axis, float(axis @ origin))                 # the platter top in the camera frame
-    clouds = [view_cloud(r.view, platter, settings.min_height_mm, seed=r.index) for r in records]
+    clean = clean if clean is not None else [clean_points(r.view) for r in records]
+    clouds = [view_cloud(c, platter, settings.min_height_mm, seed=r.index) for c, r in zip(clean, records)]
     angles = [r.commanded_deg for r in records]
     scale = calibration.angle_scale
     fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
@@ -87,7 +90,7 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     sign = 1.0 if scale > 0 else -1.0
     poses = [rz(-(scale * a + sign * o)) @ c2t for a, o in zip(angles, offsets)]
     corrections = [p @ np.linalg.inv(rz(-scale * a) @ c2t) for p, a in zip(poses, angles)]
-    points, normals, view_index = _merge(records, poses, settings, platter_radius_mm)
+    points, normals, view_index = _merge(records, clean, poses, settings, platter_radius_mm)
     return Registration(
         views=[r.index for r in records], angles_deg=angles, poses=poses,
         corrections_deg=[float(np.degrees(np.linalg.norm(Rotation.from_matrix(c[:3, :3]).as_rotvec())))
@@ -97,13 +100,13 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
         angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation)
 
 
-def _merge(records, poses, settings, platter_radius_mm):
+def _merge(records, clean, poses, settings, platter_radius_mm):
     """All views' points in the part frame (part and platter top), voxel-merged. A voxel that
     only one point fell into is dropped: surfaces collect several points from several views,
     stray points (a flying pixel that survived cleaning) stay alone."""
     chunks, owners, eyes = [], [], []
-    for record, pose in zip(records, poses):
-        pts = transform(pose, clean_points(record.view))
+    for record, camera_points, pose in zip(records, clean, poses):
+        pts = transform(pose, camera_points)
         radius = np.linalg.norm(pts[:, :2], axis=1)
         keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
         chunks.append(pts[keep])

@@ -19,7 +19,7 @@ from .calibration import TurntableCalibration, calibrate, load_calibration
 from .config import StationConfig, load_config
 from .devices import open_devices
 from .errors import SessionError
-from .clouds import rz
+from .clouds import clean_points, rz
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
 from .station import Merged, deliver, model_cloud, next_views, worst_uncertainty
@@ -81,6 +81,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                progress: bool) -> ScanSession:
     status, reason = "failed", "interrupted"
     connection = Connection(session, config, part)
+    loaded = {}                           # views read and cleaned, kept across rounds
     try:
         summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
@@ -90,7 +91,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
             for key, value in timings.items():
                 _add(summary, key, value)
             start = time.perf_counter()
-            registration = register_session(session, config)
+            registration = register_session(session, config, loaded)
             _add(summary, "registration", time.perf_counter() - start)
             start = time.perf_counter()
             merged = Merged(registration.points, registration.normals, registration.view_index)
@@ -270,14 +271,23 @@ def _merge_truth(old: dict | None, new: dict) -> dict:
     return {**new, "views": [views[k] for k in sorted(views)]}
 
 
-def register_session(session: ScanSession, config: StationConfig) -> Registration:
-    """Register the session's views; write registration.json and merged.ply."""
-    records = [session.load_view(i) for i in session.views_done()]
+def register_session(session: ScanSession, config: StationConfig,
+                     loaded: dict[int, tuple] | None = None) -> Registration:
+    """Register the session's views; write registration.json and merged.ply. ``loaded``: views
+    read and cleaned by earlier rounds (index → (record, clean points)), filled in as it goes."""
+    loaded = {} if loaded is None else loaded
+    for i in session.views_done():
+        if i not in loaded:
+            record = session.load_view(i)
+            loaded[i] = (record, clean_points(record.view))
+    records = [loaded[i][0] for i in session.views_done()]
+    clean = [loaded[i][1] for i in session.views_done()]
     if session.manifest.get("calibration"):
         calibration = TurntableCalibration(**session.manifest["calibration"])
     else:
         # self-calibration from this very scan
-        calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg)
+        calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg,
+                                clean=clean)
         session.manifest["calibration"] = calibration.__dict__
         session.manifest["calibration_source"] = "self (from this scan's views)"
         session.save_manifest()
@@ -287,7 +297,7 @@ def register_session(session: ScanSession, config: StationConfig) -> Registratio
                  calibration.angle_scale_measured, calibration.scale_std,
                  calibration.error_inflation)
     result = register_views(records, calibration, config.registration,
-                            config.sim.world.platter_radius_mm + 10.0)
+                            config.sim.world.platter_radius_mm + 10.0, clean)
     session.write_json("registration.json", result.to_json())
     write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index)
     moved = [(v, c) for v, c in zip(result.views, result.corrections_deg) if c > 1e-9]

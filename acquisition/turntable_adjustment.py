@@ -17,12 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
+from scipy.special import ndtri
 from scipy.spatial.transform import Rotation
 
 from fitting.unit_vectors import tangent_basis
 
-from .camera import View
-from .clouds import clean_points, transform
+from .clouds import transform
 
 __all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn",
            "angle_error_inflation", "correction_threshold"]
@@ -38,11 +38,10 @@ class ViewCloud:
     queries: np.ndarray
 
 
-def view_cloud(view: View, above: tuple[np.ndarray, float] | None = None,
+def view_cloud(points: np.ndarray, above: tuple[np.ndarray, float] | None = None,
                min_height_mm: float = 2.0, queries: int = 1500, seed: int = 0) -> ViewCloud:
-    """A view's clean points (:func:`acquisition.clouds.clean_points`), optionally only those
-    ``min_height_mm`` above a plane (n, d), with normals and a query subsample."""
-    points = clean_points(view)
+    """A view's clean points (camera frame, :func:`acquisition.clouds.clean_points`), optionally
+    only those ``min_height_mm`` above a plane (n, d), with normals and a query subsample."""
     if above is not None:
         points = points[points @ above[0] - above[1] > min_height_mm]
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -110,22 +109,25 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             ok = np.isfinite(dist)
             matches.append((i, j, q[ok], idx[ok]))
 
-        def residuals(theta):
+        def pair_terms(theta):
             ps = _poses(state, theta, angles, per_view)
-            out = []
-            for i, j, jj, ii in matches:
-                xi = transform(ps[i], clouds[i].points[ii])
-                xj = transform(ps[j], clouds[j].points[jj])
-                ni = clouds[i].normals[ii] @ ps[i][:3, :3].T
-                out.append(np.einsum("ij,ij->i", ni, xj - xi))
-            return np.concatenate(out)
+            return [(transform(ps[i], clouds[i].points[ii]), transform(ps[j], clouds[j].points[jj]),
+                     clouds[i].normals[ii] @ ps[i][:3, :3].T) for i, j, jj, ii in matches]
 
-        r0 = residuals(np.zeros(n_params))
+        def residuals(theta):
+            return np.concatenate([np.einsum("ij,ij->i", ni, xj - xi)
+                                   for xi, xj, ni in pair_terms(theta)])
+
+        terms = pair_terms(np.zeros(n_params))
+        r0 = np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms])
         jac = np.zeros((len(r0), n_params))
-        for k in range(n_params):
+        shared = 4 if per_view else 5         # axis, point (and scale): by central differences
+        for k in range(shared):
             e = np.zeros(n_params)
             e[k] = 1e-6
             jac[:, k] = (residuals(e) - residuals(-e)) / 2e-6
+        if per_view:
+            _offset_columns(jac, terms, matches, axis, point)
         sigma = 1.4826 * np.median(np.abs(r0))
         w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
         if per_view:                               # gauge: offsets sum to zero
@@ -137,7 +139,7 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             prior[:, 4:] = np.eye(n) * scale_rows
             a_mat = np.vstack([a_mat, prior])
             b_vec = np.concatenate([b_vec, -offsets * scale_rows])
-        step = np.linalg.lstsq(a_mat, b_vec, rcond=None)[0]
+        step = np.linalg.lstsq(a_mat.T @ a_mat, a_mat.T @ b_vec, rcond=None)[0]   # normal equations
         if per_view:
             step[4:] -= step[4:].mean()
         axis, point, scale, offsets = _apply(state, step, per_view)
@@ -150,6 +152,21 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
         scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,
         rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0))
+
+
+def _offset_columns(jac: np.ndarray, terms, matches, axis: np.ndarray, point: np.ndarray) -> None:
+    """∂r/∂offset for each pair's rows, analytically: a view turned by −offset (degrees) about
+    the axis moves its points by −(π/180)·a × (x − c) and turns its normals with them, so for
+    r = n_i·(x_j − x_i): ∂r/∂o_j = −k·n_i·(a × (x_j − c)) and
+    ∂r/∂o_i = −k·((a × n_i)·(x_j − x_i) − n_i·(a × (x_i − c))), k = π/180."""
+    k = np.pi / 180.0
+    row = 0
+    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
+        rows = slice(row, row + len(xi))
+        jac[rows, 4 + j] = -k * np.einsum("ij,ij->i", ni, np.cross(axis, xj - point))
+        jac[rows, 4 + i] = -k * (np.einsum("ij,ij->i", np.cross(axis, ni), xj - xi)
+                                 - np.einsum("ij,ij->i", ni, np.cross(axis, xi - point)))
+        row += len(xi)
 
 
 def angle_error_inflation(per_view: AdjustmentResult) -> float:
@@ -168,9 +185,7 @@ def angle_error_inflation(per_view: AdjustmentResult) -> float:
 def correction_threshold(views: int, family_rate: float = 0.01) -> float:
     """z above which one of ``views`` angle estimates counts as a real table error: a false
     correction in at most ``family_rate`` of scans (two-sided, Bonferroni over the views)."""
-    from scipy.stats import norm
-
-    return float(norm.isf(family_rate / (2 * max(views, 1))))
+    return float(-ndtri(family_rate / (2 * max(views, 1))))
 
 
 def _wrap(angle_deg: float) -> float:
