@@ -82,6 +82,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     status, reason = "failed", "interrupted"
     connection = Connection(session, config, part)
     loaded = {}                           # views read and cleaned, kept across rounds
+    earlier = None                        # the part's points and model of the round before
     try:
         summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
@@ -95,7 +96,8 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
             _add(summary, "registration", time.perf_counter() - start)
             start = time.perf_counter()
             merged = Merged(registration.points, registration.normals, registration.view_index)
-            keep, result = model_cloud(merged, config)
+            keep, result = model_cloud(merged, config, earlier)
+            earlier = (merged.points[keep], result)
             _add(summary, "modelling", time.perf_counter() - start)
             model = result.to_dict()
             worst_mm, worst_deg, where = worst_uncertainty(model)

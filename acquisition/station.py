@@ -42,15 +42,17 @@ class Merged:
     view_index: np.ndarray
 
 
-def model_cloud(merged: Merged, config: StationConfig) -> tuple[np.ndarray, Reconstruction]:
+def model_cloud(merged: Merged, config: StationConfig,
+                earlier: tuple[np.ndarray, Reconstruction] | None = None) -> tuple[np.ndarray, Reconstruction]:
     """Segment, fit and discover on the part's points (those above the platter); returns the
-    indices used and the reconstruction."""
+    indices used and the reconstruction. ``earlier``: the part's points and the reconstruction
+    of the round before (the model grows warm: its surfaces and relations first)."""
     keep = np.flatnonzero(merged.points[:, 2] > config.registration.min_height_mm)
     min_points = max(30, int(config.model.min_patch_mm2 / config.registration.voxel_mm ** 2))
     result = reconstruct(merged.points[keep], merged.normals[keep],
                          discover_relations=config.model.discover,
                          segmentation=SegmentationSettings(min_points=min_points),
-                         discovery=DiscoverySettings(min_points=min_points))
+                         discovery=DiscoverySettings(min_points=min_points), earlier=earlier)
     return keep, result
 
 

@@ -132,15 +132,17 @@ class _Test:
 
 
 def discover(model: Model, settings: DiscoverySettings | None = None,
-             progress=None) -> list[Decision]:
+             progress=None, carried: list[Constraint] | None = None) -> list[Decision]:
     """Find, test and add relations to ``model`` (solved, with its user constraints already in);
     returns every decision, accepted and rejected, in the order taken. ``progress``: optional
-    callable taking the stage name."""
+    callable taking the stage name. ``carried``: relations found before (on this model's
+    surfaces), tested and enforced first, together (see :func:`_carry`)."""
     settings = settings or DiscoverySettings()
-    decisions: list[Decision] = []
     supported = [sid for sid in model.surface_ids
                  if int(model.inliers(sid).sum()) >= settings.min_points]
     settings = _with_inflation(model, supported, settings)
+    decisions: list[Decision] = _carry(model, [c for c in carried or []
+                                               if set(c.surfaces) <= set(supported)], settings)
     for stage, types in STAGES.items():
         if progress:
             progress(stage)
@@ -203,20 +205,26 @@ def _already(model: Model, c: Constraint) -> bool:
                for r in model.records)
 
 
-def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) -> Decision:
-    def decision(accepted, reason, test=None):
-        return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
-                        None if test is None else test.chi2, 0 if test is None else test.dof,
-                        None if test is None else max(test.deviation_angle_deg, test.deviation_mm),
-                        stage)
+def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test | None",
+              stage: str) -> Decision:
+    return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
+                    None if test is None else test.chi2, 0 if test is None else test.dof,
+                    None if test is None else max(test.deviation_angle_deg, test.deviation_mm),
+                    stage)
 
-    test = _test(model, constraint, s)       # at the current solution (earlier additions moved it)
+
+def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
+             tolerances: bool = True) -> tuple[bool, str]:
+    """Whether the test admits the candidate, and why (before it is enforced); without
+    ``tolerances`` only whether the data contradict it (a relation admitted before)."""
     if test.implied:
-        return decision(False, "implied by the relations already enforced", test)
+        return False, "implied by the relations already enforced"
     limit = chi2.ppf(s.confidence, test.dof)
     if test.chi2 > limit:
-        return decision(False, f"χ² = {test.chi2:.3g} above the {100 * s.confidence:g} % "
-                               f"quantile {limit:.3g} ({test.dof} rows)", test)
+        return False, (f"χ² = {test.chi2:.3g} above the {100 * s.confidence:g} % quantile "
+                       f"{limit:.3g} ({test.dof} rows)")
+    if not tolerances:
+        return True, "still consistent with the data"
     unresolved = []         # beyond the tolerance, but the data cannot tell it from exact
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
     for deviation, sigma, tolerance, step, unit in (
@@ -229,27 +237,82 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
         z_limit = _z(s.alternative_confidence)
         z = (step - deviation) / max(sigma, 1e-300)
         if tolerance >= z_limit * sigma or z < z_limit:
-            return decision(False, f"off by {deviation:.3g}{unit}, more than the tolerance "
-                                   f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})", test)
+            return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
+                           f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
         unresolved.append(f"off by {deviation:.3g}{unit} (σ = {sigma:.2g}{unit}): beyond the "
                           f"tolerance {tolerance:g}{unit}, but the next round value, {step:g}{unit} "
                           f"away, is {z:.1f} σ off")
+    return True, "; ".join(["consistent with the data"] + unresolved)
+
+
+def _record_test(record, test: "_Test", increase: float, stage: str) -> None:
+    record.test = {"chi2": test.chi2, "dof": test.dof, "p_value": float(chi2.sf(test.chi2, test.dof)),
+                   "fit_increase_sigma2": float(increase), "stage": stage}
+
+
+def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) -> Decision:
+    test = _test(model, constraint, s)       # at the current solution (earlier additions moved it)
+    accepted, reason = _verdict(constraint, test, s)
+    if not accepted:
+        return _decision(constraint, False, reason, test, stage)
     sigma2 = model.noise_variance()
     rss_before = _rss(model)
     try:
         record = model.add_constraint(Constraint(constraint.type, constraint.surfaces,
                                                  constraint.value, "discovered"))
     except FitError as error:
-        return decision(False, f"not enforceable with the relations before it: {error}", test)
+        return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
+                         test, stage)
     increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
-    allowed = limit + 2.0 * test.chi2_no_floor
+    allowed = chi2.ppf(s.confidence, test.dof) + 2.0 * test.chi2_no_floor
     if increase > allowed:
         model.remove_constraint(len(model.records) - 1)
-        return decision(False, f"the fit got worse by {increase:.3g} σ² (the test allowed "
-                               f"{allowed:.3g})", test)
-    record.test = {"chi2": test.chi2, "dof": test.dof, "p_value": float(chi2.sf(test.chi2, test.dof)),
-                   "fit_increase_sigma2": float(increase), "stage": stage}
-    return decision(True, "; ".join(["consistent with the data"] + unresolved), test)
+        return _decision(constraint, False, f"the fit got worse by {increase:.3g} σ² (the test "
+                                            f"allowed {allowed:.3g})", test, stage)
+    _record_test(record, test, increase, stage)
+    return _decision(constraint, True, reason, test, stage)
+
+
+def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Decision]:
+    """The relations of the model before the last views, tested anew at the current solution
+    and the ones the new data do not contradict (χ²; the practical tolerances were applied when
+    they were admitted) enforced in one solve (a warm start: no re-solve per relation).
+    If the batch does not hold (a solve failure, or a fit worse than the tests together allow),
+    nothing is added and discovery proposes them one by one as before."""
+    admitted, decisions = [], []
+    for constraint in carried:
+        if _already(model, constraint):
+            continue
+        try:
+            test = _test(model, constraint, s)
+        except FitError:
+            continue
+        accepted, reason = _verdict(constraint, test, s, tolerances=False)
+        if accepted:
+            admitted.append((constraint, test, reason))
+        else:
+            decisions.append(_decision(constraint, False, reason, test, "carried"))
+    if not admitted:
+        return decisions
+    sigma2 = model.noise_variance()
+    rss_before = _rss(model)
+    allowed = sum(chi2.ppf(s.confidence, t.dof) + 2.0 * t.chi2_no_floor for _, t, _ in admitted)
+    try:
+        records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
+                                         for c, _, _ in admitted])
+    except FitError:
+        return decisions
+    increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
+    if increase > allowed:
+        for _ in records:
+            model.records.pop()
+        model.solve()
+        return decisions
+    for record, (constraint, test, reason) in zip(records, admitted):
+        _record_test(record, test, increase / len(records), "carried")
+        decisions.append(_decision(constraint, True, reason + " (carried over from the model "
+                                   "before the last views)", test, "carried"))
+    return decisions
 
 
 def _z(confidence: float) -> float:

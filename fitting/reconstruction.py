@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .constraints import Constraint
 from .discovery import Decision, DiscoverySettings, discover
 from .errors import FitError
 from .model import Model
@@ -49,18 +50,24 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                 constraints: list[dict] | None = None, discover_relations: bool = True,
                 segmentation: SegmentationSettings | None = None,
                 discovery: DiscoverySettings | None = None, solver: str = "slsqp",
-                progress=None) -> Reconstruction:
+                progress=None,
+                earlier: tuple[np.ndarray, "Reconstruction"] | None = None) -> Reconstruction:
     """Fit ``points`` (n, 3, mm). ``labels`` (one int per point, −1 unassigned) name surface
     ``S<k>``; without them the cloud is segmented. ``constraints``: dicts with ``type``,
     ``surfaces``, ``value`` (mm or radians), always enforced; discovery adds to them.
-    ``progress``: optional callable taking a stage description."""
+    ``progress``: optional callable taking a stage description. ``earlier``: (points,
+    reconstruction) of an earlier state of the same cloud (a scan before its last views): a warm
+    start, where its surfaces are grown first and keep their ids, and its discovered relations
+    are re-tested and enforced together before discovery looks for new ones."""
     seconds = {}
     start = time.perf_counter()
     seg = None
+    warm = earlier is not None and earlier[1].segmentation is not None and labels is None
     if labels is None:
         if progress:
             progress("segmenting")
-        seg = segment(points, normals, segmentation)
+        seg = segment(points, normals, segmentation,
+                      earlier=(earlier[0], earlier[1].segmentation) if warm else None)
         labels = seg.labels
         if not seg.patches:
             raise FitError("no surface found in the cloud: " + ("; ".join(seg.notes) or
@@ -99,7 +106,15 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
     decisions = []
     if discover_relations:
         start = time.perf_counter()
+        carried = []
+        if warm:
+            rename = seg.carried
+            carried = [Constraint(r.constraint.type, tuple(rename[sid] for sid in r.constraint.surfaces),
+                                  r.constraint.value, "discovered")
+                       for r in earlier[1].model.records if r.constraint.source == "discovered"
+                       and all(sid in rename for sid in r.constraint.surfaces)]
         decisions = discover(model, discovery,
-                             progress=(lambda stage: progress(f"discovery: {stage}")) if progress else None)
+                             progress=(lambda stage: progress(f"discovery: {stage}")) if progress else None,
+                             carried=carried)
         seconds["discovery"] = time.perf_counter() - start
     return Reconstruction(model, labels, seg, decisions, seconds)

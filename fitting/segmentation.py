@@ -17,6 +17,9 @@ RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
    ``S1`` ... by decreasing size (the same cloud gives the same ids every run: the seeds come from
    a fixed random stream). Points no patch explains (platter, fixtures, noise) keep label −1.
 
+A warm start (``earlier``: the same cloud before its last views) grows the earlier surfaces
+first, seeded where they were, keeps their order and detects new ones in what they leave.
+
 Clouds above ``working_points`` are segmented on a fixed subsample; every point is then assigned
 to the surface of its nearest subsample neighbour if it lies within 3σ of it. Millimetres; the
 frame of the points given.
@@ -118,6 +121,7 @@ class Segmentation:
     noise_mm: float
     seconds: float
     notes: list[str] = field(default_factory=list)
+    carried: dict[str, str] = field(default_factory=dict)   # earlier id → id now (warm start)
 
     def patch(self, sid: str) -> Patch:
         return next(p for p in self.patches if p.id == sid)
@@ -366,6 +370,26 @@ class _Segmenter:
                 progress(len(found))
         return found
 
+    def resume(self, earlier_points: np.ndarray, earlier: "Segmentation") -> tuple[list, list]:
+        """Grow the surfaces of an earlier segmentation of (most of) this cloud first, in their
+        order: each is seeded by the points whose nearest earlier point it held, then refitted
+        and regrown until its support settles. Returns the surfaces that still hold
+        ``min_points`` and their earlier ids."""
+        dist, nearest = cKDTree(earlier_points).query(self.g.points)
+        was = np.where(dist <= 2.0 * self.g.reach, earlier.labels[nearest], -1)
+        found, origin = [], []
+        for k, patch in enumerate(earlier.patches):
+            seeds = np.flatnonzero((was == k) & self.free)
+            if len(seeds) < self.s.min_points:
+                continue
+            refined = self.refine(patch.kind, np.asarray(patch.theta, float), seeds, seeds)
+            if refined is None or len(refined[2]) < self.s.min_points:
+                continue
+            self.accept(*refined)
+            found.append(list(refined))
+            origin.append(patch.id)
+        return found, origin
+
     def reclaim(self, found: list) -> list:
         """Undo the greedy order's mistakes: largest first, each surface takes the compatible
         points connected to it that smaller patches hold; a patch left below ``min_points``
@@ -402,12 +426,17 @@ class _Segmenter:
 
 
 def segment(points: np.ndarray, normals: np.ndarray | None = None,
-            settings: SegmentationSettings | None = None, progress=None) -> Segmentation:
+            settings: SegmentationSettings | None = None, progress=None,
+            earlier: tuple[np.ndarray, Segmentation] | None = None) -> Segmentation:
     """Segment ``points`` (n, 3, mm) into surface patches (see the module docstring).
 
     ``normals`` (n, 3), if given, need not be oriented. ``progress``: optional callable taking the
-    number of surfaces found so far (for a progress bar). Raises :class:`FitError` for an empty or
-    all-invalid cloud; a cloud with no surface in it (noise only) gives no patches.
+    number of surfaces found so far (for a progress bar). ``earlier``: (points, segmentation) of
+    an earlier state of this cloud (a scan before its last views): its surfaces are grown first
+    and keep their order, new ones are detected in what they leave, and ``carried`` maps the
+    earlier ids to the new ones (a warm start: the model grows as the scan does). Raises
+    :class:`FitError` for an empty or all-invalid cloud; a cloud with no surface in it (noise
+    only) gives no patches.
     """
     start = time.perf_counter()
     settings = settings or SegmentationSettings()
@@ -445,16 +474,25 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
                      f"{variation:.2f}, a surface gives < {MAX_SURFACE_VARIATION}): noise only?")
         return Segmentation(labels, [], [], sigma, time.perf_counter() - start, notes)
     seg = _Segmenter(graph, settings, sigma)
-    found = seg.detect([], progress)
-    found = seg.reclaim(found)
-    found = seg.detect(found, progress)      # in the points the reclaiming freed
-    found = seg.drop_debris(found)
+    if earlier is None:
+        found = seg.detect([], progress)
+        found = seg.reclaim(found)
+        found = seg.detect(found, progress)      # in the points the reclaiming freed
+        found = seg.drop_debris(found)
+        origin = [None] * len(found)
+    else:
+        found, origin = seg.resume(*earlier)
+        found = seg.detect(found, progress)      # new surfaces, in what the earlier ones leave
+        origin += [None] * (len(found) - len(origin))
     work_labels = np.full(len(work), -1)
     for k, (_, _, support, _) in enumerate(found):
         work_labels[support] = k
-    found, work_labels = _merge_patches(found, work_labels, graph, seg)
-    # order by size (stable ids), then assign the full cloud
-    order = sorted(range(len(found)), key=lambda k: (-len(found[k][2]), found[k][0]))
+    if earlier is None:
+        found, work_labels = _merge_patches(found, work_labels, graph, seg)
+        # order by size (stable ids: the same cloud gives the same ids)
+        order = sorted(range(len(found)), key=lambda k: (-len(found[k][2]), found[k][0]))
+    else:
+        order = list(range(len(found)))          # the earlier surfaces first, in their order
     remap = np.full(len(found) + 1, -1)
     remap[order] = np.arange(len(order))
     work_labels = remap[work_labels]
@@ -466,8 +504,9 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         r = PRIMITIVES[kind].distance(theta, points[members])
         patches.append(Patch(f"S{k}", kind, np.asarray(theta), members, float(np.sqrt(np.mean(r ** 2)))))
     adjacency = _adjacency(graph, work_labels, patches)
+    carried = {origin[k]: f"S{i}" for i, k in enumerate(order) if origin[k] is not None}
     return Segmentation(labels, patches, adjacency, float(seg.sigma), time.perf_counter() - start,
-                        notes)
+                        notes, carried)
 
 
 def _merge_patches(found, work_labels, graph, seg):

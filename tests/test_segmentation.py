@@ -107,3 +107,40 @@ def test_sim_part_every_surface_of_500_points_found_and_typed():
     match = match_segments(seg.labels, [p.kind for p in seg.patches], cloud.labels, cloud.part)
     assert len(match["found"]) == 6 and not match["missed"] and not match["wrong_type"]
     assert not match["spurious"]
+
+
+def test_a_grown_cloud_warm_starts_from_the_earlier_surfaces_and_relations():
+    """A scan that saw the floor and part of the bore, then more: the earlier surfaces keep their
+    ids, the sphere seen since enters as a new one, and the relations found before are re-tested
+    and carried (together) rather than rediscovered one solve at a time."""
+    from fitting.reconstruction import reconstruct
+
+    points, truth = _scene(np.random.default_rng(5))
+    rng = np.random.default_rng(6)
+    seen_before = (truth == 0) | ((truth == 1) & (rng.random(len(truth)) < 0.5))
+    before = reconstruct(points[seen_before])
+    assert sorted(p.kind for p in before.segmentation.patches) == ["cylinder", "plane"]
+    warm = reconstruct(points, earlier=(points[seen_before], before))
+    cold = reconstruct(points)
+    carried = warm.segmentation.carried
+    assert set(carried) == {p.id for p in before.segmentation.patches}
+    for old, new in carried.items():     # the same surface: same type, its points a superset
+        kind_before = before.segmentation.patch(old).kind
+        assert warm.segmentation.patch(new).kind == kind_before
+    match = match_segments(warm.labels, [p.kind for p in warm.segmentation.patches], truth, _Truth,
+                           min_points=500)
+    assert match["found"] == ["floor", "bore", "cap"] and not match["spurious"]
+    earlier_relations = [r for r in before.model.records if r.constraint.source == "discovered"]
+    assert earlier_relations and any(d.stage == "carried" and d.accepted for d in warm.decisions)
+    # the warm model holds the relations a cold start on the whole cloud finds
+    assert _true_relations(warm, truth) == _true_relations(cold, truth)
+    assert all(r.residual < 1e-8 for r in warm.model.records)
+
+
+def _true_relations(rec, truth) -> set:
+    """The reconstruction's relations, on the true surfaces' names."""
+    mapping = match_segments(rec.labels, [p.kind for p in rec.segmentation.patches], truth, _Truth,
+                             min_points=500)["mapping"]
+    name = {f"S{k}": t for t, k in mapping.items()}
+    return {(r.constraint.type, frozenset(name[s] for s in r.constraint.surfaces), r.constraint.value)
+            for r in rec.model.records}
