@@ -55,6 +55,8 @@ class Registration:
     icp_rmse_mm: float
     angle_std_deg: list[float]
     angle_error_inflation: float
+    offsets_deg: list[float]
+    voxels: "_Voxels"
 
     def to_json(self) -> dict:
         return {"views": [{"view": v, "table_angle_deg": a, "camera_to_part": p.tolist(),
@@ -69,9 +71,13 @@ class Registration:
 def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
                    settings: RegistrationConfig = RegistrationConfig(),
                    platter_radius_mm: float = 100.0,
-                   clean: list[np.ndarray] | None = None) -> Registration:
+                   clean: list[np.ndarray] | None = None,
+                   earlier: Registration | None = None) -> Registration:
     """Register the views (see the module docstring). ``clean``: each record's
-    :func:`~acquisition.clouds.clean_points`, if already at hand (camera frame, mm)."""
+    :func:`~acquisition.clouds.clean_points`, if already at hand (camera frame, mm).
+    ``earlier``: the registration of some of these views (a scan before its re-scan): those keep
+    their poses and merged points; only the new views' angles are checked, against their
+    neighbours, with the earlier measured error inflation, and their points merged in."""
     c2t = calibration.matrix()
     axis = np.asarray(calibration.axis_direction_camera)
     origin = np.asarray(calibration.axis_point_camera)
@@ -80,54 +86,89 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     clouds = [view_cloud(c, platter, settings.min_height_mm, seed=r.index) for c, r in zip(clean, records)]
     angles = [r.commanded_deg for r in records]
     scale = calibration.angle_scale
+    before = dict(zip(earlier.views, earlier.offsets_deg)) if earlier else {}
+    held = np.array([before.get(r.index, np.nan) for r in records]) if before else None
     fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
-                           distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0)
-    inflation = angle_error_inflation(fit)
+                           distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0,
+                           held=held)
+    inflation = earlier.angle_error_inflation if earlier else angle_error_inflation(fit)
     angle_std = inflation * fit.offsets_std_deg
+    if earlier:      # a new view's angle is known no better than the earlier views' were
+        kept = dict(zip(earlier.views, earlier.angle_std_deg))
+        typical = float(np.median(earlier.angle_std_deg))
+        angle_std = np.array([kept.get(r.index, max(s, typical)) for r, s in zip(records, angle_std)])
     significant = np.abs(fit.offsets_deg) > np.maximum(correction_threshold(len(records)) * angle_std,
                                                        settings.min_correction_deg)
     offsets = np.where(significant, fit.offsets_deg, 0.0)
+    if held is not None:
+        offsets = np.where(np.isnan(held), offsets, held)
     sign = 1.0 if scale > 0 else -1.0
     poses = [rz(-(scale * a + sign * o)) @ c2t for a, o in zip(angles, offsets)]
     corrections = [p @ np.linalg.inv(rz(-scale * a) @ c2t) for p, a in zip(poses, angles)]
-    points, normals, view_index = _merge(records, clean, poses, settings, platter_radius_mm)
+    new = [k for k, r in enumerate(records) if r.index not in before]
+    voxels = _Voxels.empty() if earlier is None else earlier.voxels
+    voxels = voxels.add([records[k] for k in new], [clean[k] for k in new], [poses[k] for k in new],
+                        settings.voxel_mm, platter_radius_mm)
+    points, normals, view_index = voxels.cloud(settings.voxel_mm)
     return Registration(
         views=[r.index for r in records], angles_deg=angles, poses=poses,
         corrections_deg=[float(np.degrees(np.linalg.norm(Rotation.from_matrix(c[:3, :3]).as_rotvec())))
                          for c in corrections],
         corrections_mm=[float(np.linalg.norm(c[:3, 3])) for c in corrections],
         points=points, normals=normals, view_index=view_index, icp_rmse_mm=fit.rms_mm,
-        angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation)
+        angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation,
+        offsets_deg=offsets.tolist(), voxels=voxels)
 
 
-def _merge(records, clean, poses, settings, platter_radius_mm):
-    """All views' points in the part frame (part and platter top), voxel-merged. A voxel that
-    only one point fell into is dropped: surfaces collect several points from several views,
-    stray points (a flying pixel that survived cleaning) stay alone."""
-    chunks, owners, eyes = [], [], []
-    for record, camera_points, pose in zip(records, clean, poses):
-        pts = transform(pose, camera_points)
-        radius = np.linalg.norm(pts[:, :2], axis=1)
-        keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
-        chunks.append(pts[keep])
-        owners.append(np.full(keep.sum(), record.index, np.int32))
-        eyes.append(np.repeat(pose[:3, 3][None], keep.sum(), axis=0))
-    points, owner, eye = np.vstack(chunks), np.concatenate(owners), np.vstack(eyes)
-    keys = np.floor(points / settings.voxel_mm).astype(np.int64)
-    _, first, inverse, counts = np.unique(keys, axis=0, return_index=True, return_inverse=True,
-                                          return_counts=True)
-    inverse = inverse.ravel()
-    merged = np.zeros((len(first), 3))
-    np.add.at(merged, inverse, points)
-    merged /= counts[:, None]
-    supported = counts >= 2
-    merged, first = merged[supported], first[supported]
-    cloud = to_o3d(merged, normal_radius_mm=3 * settings.voxel_mm)
-    normals = np.asarray(cloud.normals)
-    towards = eye[first] - merged
-    flip = np.einsum("ij,ij->i", normals, towards) < 0
-    normals[flip] *= -1
-    return merged, normals, owner[first]
+@dataclass
+class _Voxels:
+    """The merged cloud as voxel accumulators (part frame, mm): integer keys, point sums and
+    counts, and per voxel the view that saw it first and that view's camera centre."""
+
+    keys: np.ndarray
+    sums: np.ndarray
+    counts: np.ndarray
+    owner: np.ndarray
+    eye: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "_Voxels":
+        return cls(np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64),
+                   np.zeros(0, np.int32), np.zeros((0, 3)))
+
+    def add(self, records, clean, poses, voxel_mm: float, platter_radius_mm: float) -> "_Voxels":
+        """These views' points (part and platter top) added; a new accumulator."""
+        chunks, owners, eyes = [self.sums], [self.owner], [self.eye]
+        counts = [self.counts]
+        for record, camera_points, pose in zip(records, clean, poses):
+            pts = transform(pose, camera_points)
+            radius = np.linalg.norm(pts[:, :2], axis=1)
+            keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
+            chunks.append(pts[keep])
+            counts.append(np.ones(keep.sum(), np.int64))
+            owners.append(np.full(keep.sum(), record.index, np.int32))
+            eyes.append(np.repeat(pose[:3, 3][None], keep.sum(), axis=0))
+        new_points = np.vstack(chunks[1:]) if len(chunks) > 1 else np.zeros((0, 3))
+        keys = np.vstack([self.keys, np.floor(new_points / voxel_mm).astype(np.int64)])
+        sums, count, owner, eye = (np.vstack(chunks), np.concatenate(counts),
+                                   np.concatenate(owners), np.vstack(eyes))
+        unique, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        inverse = inverse.ravel()
+        total = np.zeros((len(unique), 3))
+        np.add.at(total, inverse, sums)
+        return _Voxels(unique, total, np.bincount(inverse, weights=count, minlength=len(unique)).astype(np.int64),
+                       owner[first], eye[first])
+
+    def cloud(self, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points (voxel means), normals oriented towards the cameras, view index. A voxel that
+        only one point fell into is dropped: surfaces collect several points from several views,
+        stray points (a flying pixel that survived cleaning) stay alone."""
+        supported = self.counts >= 2
+        merged = self.sums[supported] / self.counts[supported, None]
+        normals = np.asarray(to_o3d(merged, normal_radius_mm=3 * voxel_mm).normals)
+        flip = np.einsum("ij,ij->i", normals, self.eye[supported] - merged) < 0
+        normals[flip] *= -1
+        return merged, normals, self.owner[supported]
 
 
 def write_merged_ply(path, points: np.ndarray, normals: np.ndarray, view_index: np.ndarray,

@@ -83,6 +83,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     connection = Connection(session, config, part)
     loaded = {}                           # views read and cleaned, kept across rounds
     earlier = None                        # the part's points and model of the round before
+    registration = None                   # and its registration
     try:
         summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
@@ -92,7 +93,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
             for key, value in timings.items():
                 _add(summary, key, value)
             start = time.perf_counter()
-            registration = register_session(session, config, loaded)
+            registration = register_session(session, config, loaded, registration)
             _add(summary, "registration", time.perf_counter() - start)
             start = time.perf_counter()
             merged = Merged(registration.points, registration.normals, registration.view_index)
@@ -274,9 +275,11 @@ def _merge_truth(old: dict | None, new: dict) -> dict:
 
 
 def register_session(session: ScanSession, config: StationConfig,
-                     loaded: dict[int, tuple] | None = None) -> Registration:
+                     loaded: dict[int, tuple] | None = None,
+                     earlier: Registration | None = None) -> Registration:
     """Register the session's views; write registration.json and merged.ply. ``loaded``: views
-    read and cleaned by earlier rounds (index → (record, clean points)), filled in as it goes."""
+    read and cleaned by earlier rounds (index → (record, clean points)), filled in as it goes;
+    ``earlier``: the previous round's registration (its views keep their poses)."""
     loaded = {} if loaded is None else loaded
     for i in session.views_done():
         if i not in loaded:
@@ -299,7 +302,7 @@ def register_session(session: ScanSession, config: StationConfig,
                  calibration.angle_scale_measured, calibration.scale_std,
                  calibration.error_inflation)
     result = register_views(records, calibration, config.registration,
-                            config.sim.world.platter_radius_mm + 10.0, clean)
+                            config.sim.world.platter_radius_mm + 10.0, clean, earlier)
     session.write_json("registration.json", result.to_json())
     write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index)
     moved = [(v, c) for v, c in zip(result.views, result.corrections_deg) if c > 1e-9]

@@ -80,28 +80,33 @@ class AdjustmentResult:
 def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.ndarray,
                      point: np.ndarray, scale: float = 1.0, per_view: bool = False,
                      max_turn_deg: float = 45.0, distance_mm: float = 1.0,
-                     iterations: int = 8, offset_prior_deg: float = 0.05) -> AdjustmentResult:
+                     iterations: int = 8, offset_prior_deg: float = 0.05,
+                     held: np.ndarray | None = None) -> AdjustmentResult:
     """Fit the axis and the angle scale (``per_view=False``, calibration) or each view's angle
     offset (``per_view=True``, registration; the scale is then held) to all view pairs turned by
     at most ``max_turn_deg`` relative to each other.
 
     ``offset_prior_deg``: how far a view's angle is expected to be off the commanded one (the
     table's repeatability, about a microstep); views whose data say little stay near it, views
-    with clear evidence (missed steps) move as far as the data say."""
+    with clear evidence (missed steps) move as far as the data say. ``held`` (per view; with
+    ``per_view``): the offsets of views already settled, NaN for the views to fit: the axis and
+    the settled views stay, only the pairs that involve a view to fit count (a re-scan adds
+    views to a registered scan)."""
     angles = np.asarray(angles_deg, float)
     n = len(clouds)
+    free = np.ones(n, bool) if held is None else np.isnan(held)
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)
-             if 1.0 < abs(_wrap(angles[j] - angles[i])) <= max_turn_deg]
+             if 1.0 < abs(_wrap(angles[j] - angles[i])) <= max_turn_deg and (free[i] or free[j])]
     if not pairs:
         raise ValueError("no pair of views within the allowed turn of each other")
-    offsets = np.zeros(n)
+    offsets = np.zeros(n) if held is None else np.where(free, 0.0, held)
     n_params = 4 + (n if per_view else 1)
     for _ in range(iterations):
         basis = tangent_basis(axis)
         state = (axis, point, scale, offsets, basis)
         poses = _poses(state, np.zeros(n_params), angles, per_view)
         moved = [transform(p, c.points) for p, c in zip(poses, clouds)]
-        trees = [cKDTree(m) for m in moved]
+        trees = {i: cKDTree(moved[i]) for i in {i for i, _ in pairs}}
         matches = []
         for i, j in pairs:
             q = clouds[j].queries
@@ -130,7 +135,10 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             _offset_columns(jac, terms, matches, axis, point)
         sigma = 1.4826 * np.median(np.abs(r0))
         w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
-        if per_view:                               # gauge: offsets sum to zero
+        if held is not None:                       # the axis and the settled views stay
+            jac[:, :4] = 0.0
+            jac[:, 4:][:, ~free] = 0.0
+        elif per_view:                             # gauge: offsets sum to zero
             jac = np.hstack([jac[:, :4], jac[:, 4:] - jac[:, 4:].mean(axis=1, keepdims=True)])
         a_mat, b_vec = jac * w[:, None], -r0 * w
         if per_view:                               # prior rows: offsets near the commanded angles
@@ -138,9 +146,9 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             prior = np.zeros((n, n_params))
             prior[:, 4:] = np.eye(n) * scale_rows
             a_mat = np.vstack([a_mat, prior])
-            b_vec = np.concatenate([b_vec, -offsets * scale_rows])
+            b_vec = np.concatenate([b_vec, -np.where(free, offsets, 0.0) * scale_rows])
         step = np.linalg.lstsq(a_mat.T @ a_mat, a_mat.T @ b_vec, rcond=None)[0]   # normal equations
-        if per_view:
+        if per_view and held is None:
             step[4:] -= step[4:].mean()
         axis, point, scale, offsets = _apply(state, step, per_view)
     info = (jac * w[:, None]).T @ (jac * w[:, None])
