@@ -34,6 +34,9 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--resume", help="continue the session in this directory")
     scan.add_argument("--repeat", type=int, help="scan N parts in a row, each in its own session "
                       "under --out (on the sim: --part a,b,c cycles through parts)")
+    scan.add_argument("--view", nargs="?", const="spawn", metavar="spawn|serve|FILE.rrd",
+                      help="show the growing cloud and surfaces live in Rerun (optional extra "
+                           "scan2model[view]): spawn a viewer (default), serve to one, or record")
     report = sub.add_parser("report", help="write a session's report.html again from its files")
     report.add_argument("session", help="session directory (with model.json and merged.ply)")
     cal = sub.add_parser("calibrate", help="find the turntable axis from a scan of any rigid object")
@@ -89,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{str(r.get('relations', '')):>4} {r.get('worst_std_mm') or 0:>12.4f} "
                           f"{r['seconds']:>7.1f}  {r.get('error', r.get('stop_reason', ''))}")
                 return 0 if all(r["status"] == "complete" for r in rows) else 1
-            session = run_scan(args.config, args.out, args.resume, args.part)
+            session = run_scan(args.config, args.out, args.resume, args.part, view=args.view)
             print(f"session {session.path}: {session.manifest['status']} "
                   f"({session.manifest['runs'][-1]['reason']})")
             if session.manifest["status"] == "complete":

@@ -121,18 +121,26 @@ def _cells(chart: SurfaceChart, points: np.ndarray, cell_mm: float):
     return np.unique(keys, axis=0), lo, (du, dv)
 
 
+def surface_mesh(chart: SurfaceChart, points: np.ndarray, cell_mm: float = 2.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The cells of ``chart``'s parameter plane that hold points, as quads (two triangles each)
+    on the fitted surface: vertices (mm, part frame) and triangle indices."""
+    cells, lo, (du, dv) = _cells(chart, points, cell_mm)
+    corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    quads = lo + (cells[:, None, :] + corners[None]) * [du, dv]            # (cells, 4, 2)
+    vertices = chart.xyz(quads.reshape(-1, 2))
+    faces = (4 * np.arange(len(cells)))[:, None, None] + np.array([[0, 1, 2], [0, 2, 3]])
+    return vertices, faces.reshape(-1, 3)
+
+
 def write_stl(path: str | Path, charts: list[SurfaceChart], points: dict[str, np.ndarray],
               cell_mm: float = 2.0) -> trimesh.Trimesh:
     """The supported cells of every surface as triangles on the fitted surfaces (binary STL)."""
     vertices, faces = [], []
     for chart in charts:
-        cells, lo, (du, dv) = _cells(chart, points[chart.sid], cell_mm)
-        corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
-        for i, j in cells:
-            quad = lo + (np.array([i, j]) + corners) * [du, dv]
-            base = sum(len(v) for v in vertices)
-            vertices.append(chart.xyz(quad))
-            faces.append(base + np.array([[0, 1, 2], [0, 2, 3]]))
+        v, f = surface_mesh(chart, points[chart.sid], cell_mm)
+        faces.append(f + sum(len(x) for x in vertices))
+        vertices.append(v)
     mesh = trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=True)
     mesh.export(path)
     return mesh

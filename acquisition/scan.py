@@ -13,13 +13,15 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from .calibration import TurntableCalibration, calibrate, load_calibration
 from .config import StationConfig, load_config
 from .devices import open_devices
+from .live_view import LiveView, open_live_view
 from .errors import SessionError
-from .clouds import clean_points, rz
+from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
 from .station import Merged, deliver, model_cloud, next_views, worst_uncertainty
@@ -50,8 +52,12 @@ def _default_dir() -> Path:
 
 
 def run_scan(config_path: str | None = None, out: str | None = None, resume: str | None = None,
-             part: str | None = None, progress: bool = True, sim_seed: int | None = None) -> ScanSession:
+             part: str | None = None, progress: bool = True, sim_seed: int | None = None,
+             view: str | None = None) -> ScanSession:
     """Capture (or continue capturing) a session, model it, re-scan while needed, deliver.
+
+    ``view``: show the growing scan live (:mod:`acquisition.live_view`: "spawn", "serve" or
+    a .rrd file).
 
     ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch)."""
     if resume:
@@ -74,11 +80,16 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
     with _session_log(session):
         log.info("run %d of %s: config %s, part %s", len(session.manifest["runs"]), session.path,
                  config.source, part or session.manifest.get("part"))
-        return _scan_loop(session, config, part, progress)
+        live = open_live_view(view, session.path.name)
+        try:
+            return _scan_loop(session, config, part, progress, live)
+        finally:
+            if live is not None:
+                live.close()
 
 
 def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
-               progress: bool) -> ScanSession:
+               progress: bool, live: LiveView | None) -> ScanSession:
     status, reason = "failed", "interrupted"
     connection = Connection(session, config, part)
     loaded = {}                           # views read and cleaned, kept across rounds
@@ -93,14 +104,22 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
             for key, value in timings.items():
                 _add(summary, key, value)
             start = time.perf_counter()
+            shown = set(registration.views) if registration is not None else set()
             registration = register_session(session, config, loaded, registration)
             _add(summary, "registration", time.perf_counter() - start)
+            if live is not None:
+                for index, angle, pose in zip(registration.views, registration.angles_deg,
+                                              registration.poses):
+                    if index not in shown:
+                        live.view(index, angle, transform(pose, loaded[index][1]), pose)
             start = time.perf_counter()
             merged = Merged(registration.points, registration.normals, registration.view_index)
             keep, result = model_cloud(merged, config, earlier)
             earlier = (merged.points[keep], result)
             _add(summary, "modelling", time.perf_counter() - start)
             model = result.to_dict()
+            if live is not None:
+                live.model(len(registration.views), merged.points[keep], result.labels, model)
             worst_mm, worst_deg, where = worst_uncertainty(model)
             done = session.views_done()
             more = _rescan(session, config, model, merged, keep, result, registration)

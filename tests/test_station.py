@@ -21,7 +21,8 @@ def session(tmp_path_factory):
         # a first sweep of 8 views, 2 per re-scan, at most 12, and a target no scan can meet
     config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.0001)
     result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
-                             "--part", "chamfered_block", "--out", str(out)], cwd=REPO, env=env,
+                             "--part", "chamfered_block", "--out", str(out),
+                             "--view", str(tmp / "live.rrd")], cwd=REPO, env=env,
                             capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     return out, result.stdout
@@ -113,3 +114,22 @@ def test_report_renders_in_headless_chromium(session, tmp_path):
     assert (saturation > 80).mean() > 0.02
     # and text rendered: dark pixels of the headings and tables
     assert (image.max(axis=2) < 60).mean() > 0.002
+
+
+def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):
+    """--view FILE.rrd: the Rerun recording holds each registered view's points and camera, and
+    after each round the merged cloud and one mesh per fitted surface."""
+    from rerun.chunk import RrdReader
+
+    out, _ = session
+    rows, columns = {}, {}                  # per entity, over its chunks (one summary line each)
+    for line in RrdReader(out.parent / "live.rrd").store().summary().splitlines():
+        entity, count = line.split()[:2]
+        rows[entity] = rows.get(entity, 0) + int(count.removeprefix("rows="))
+        columns[entity] = columns.get(entity, "") + line
+    assert all(rows.get(f"/part/views/{i}") == 1 for i in range(12))
+    assert rows["/part/camera"] == 12 and "Transform3D:translation" in columns["/part/camera"]
+    assert rows["/part/cloud"] == 3 and "Points3D:colors" in columns["/part/cloud"]   # 3 rounds
+    model = json.loads((out / "model.json").read_text())
+    assert all(rows.get(f"/part/surfaces/{s['id']}") == 3 and
+               "Mesh3D:vertex_positions" in columns[f"/part/surfaces/{s['id']}"] for s in model["surfaces"])
