@@ -146,15 +146,9 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
     for stage, types in STAGES.items():
         if progress:
             progress(stage)
-        candidates = []
-        for constraint in _candidates(model, supported, types, settings):
-            if _already(model, constraint):
-                continue
-            try:
-                test = _test(model, constraint, settings)
-            except FitError:
-                continue
-            candidates.append(((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint))
+        candidates = [((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint)
+                      for constraint, test in _tested(model, _candidates(model, supported, types, settings),
+                                                      settings)]
         candidates.sort(key=lambda c: c[0])
         for _, constraint in candidates:
             decisions.append(_decide(model, constraint, settings, stage))
@@ -203,6 +197,17 @@ def _already(model: Model, c: Constraint) -> bool:
     """The same type on the same surfaces is in the model (user constraints always win)."""
     return any(r.constraint.type == c.type and set(r.constraint.surfaces) == set(c.surfaces)
                for r in model.records)
+
+
+def _tested(model: Model, constraints, s: "_Settings"):
+    """(constraint, its test) for those not already in the model and testable at all."""
+    for constraint in constraints:
+        if _already(model, constraint):
+            continue
+        try:
+            yield constraint, _test(model, constraint, s)
+        except FitError:
+            continue
 
 
 def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test | None",
@@ -280,13 +285,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
     If the batch does not hold (a solve failure, or a fit worse than the tests together allow),
     nothing is added and discovery proposes them one by one as before."""
     admitted, decisions = [], []
-    for constraint in carried:
-        if _already(model, constraint):
-            continue
-        try:
-            test = _test(model, constraint, s)
-        except FitError:
-            continue
+    for constraint, test in _tested(model, carried, s):
         accepted, reason = _verdict(constraint, test, s, tolerances=False)
         if accepted:
             admitted.append((constraint, test, reason))
