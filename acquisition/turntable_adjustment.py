@@ -147,10 +147,15 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             prior[:, 4:] = np.eye(n) * scale_rows
             a_mat = np.vstack([a_mat, prior])
             b_vec = np.concatenate([b_vec, -np.where(free, offsets, 0.0) * scale_rows])
-        step = np.linalg.lstsq(a_mat.T @ a_mat, a_mat.T @ b_vec, rcond=None)[0]   # normal equations
+        normal = a_mat.T @ a_mat
+        step = np.linalg.lstsq(normal, a_mat.T @ b_vec, rcond=None)[0]   # normal equations
         if per_view and held is None:
             step[4:] -= step[4:].mean()
         axis, point, scale, offsets = _apply(state, step, per_view)
+        # converged once no parameter moves by a tenth of its own standard deviation
+        std = np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0) * float(np.mean((r0 * w) ** 2)))
+        if np.all(np.abs(step) <= 0.1 * std + 1e-12):
+            break
     info = (jac * w[:, None]).T @ (jac * w[:, None])
     cov = np.linalg.pinv(info) * float(np.mean((r0 * w) ** 2))
     return AdjustmentResult(
