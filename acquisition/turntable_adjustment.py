@@ -126,7 +126,8 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         terms = pair_terms(np.zeros(n_params))
         r0 = np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms])
         jac = np.zeros((len(r0), n_params))
-        shared = 4 if per_view else 5         # axis, point (and scale): by central differences
+        # axis, point (and scale) by central differences; none while the axis is held
+        shared = 0 if held is not None else 4 if per_view else 5
         for k in range(shared):
             e = np.zeros(n_params)
             e[k] = 1e-6
@@ -135,8 +136,7 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             _offset_columns(jac, terms, matches, axis, point)
         sigma = 1.4826 * np.median(np.abs(r0))
         w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
-        if held is not None:                       # the axis and the settled views stay
-            jac[:, :4] = 0.0
+        if held is not None:                       # the axis (no columns) and the settled views stay
             jac[:, 4:][:, ~free] = 0.0
         elif per_view:                             # gauge: offsets sum to zero
             jac = np.hstack([jac[:, :4], jac[:, 4:] - jac[:, 4:].mean(axis=1, keepdims=True)])

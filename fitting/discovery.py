@@ -269,7 +269,7 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
     increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
-    allowed = chi2.ppf(s.confidence, test.dof) + 2.0 * test.chi2_no_floor
+    allowed = _allowed_increase(test, s)
     if increase > allowed:
         model.remove_constraint(len(model.records) - 1)
         return _decision(constraint, False, f"the fit got worse by {increase:.3g} σ² (the test "
@@ -295,7 +295,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
         return decisions
     sigma2 = model.noise_variance()
     rss_before = _rss(model)
-    allowed = sum(chi2.ppf(s.confidence, t.dof) + 2.0 * t.chi2_no_floor for _, t, _ in admitted)
+    allowed = sum(_allowed_increase(t, s) for _, t, _ in admitted)
     try:
         records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                          for c, _, _ in admitted])
@@ -312,6 +312,12 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
         decisions.append(_decision(constraint, True, reason + " (carried over from the model "
                                    "before the last views)", test, "carried"))
     return decisions
+
+
+def _allowed_increase(test: "_Test", s: "_Settings") -> float:
+    """How much enforcing a relation may raise the fit (RSS / σ²): the test's quantile plus twice
+    its statistic without the systematic floor (the linearised prediction, with slack)."""
+    return chi2.ppf(s.confidence, test.dof) + 2.0 * test.chi2_no_floor
 
 
 def _z(confidence: float) -> float:
