@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{c.angle_scale_measured:.5f} ± {c.scale_std:.5f}), "
                   f"{c.views} views")
         elif args.command in ("table", "camera"):
+            if args.command == "table":       # no camera here: depthai's USB warning is noise
+                os.environ.setdefault("DEPTHAI_LEVEL", "error")
             from .bringup import camera_command, table_command
             from .config import load_config
 

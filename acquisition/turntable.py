@@ -20,7 +20,7 @@ import serial.tools.list_ports
 from .errors import (PortBusy, PortLost, PortNotFound, TurntableAlarm, TurntableError,
                      TurntableTimeout)
 
-__all__ = ["GrblTurntable", "TableStatus", "find_grbl_port", "describe_ports", "KNOWN_BOARDS"]
+__all__ = ["GrblTurntable", "TableStatus", "parse_status", "find_grbl_port", "describe_ports", "KNOWN_BOARDS"]
 
 # USB VID:PID of the boards GRBL turntables are built on.
 KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno",
@@ -41,6 +41,31 @@ class TableStatus:
     wpos: float
     feed: float = 0.0
     raw: str = ""
+
+
+def parse_status(line: str, wco: float) -> tuple[TableStatus, float] | None:
+    """A GRBL 1.1 status report ``<State|field:value|...>`` (fields in any order, each optional
+    but one of ``MPos``/``WPos``; ``WCO:`` only now and then) and the work offset it implies
+    (``wco``: the one known so far). None for a garbled or position-less report."""
+    match = _STATUS.fullmatch(line)
+    if not match:
+        return None
+    fields = dict(f.split(":", 1) for f in match.group(2).split("|") if ":" in f)
+    try:
+        if "WCO" in fields:
+            wco = float(fields["WCO"].split(",")[0])
+        if "MPos" in fields:
+            mpos = float(fields["MPos"].split(",")[0])
+            wpos = mpos - wco
+        elif "WPos" in fields:
+            wpos = float(fields["WPos"].split(",")[0])
+            mpos = wpos + wco
+        else:
+            return None
+        feed = float(fields.get("FS", fields.get("F", "0")).split(",")[0])
+    except ValueError:
+        return None
+    return TableStatus(match.group(1), mpos, wpos, feed, line), wco
 
 
 def describe_ports() -> str:
@@ -93,6 +118,9 @@ class GrblTurntable:
         self._last_target: float | None = None
         self._move_start: tuple | None = None     # (time, start, target, feed) of the last move
         self._in_flight = False
+        self._alarm: int | None = None     # the last ALARM:N seen
+        self._halted = False               # a limit alarm: GRBL serves nothing until a reset
+        self._pending_wco: float | None = None   # the offset to set again once unlocked
         self.reconnects = 0
         self.banner = ""
 
@@ -116,7 +144,7 @@ class GrblTurntable:
                 raise PortNotFound(f"no permission to open {self.port}; add your user to the "
                                    "dialout group (sudo usermod -aG dialout $USER) and log in again")
             raise PortNotFound(f"cannot open {self.port}: {text}; {describe_ports()}")
-        self._wco = 0.0               # the board rebooted on open: no work offset yet
+        self._halted, self._pending_wco = False, None
         locked = self._await_banner()
         if locked:
             if self.home_on_open:
@@ -124,6 +152,7 @@ class GrblTurntable:
             elif self.unlock_on_alarm:
                 self.unlock()
         self.settings = self.read_settings()
+        self._read_offset()           # none after a reboot; a board that did not reset keeps G92
         return self
 
     def close(self) -> None:
@@ -190,7 +219,22 @@ class GrblTurntable:
         line = raw.decode("ascii", "replace").strip()
         if line:
             self.log.append(line)
+        if line.startswith("ALARM:"):
+            self._alarm = _code(line)
+        elif line == "[MSG:Reset to continue]":
+            self._halted = True
         return line or None
+
+    def _drain(self) -> None:
+        """Read what the controller has already said (a ``[MSG:Reset to continue]`` after an
+        alarm, late status reports) until it is silent for the serial timeout."""
+        while self._readline() is not None:
+            pass
+
+    def _check_halted(self, doing: str) -> None:
+        if self._halted:
+            raise TurntableAlarm(self._alarm, f"{doing}: the controller ignores everything until "
+                                 "a soft reset ('scan2model table unlock' resets it first)")
 
     def command(self, line: str, timeout_s: float | None = None) -> list[str]:
         """Send one line, return the lines before its ``ok``; ``error:N`` and ``ALARM:N`` raise."""
@@ -200,6 +244,7 @@ class GrblTurntable:
         lines = []
         while time.monotonic() < deadline:
             reply = self._readline()
+            self._check_halted(f"sending {line!r}")
             if reply is None:
                 continue
             if reply == "ok":
@@ -242,6 +287,7 @@ class GrblTurntable:
             deadline = time.monotonic() + self.reply_timeout_s / 2
             while time.monotonic() < deadline:
                 line = self._readline()
+                self._check_halted("asking for the status")
                 if line and line.startswith("<") and line.endswith(">"):
                     status = self._parse_status(line)
                     if status is not None:
@@ -251,26 +297,12 @@ class GrblTurntable:
         raise TurntableTimeout(f"no status report from {self.port} within {self.reply_timeout_s:.1f} s")
 
     def _parse_status(self, line: str) -> TableStatus | None:
-        match = _STATUS.fullmatch(line)
-        if not match:
+        parsed = parse_status(line, self._wco)
+        if parsed is None:
             return None               # garbled: ask again
-        fields = dict(f.split(":", 1) for f in match.group(2).split("|") if ":" in f)
-        try:
-            if "WCO" in fields:
-                self._wco = float(fields["WCO"].split(",")[0])
-            if "MPos" in fields:
-                mpos = float(fields["MPos"].split(",")[0])
-                wpos = mpos - self._wco
-            elif "WPos" in fields:
-                wpos = float(fields["WPos"].split(",")[0])
-                mpos = wpos + self._wco
-            else:
-                return None
-            feed = float(fields.get("FS", fields.get("F", "0")).split(",")[0])
-        except ValueError:
-            return None
-        self._last_wpos = wpos
-        return TableStatus(match.group(1), mpos, wpos, feed, line)
+        status, self._wco = parsed
+        self._last_wpos = status.wpos
+        return status
 
     # --- operations ---------------------------------------------------------------------------
     def status(self) -> TableStatus:
@@ -347,24 +379,57 @@ class GrblTurntable:
     def set_work_position(self, angle_deg: float) -> None:
         """Declare the table to be at ``angle_deg`` now (``G92``), tracking the work offset."""
         self.command(f"G92 X{angle_deg:.4f}")
-        status = self._status_now()
-        if "WCO:" not in status.raw:      # firmware that reports WCO only now and then
-            self._wco = status.mpos - angle_deg
-            self._last_wpos = angle_deg
+        self._read_offset()
+        self._last_wpos = angle_deg
+
+    def _read_offset(self) -> None:
+        """The work offset on X from ``$#`` (G54 + G92): right whatever ``$10`` reports and
+        whether or not this status report carries ``WCO:``."""
+        offsets = {}
+        for line in self.command("$#"):
+            match = re.fullmatch(r"\[(G54|G92):(-?[\d.]+),.*\]", line)
+            if match:
+                offsets[match.group(1)] = float(match.group(2))
+        self._wco = offsets.get("G54", 0.0) + offsets.get("G92", 0.0)
+
+    def _restore_offset(self, wco: float) -> None:
+        """Make the work offset ``wco`` again (the table keeps its work angles)."""
+        if abs(self._wco - wco) > 1e-9:
+            self.set_work_position(self._status_now().mpos - wco)
 
     def unlock(self) -> None:
-        """Clear an alarm lock (``$X``)."""
+        """Clear an alarm lock (``$X``); after a limit alarm, which halts GRBL until a soft
+        reset, reset first."""
+        self._drain()
+        if self._halted:
+            self.reset()
         self.command("$X")
+        if self._pending_wco is not None:
+            wco, self._pending_wco = self._pending_wco, None
+            self._restore_offset(wco)
 
     def home(self, timeout_s: float = 60.0) -> None:
-        """Run the homing cycle (``$H``; needs ``$22=1`` and a home switch)."""
+        """Run the homing cycle (``$H``; needs ``$22=1`` and a home switch); after a limit
+        alarm, soft reset first. Machine zero is the switch; the work offset is cleared."""
+        self._drain()
+        if self._halted:
+            self.reset()
         self.command("$H", timeout_s=timeout_s)
-        self._wco = 0.0
+        self._wco, self._pending_wco = 0.0, None
 
     def reset(self) -> None:
-        """Soft reset (0x18): stops motion at once; a reset in motion raises ALARM:3."""
+        """Soft reset (0x18): stops motion at once; a reset in motion raises ALARM:3. GRBL 1.1
+        clears its G92 offset on a reset and keeps the machine position: the work offset is
+        set again (at once, or by :meth:`unlock` if the controller comes back locked)."""
+        wco = self._wco
         self._write(b"\x18")
-        self._await_banner()
+        self._halted = False
+        locked = self._await_banner()
+        self._read_offset()
+        if locked:
+            self._pending_wco = wco
+        else:
+            self._restore_offset(wco)
 
     # --- recovery -----------------------------------------------------------------------------
     def _retrying(self, operation):
@@ -400,7 +465,7 @@ class GrblTurntable:
         if self.settings.get(22):
             if not self.home_on_open:
                 self.home()
-            self.set_work_position(self.status().mpos - old_wco)
+            self._restore_offset(old_wco)
             return
         position = known if known is not None else last_report
         if position is not None:

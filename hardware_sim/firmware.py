@@ -86,6 +86,7 @@ class _State:
     absolute: bool = True
     feed: float | None = None
     alarm: int | None = None
+    critical: bool = False        # a hard or soft limit: nothing is served until a soft reset
     hold: bool = False
     homing: bool = False
     moves: deque = field(default_factory=deque)
@@ -190,11 +191,17 @@ class GrblSimulator:
             self._offline_until = time.monotonic() + for_s
 
     def trigger_alarm(self, code: int = 1) -> None:
-        """A hard limit (ALARM:1) or another alarm: motion stops at once, the state locks."""
+        """A hard limit (ALARM:1) or another alarm: motion stops at once, the state locks. As in
+        GRBL 1.1, a hard or soft limit (1, 2) is a critical event: ``[MSG:Reset to continue]``,
+        then every byte but a soft reset is ignored (not even ``?`` is answered); after the
+        reset the controller is still locked until ``$X`` or ``$H``."""
         with self._lock:
             self._abort_motion()
             self._state.alarm = code
             self._send(f"ALARM:{code}")
+            if code in (1, 2):
+                self._state.critical = True
+                self._send("[MSG:Reset to continue]")
 
     def power_cycle(self) -> None:
         """A spontaneous board reset (brown-out when the motor supply comes up): MPos is lost."""
@@ -269,6 +276,8 @@ class GrblSimulator:
     def _receive(self, byte: int, now: float) -> None:
         if self._boot_at is not None:
             return                    # still in the bootloader: bytes are lost
+        if self._state.critical and byte != 0x18:
+            return                    # halted by a limit: only a soft reset is served
         if byte == ord("?"):
             self._send(self._status_report(), now)
         elif byte == ord("!"):
@@ -351,7 +360,8 @@ class GrblSimulator:
         moving = bool(s.moves) and abs(s.speed) > 0
         self._abort_motion()
         self._rx.clear()
-        self._state = _State(mpos=s.mpos, wco=s.wco, alarm=3 if moving else s.alarm)
+        # GRBL 1.1's gc_init clears the G92 offset; MPos (the step count) survives
+        self._state = _State(mpos=s.mpos, alarm=3 if moving else s.alarm)
         if moving:
             self._send("ALARM:3")
         self._send_banner()

@@ -185,19 +185,38 @@ def test_soft_reset_when_idle_gives_the_banner_only(sim):
     assert _status(port)["state"] == "Idle"
 
 
-def test_alarm_knob_locks_until_unlocked(sim):
-    port = _open(sim)
+def test_a_hard_limit_halts_until_a_reset_then_locks_until_unlocked(sim):
+    port = _open(sim, timeout=0.3)
+    _command(port, "G92 X0")
     _command(port, "G1 X90 F1800")
     time.sleep(0.3)
     sim.trigger_alarm(1)
-    assert _line(port) == "ALARM:1"
-    assert _status(port)["state"] == "Alarm"
+    assert [_line(port), _line(port)] == ["ALARM:1", "[MSG:Reset to continue]"]
     angle = sim.table_angle_deg
     time.sleep(0.2)
     assert sim.table_angle_deg == angle            # motion stopped at once
+    port.write(b"?$X\nG1 X0\n")                   # GRBL 1.1 serves nothing but a reset now
+    assert _line(port) == ""
+    port.write(b"\x18")
+    text = port.read_until(b"unlock]\r\n").decode()
+    assert BANNER in text and "[MSG:'$H'|'$X' to unlock]" in text
+    s = _status(port)
+    assert s["state"] == "Alarm" and s["MPos"][0] == pytest.approx(angle, abs=1e-3)
+    assert "[G92:0.000,0.000,0.000]" in _command(port, "$#")     # a reset clears G92
     assert _command(port, "G1 X0") == ["error:9"]
     _command(port, "$X")
-    assert _command(port, "G1 X0") == ["ok"]
+    assert _command(port, "G1 X0") == ["error:22"]               # the feed went with the reset
+    assert _command(port, "G1 X0 F1800") == ["ok"]
+
+
+def test_other_alarms_lock_without_halting(sim):
+    port = _open(sim)
+    sim.trigger_alarm(9)                           # homing fail: locked, still answering
+    assert _line(port) == "ALARM:9"
+    assert _status(port)["state"] == "Alarm"
+    assert _command(port, "G1 X10 F1800") == ["error:9"]
+    _command(port, "$X")
+    assert _command(port, "G1 X10 F1800") == ["ok"]
 
 
 def test_homing(tmp_path):

@@ -1,12 +1,13 @@
 """The GRBL turntable driver against the simulated firmware, through the real pty."""
 
+import threading
 import time
 
 import pytest
 
 from acquisition.errors import (PortBusy, PortNotFound, TurntableAlarm, TurntableError,
                                 TurntableTimeout)
-from acquisition.turntable import GrblTurntable
+from acquisition.turntable import GrblTurntable, parse_status
 from hardware_sim.firmware import TURNTABLE_SETTINGS, GrblSimulator
 
 
@@ -54,13 +55,21 @@ def test_error_replies_are_typed_with_grbl_meaning(sim):
             table.command("G5 X1")
 
 
-def test_alarm_is_typed_and_unlock_clears_it(sim):
-    with GrblTurntable(sim.port) as table:
-        sim.trigger_alarm(1)
+@pytest.mark.parametrize("report_mask", [0, 1])       # WPos reports; MPos reports
+def test_a_hard_limit_is_typed_and_unlock_resets_and_keeps_the_work_angles(report_mask):
+    settings = {**TURNTABLE_SETTINGS, 10: float(report_mask)}
+    with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim, GrblTurntable(sim.port) as table:
+        table.set_work_position(100.0)            # work = machine + 100
+        threading.Timer(0.4, sim.trigger_alarm, (1,)).start()
         with pytest.raises(TurntableAlarm, match="hard limit.*unlock"):
-            table.move_to(10.0)
-        table.unlock()
-        assert table.move_to(10.0).wpos == pytest.approx(10.0)
+            table.move_to(190.0)                   # the limit switch trips on the way
+        with pytest.raises(TurntableAlarm, match="soft reset"):
+            table.status()                         # halted: GRBL answers nothing but a reset
+        stopped = sim.table_angle_deg
+        table.unlock()                             # soft reset, then $X; G92 set again
+        assert table.status().wpos == pytest.approx(stopped + 100.0, abs=1e-3)
+        table.move_to(110.0)
+        assert sim.table_angle_deg == pytest.approx(10.0, abs=1e-3)
 
 
 def test_starts_locked_is_unlocked_on_open():
@@ -148,3 +157,27 @@ def test_stock_grbl_defaults_and_report_formats(report_mask):
         assert "F500.0" in " ".join(sim.log)
         if report_mask & 2:
             assert "Bf:" in status.raw
+
+
+@pytest.mark.parametrize("line,state,mpos,wpos,feed", [
+    # GRBL 1.1 as documented ($10=1 default, WCO every 10-30 reports, Ov after a change)
+    ("<Idle|MPos:12.500,0.000,0.000|FS:0,0|WCO:2.500,0.000,0.000>", "Idle", 12.5, 10.0, 0.0),
+    ("<Run|MPos:12.500,0.000,0.000|FS:500,0|Ov:100,100,100>", "Run", 12.5, 10.0, 500.0),
+    ("<Hold:0|MPos:12.500,0.000,0.000|Bf:15,128|FS:0,0|Pn:XZ|WCO:2.500,0.000,0.000>",
+     "Hold:0", 12.5, 10.0, 0.0),
+    ("<Jog|WPos:10.000,0.000,0.000|Bf:15,128|F:500|Ln:42>", "Jog", 12.5, 10.0, 500.0),
+    # fields in another order (grblHAL, FluidNC), WCO before the position, A: accessories
+    ("<Idle|FS:0,0|WCO:2.500,0.000,0.000|MPos:12.500,0.000,0.000|A:SF>", "Idle", 12.5, 10.0, 0.0),
+    ("<Alarm|Pn:X|WPos:10.000,0.000,0.000|FS:0,0>", "Alarm", 12.5, 10.0, 0.0),
+    ("<Door:1|Ov:100,100,100|MPos:12.500,0.000,0.000|FS:0,0>", "Door:1", 12.5, 10.0, 0.0),
+])
+def test_status_reports_in_any_field_order(line, state, mpos, wpos, feed):
+    known = 0.0 if "WCO:" in line else 2.5          # a report with WCO: sets the offset itself
+    status, wco = parse_status(line, known)
+    assert (status.state, status.mpos, status.wpos, status.feed, wco) == (state, mpos, wpos, feed, 2.5)
+
+
+@pytest.mark.parametrize("line", ["<Idle|FS:0,0>", "<Idle|MPos:1.2.3|FS:0,0>", "Idle|MPos:0,0,0>",
+                                  "<Id\x00le|MPos:0.000,0.000,0.000|FS:0,0"])
+def test_garbled_or_position_less_reports_are_refused(line):
+    assert parse_status(line, 0.0) is None
