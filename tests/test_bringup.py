@@ -46,6 +46,8 @@ def test_unlock_home_zero_reset(sim, capsys):
 def test_move_timing_follows_the_firmware_settings(capsys, rate, accel):
     settings = {**TURNTABLE_SETTINGS, 110: rate, 120: accel}
     with GrblSimulator(settings=settings, boot_delay_s=0.05) as sim:
+        code, out, _ = _run(capsys, "table", "--port", sim.port, "status")
+        assert code == 0 and f"$110 = {rate:g} " in out and f"$120 = {accel:g} " in out
         code, out, _ = _run(capsys, "table", "--port", sim.port, "move", "90", "--feed", "100000")
         assert code == 0
         assert f"above the firmware's $110 = {rate:g}" in out
