@@ -11,7 +11,9 @@ constraint rows by a length scale of the data, so both are of order one.
 * :func:`solve_exact` — penalty steps to get close, the rank of the stacked constraint Jacobian
   there (redundant rows dropped), then an exact equality-constrained solve with nlopt's
   ``LD_SLSQP`` and analytic gradients, finished by constrained Gauss-Newton (KKT) steps that take
-  the relations to round-off.
+  the relations to round-off. When a few relations join a solved model (relation discovery adds
+  them one at a time), the constrained Gauss-Newton steps alone are tried first: they converge in
+  a handful of steps to the same point (the long way is kept for when they do not).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ __all__ = ["Problem", "SolveReport", "solve_penalty", "solve_exact", "TOLERANCE"
 TOLERANCE = 1e-10        # |c_k| target: unitless for directions, mm for lengths
 CONFLICT_TOLERANCE = 1e-4  # scaled residual that a feasible set never keeps at λ = 1e8
 RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied by earlier ones
+CONVERGED_STEP = 1e-9    # tangent step (mm, rad) below which the KKT steps have converged
+WARM_STEPS = 25          # KKT steps tried before the penalty warm-up ...
+WARM_NEW = 3             # ... when at most this many relations are not yet met
 
 
 @dataclass
@@ -44,6 +49,7 @@ class SolveReport:
     dropped_rows: dict[int, list[int]] = field(default_factory=dict)
     slsqp_result: int | None = None
     polish_steps: int = 0
+    warm: bool = False         # converged by KKT steps alone (no penalty warm-up, no SLSQP)
 
 
 class Problem:
@@ -298,12 +304,14 @@ def _slsqp(problem: Problem, report: SolveReport, max_eval: int = 400) -> None:
         problem.recenter(x)
 
 
-def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> None:
+def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bool:
     """Constrained Gauss-Newton: [H Cᵀ; C 0] [δ; ν] = [−g; −c] until the relations hold.
 
     A step is taken only if it leaves every relation (the rows set aside as dependent too) no
     further from holding than before or than the tolerance, and makes the fit or the relations
     better: a linear step that gains on the fit can cost the relations at second order.
+    Returns whether it converged: it stopped on a step too small to matter (taken or not), not
+    on a large refused step or the step budget.
     """
     for _ in range(max_steps):
         zero = np.zeros(problem.dof)
@@ -316,23 +324,39 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> No
         before = np.abs(problem.constraint_terms(zero, active_only=False)[0]).max(initial=0)
         after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
         worse_fit = f1 > f * (1 + 1e-12) + 1e-15
+        small = np.linalg.norm(step) < CONVERGED_STEP
         if after > max(before, TOLERANCE) or (worse_fit and after >= before):
-            break
+            return small
         problem.recenter(step)
         report.polish_steps += 1
-        if np.linalg.norm(step) < 1e-13:
-            break
+        if small:
+            return True
+    return False
 
 
 def solve_exact(problem: Problem) -> SolveReport:
-    """Penalty warm-up, redundancy analysis, nlopt SLSQP, KKT polish (see module docstring)."""
+    """KKT steps alone for a few new relations; else penalty warm-up, redundancy analysis,
+    nlopt SLSQP, KKT polish (see module docstring)."""
     report = SolveReport("slsqp")
     if not problem.constraints:
         solve_penalty(problem, report=report)
         report.solver = "slsqp"
         return report
-    if max((np.abs(r).max(initial=0.0) for r in problem.scaled_residuals()), default=0.0) > 1e-6:
-        # Not yet near the relations (a new constraint came in): penalty steps to get close.
+    unmet = sum(np.abs(r).max(initial=0.0) > 1e-6 for r in problem.scaled_residuals())
+    if unmet <= WARM_NEW:
+        # A solved model, or a few relations added to one (discovery adds them one at a time):
+        # constrained Gauss-Newton steps alone usually converge in a few steps. If they do not,
+        # back to the start and the long way.
+        start = [t.copy() for t in problem.theta0]
+        _select_independent_rows(problem, report)
+        if _kkt_polish(problem, report, WARM_STEPS) and _max_violation(problem) <= TOLERANCE:
+            report.warm = True
+            return report
+        problem.set_chart(start)
+        problem.prepare_constraints()
+        report.polish_steps = 0
+    if unmet:
+        # Not yet near the relations: penalty steps to get close.
         solve_penalty(problem, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7, report=report)
         _check_conflicts(problem)
     for _ in range(2):      # a second pass from where the first ended, with its rows re-chosen

@@ -70,3 +70,27 @@ def test_both_solvers_agree_on_one_part():
         a = fits["slsqp"].surface(sid).to_vector()
         b = fits["penalty"].surface(sid).to_vector()
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("part_name", ["stepped_block", "boss_with_cap", "chamfered_block"])
+def test_relations_added_one_at_a_time_reach_the_all_at_once_solution(part_name):
+    """Discovery's path: each relation joins a solved model and is met by KKT steps alone
+    (no penalty warm-up, no SLSQP); the result is the optimum of the full problem."""
+    rng = np.random.default_rng(7)
+    part = PARTS[part_name](rng, sigma=0.2, pose=random_pose(rng))
+    models = {}
+    for way in ("together", "one by one"):
+        model = Model()
+        for sid, points in part.points.items():
+            model.add_surface(sid, part.truth[sid].kind, points)
+        if way == "together":
+            model.add_constraints(part.constraints)
+        else:
+            warm = [model.add_constraint(c) is not None and model.last_report.warm
+                    for c in part.constraints]
+            assert all(warm), warm
+        models[way] = model
+    for sid in models["together"].surface_ids:
+        np.testing.assert_allclose(models["one by one"].surface(sid).to_vector(),
+                                   models["together"].surface(sid).to_vector(), atol=1e-7)
+    assert max(r.residual for r in models["one by one"].records) < 1e-9
