@@ -114,41 +114,31 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
             ok = np.isfinite(dist)
             matches.append((i, j, q[ok], idx[ok]))
 
-        def pair_terms(theta):
-            ps = _poses(state, theta, angles, per_view)
-            return [(transform(ps[i], clouds[i].points[ii]), transform(ps[j], clouds[j].points[jj]),
-                     clouds[i].normals[ii] @ ps[i][:3, :3].T) for i, j, jj, ii in matches]
-
-        def residuals(theta):
-            return np.concatenate([np.einsum("ij,ij->i", ni, xj - xi)
-                                   for xi, xj, ni in pair_terms(theta)])
-
-        terms = pair_terms(np.zeros(n_params))
+        terms = [(moved[i][ii], moved[j][jj], clouds[i].normals[ii] @ poses[i][:3, :3].T)
+                 for i, j, jj, ii in matches]
         r0 = np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms])
         jac = np.zeros((len(r0), n_params))
-        # axis, point (and scale) by central differences; none while the axis is held
-        shared = 0 if held is not None else 4 if per_view else 5
-        for k in range(shared):
-            e = np.zeros(n_params)
-            e[k] = 1e-6
-            jac[:, k] = (residuals(e) - residuals(-e)) / 2e-6
+        if held is None:                           # the axis is held in a re-scan: no columns
+            turns = [-(scale * a + o) for a, o in zip(angles, offsets)]
+            _shared_columns(jac, terms, matches, state, turns, None if per_view else angles)
         if per_view:
             _offset_columns(jac, terms, matches, axis, point)
         sigma = 1.4826 * np.median(np.abs(r0))
         w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
+        jac *= w[:, None]                          # weighted rows, in place
         if held is not None:                       # the axis (no columns) and the settled views stay
             jac[:, 4:][:, ~free] = 0.0
-        elif per_view:                             # gauge: offsets sum to zero
-            jac = np.hstack([jac[:, :4], jac[:, 4:] - jac[:, 4:].mean(axis=1, keepdims=True)])
-        a_mat, b_vec = jac * w[:, None], -r0 * w
+        info, rhs = jac.T @ jac, -jac.T @ (r0 * w)  # the data's normal equations
+        if per_view and held is None:              # gauge: offsets sum to zero (columns projected)
+            gauge = np.eye(n_params)
+            gauge[4:, 4:] -= 1.0 / n
+            info, rhs = gauge @ info @ gauge, gauge @ rhs
+        normal = info.copy()
         if per_view:                               # prior rows: offsets near the commanded angles
-            scale_rows = sigma / offset_prior_deg
-            prior = np.zeros((n, n_params))
-            prior[:, 4:] = np.eye(n) * scale_rows
-            a_mat = np.vstack([a_mat, prior])
-            b_vec = np.concatenate([b_vec, -np.where(free, offsets, 0.0) * scale_rows])
-        normal = a_mat.T @ a_mat
-        step = np.linalg.lstsq(normal, a_mat.T @ b_vec, rcond=None)[0]   # normal equations
+            weight = (sigma / offset_prior_deg) ** 2
+            normal[4:, 4:] += weight * np.eye(n)
+            rhs[4:] -= weight * np.where(free, offsets, 0.0)
+        step = np.linalg.lstsq(normal, rhs, rcond=None)[0]
         if per_view and held is None:
             step[4:] -= step[4:].mean()
         axis, point, scale, offsets = _apply(state, step, per_view)
@@ -156,7 +146,6 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         std = np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0) * float(np.mean((r0 * w) ** 2)))
         if np.all(np.abs(step) <= 0.1 * std + 1e-12):
             break
-    info = (jac * w[:, None]).T @ (jac * w[:, None])
     cov = np.linalg.pinv(info) * float(np.mean((r0 * w) ** 2))
     return AdjustmentResult(
         axis=axis, point=point, scale=scale, offsets_deg=offsets,
@@ -167,18 +156,67 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0))
 
 
+def _shared_columns(jac: np.ndarray, terms, matches, state, turns_deg, angles_deg) -> None:
+    """∂r/∂(axis tangent u, point tangent t[, scale s]) for each pair's rows, analytically.
+
+    A view's point is X = R(x − c) + c with R = exp([φa]×), φ = (π/180)·turn; the scale column
+    (``angles_deg`` given) has φ = −(π/180)(s·θ + o). With the left Jacobian J of SO(3) at φa and
+    the chart a' ∝ a + Bu, c' = c + Bt: ∂X/∂u = −[X − c]× J φ B, ∂X/∂t = (I − R) B,
+    ∂X/∂s = −(π/180) θ a × (X − c); the normal n' = R n turns with R (no t term). For
+    r = n_i'·(X_j − X_i): ∂r = ∂n_i'·(X_j − X_i) + n_i'·(∂X_j − ∂X_i)."""
+    axis, point, _, _, basis = state
+    k = np.pi / 180.0
+    per = {}
+    for v in {i for i, _, _, _ in matches} | {j for _, j, _, _ in matches}:
+        phi = k * turns_deg[v]
+        rot = Rotation.from_rotvec(phi * axis).as_matrix()
+        m = _left_jacobian(phi * axis) @ basis * phi
+        per[v] = (rot, [_skew(m[:, 0]), _skew(m[:, 1])])     # y × m_q = y @ skew(m_q)
+    about_axis = _skew(axis)
+    row = 0
+    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
+        rows = slice(row, row + len(xi))
+        (ri, si), (rj, sj) = per[i], per[j]
+        d, yi, yj = xj - xi, xi - point, xj - point
+        for q in range(2):
+            jac[rows, q] = (-np.einsum("ij,ij->i", ni @ si[q], d)
+                            + np.einsum("ij,ij->i", ni, yi @ si[q] - yj @ sj[q]))
+        jac[rows, 2:4] = ni @ ((ri - rj) @ basis)
+        if angles_deg is not None:                 # a × y = −y @ skew(a)
+            ti, tj = angles_deg[i], angles_deg[j]
+            jac[rows, 4] = k * (ti * np.einsum("ij,ij->i", ni @ about_axis, d)
+                                + np.einsum("ij,ij->i", ni, (tj * yj - ti * yi) @ about_axis))
+        row += len(xi)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]×: skew(v) @ y = v × y, so y × v = y @ skew(v) for rows y."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _left_jacobian(omega: np.ndarray) -> np.ndarray:
+    """SO(3)'s left Jacobian at the rotation vector ``omega``: exp([ω + dω]×) ≈ exp([J dω]×) exp([ω]×)."""
+    theta = float(np.linalg.norm(omega))
+    w = _skew(omega)
+    if theta < 1e-6:
+        return np.eye(3) + 0.5 * w + w @ w / 6.0
+    return (np.eye(3) + (1 - np.cos(theta)) / theta ** 2 * w
+            + (theta - np.sin(theta)) / theta ** 3 * w @ w)
+
+
 def _offset_columns(jac: np.ndarray, terms, matches, axis: np.ndarray, point: np.ndarray) -> None:
     """∂r/∂offset for each pair's rows, analytically: a view turned by −offset (degrees) about
     the axis moves its points by −(π/180)·a × (x − c) and turns its normals with them, so for
     r = n_i·(x_j − x_i): ∂r/∂o_j = −k·n_i·(a × (x_j − c)) and
     ∂r/∂o_i = −k·((a × n_i)·(x_j − x_i) − n_i·(a × (x_i − c))), k = π/180."""
     k = np.pi / 180.0
+    about_axis = _skew(axis)                       # a × y = −y @ skew(a)
     row = 0
     for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
         rows = slice(row, row + len(xi))
-        jac[rows, 4 + j] = -k * np.einsum("ij,ij->i", ni, np.cross(axis, xj - point))
-        jac[rows, 4 + i] = -k * (np.einsum("ij,ij->i", np.cross(axis, ni), xj - xi)
-                                 - np.einsum("ij,ij->i", ni, np.cross(axis, xi - point)))
+        jac[rows, 4 + j] = k * np.einsum("ij,ij->i", ni, (xj - point) @ about_axis)
+        jac[rows, 4 + i] = k * (np.einsum("ij,ij->i", ni @ about_axis, xj - xi)
+                                - np.einsum("ij,ij->i", ni, (xi - point) @ about_axis))
         row += len(xi)
 
 

@@ -113,7 +113,10 @@ def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
             trial = prim.canonical(prim.retract(theta, basis, step))
             trial_cost = float(np.sum(prim.distance(trial, xs) ** 2))
             if trial_cost < cost:
+                gain = cost - trial_cost
                 theta, cost, mu = trial, trial_cost, mu / 3
+                if gain <= 1e-9 * cost:
+                    break                   # converged: further steps change nothing that counts
             else:
                 mu *= 10
         if stage == 0:

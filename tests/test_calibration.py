@@ -3,6 +3,7 @@ angle scale: held at the firmware's 1 when the table turns as commanded (the ses
 measured and used when it does not (a table that falls 1 % short of every move: a wrong $100)."""
 
 import numpy as np
+import pytest
 
 from acquisition.calibrate_command import run_calibration
 from acquisition.config import load_config
@@ -23,3 +24,45 @@ def test_a_table_turning_short_is_measured_and_its_scale_used(tmp_path):
     true_axis = np.linalg.inv(World(load_part("l_bracket"), sim.world, seed=sim.seed).camera_to_table)[:3, 2]
     error_deg = np.degrees(np.arccos(min(1.0, np.asarray(cal.axis_direction_camera) @ true_axis)))
     assert error_deg < 3.5 * cal.axis_std_deg and cal.axis_std_deg < 0.05
+
+
+@pytest.mark.parametrize("per_view", [False, True])
+def test_the_adjustment_jacobian_matches_central_differences(per_view):
+    """The turntable adjustment's analytic columns (axis, point, scale or per-view offsets)
+    against central differences of its point-to-plane residuals, on three views turned by
+    15° and 30° about a tilted axis."""
+    from acquisition import turntable_adjustment as ta
+    from acquisition.clouds import transform
+
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(3000, 3)) * [20, 15, 10] + [0, 10, 300]
+    normals = rng.normal(size=(3000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    clouds = [ta.ViewCloud(points + rng.normal(scale=0.1, size=points.shape), normals, np.arange(3000))
+              for _ in range(3)]
+    angles = np.array([0.0, 15.0, 30.0])
+    axis = np.array([0.01, -0.9, -0.42]) / np.linalg.norm([0.01, -0.9, -0.42])
+    point = np.array([1.0, 20.0, 320.0])
+    offsets = np.array([0.1, -0.2, 0.05]) if per_view else np.zeros(3)
+    state = (axis, point, 1.003, offsets, ta.tangent_basis(axis))
+    n_params = 4 + (3 if per_view else 1)
+    matches = [(i, j, rng.choice(3000, 500, replace=False), rng.choice(3000, 500, replace=False))
+               for i, j in [(0, 1), (0, 2), (1, 2)]]
+
+    def terms(theta):
+        poses = ta._poses(state, theta, angles, per_view)
+        return [(transform(poses[i], clouds[i].points[ii]), transform(poses[j], clouds[j].points[jj]),
+                 clouds[i].normals[ii] @ poses[i][:3, :3].T) for i, j, jj, ii in matches]
+
+    def residuals(theta):
+        return np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms(theta)])
+
+    at = terms(np.zeros(n_params))
+    jac = np.zeros((sum(len(t[0]) for t in at), n_params))
+    turns = [-(1.003 * a + o) for a, o in zip(angles, offsets)]
+    ta._shared_columns(jac, at, matches, state, turns, None if per_view else angles)
+    if per_view:
+        ta._offset_columns(jac, at, matches, axis, point)
+    numeric = np.column_stack([(residuals(e) - residuals(-e)) / 2e-6
+                               for e in np.eye(n_params) * 1e-6])
+    np.testing.assert_allclose(jac, numeric, atol=1e-6 * np.abs(numeric).max())
