@@ -236,21 +236,24 @@ class _DepthSource(dai.node.ThreadedHostNode):
                 next_time = time.monotonic()
                 continue
             stamp = datetime.timedelta(seconds=time.monotonic())
+            seq += 1
+            queue = cam.queue
+            if queue is not None and queue.getSize() >= queue.getMaxSize() - 1:
+                # The reader is behind: this frame is dropped here, as the full queue would,
+                # and not rendered: a real OAK-D makes its frames on the device, so the host's
+                # cores stay free for the station's work while nobody reads (the table moving,
+                # registration, the model). Not in depthai's queue either: a frame dropped there
+                # is freed under the queue's lock, and a frame made in Python needs the GIL to
+                # be freed: with the reader holding the GIL and waiting for that lock, both
+                # would wait for ever (seen in a bench run).
+                continue
             angle = cam.table_angle()
             depth = cam.render(angle)
-            seq += 1
             cam.true_angles[seq] = angle
             if cam._rng.random() < faults.drop_probability:
                 continue
             if cam._rng.random() < faults.zero_probability:
                 depth = np.zeros_like(depth)
-            queue = cam.queue
-            if queue is not None and queue.getSize() >= queue.getMaxSize() - 1:
-                # The reader is behind: drop this frame here, as the full queue would. A frame
-                # dropped inside depthai's queue is freed there, under the queue's lock, and a
-                # frame made in Python needs the GIL to be freed: with the reader holding the
-                # GIL and waiting for that lock, both would wait for ever (seen in a bench run).
-                continue
             self.depth.send(_img_frame(depth, seq, stamp))
             sent += 1
 
