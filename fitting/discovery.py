@@ -261,14 +261,15 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     if not accepted:
         return _decision(constraint, False, reason, test, stage)
     sigma2 = model.noise_variance()
-    rss_before = _rss(model)
+    points = _inlier_sets(model)
+    rss_before = _rss(model, points)
     try:
         record = model.add_constraint(Constraint(constraint.type, constraint.surfaces,
                                                  constraint.value, "discovered"))
     except FitError as error:
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
-    increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
+    increase = (_rss(model, points) - rss_before) / max(sigma2, 1e-300)
     allowed = _allowed_increase(test, s)
     if increase > allowed:
         model.remove_constraint(len(model.records) - 1)
@@ -294,14 +295,15 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
     if not admitted:
         return decisions
     sigma2 = model.noise_variance()
-    rss_before = _rss(model)
+    points = _inlier_sets(model)
+    rss_before = _rss(model, points)
     allowed = sum(_allowed_increase(t, s) for _, t, _ in admitted)
     try:
         records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                          for c, _, _ in admitted])
     except FitError:
         return decisions
-    increase = (_rss(model) - rss_before) / max(sigma2, 1e-300)
+    increase = (_rss(model, points) - rss_before) / max(sigma2, 1e-300)
     if increase > allowed:
         for _ in records:
             model.records.pop()
@@ -325,8 +327,15 @@ def _z(confidence: float) -> float:
     return float(np.sqrt(chi2.ppf(confidence, 1)))
 
 
-def _rss(model: Model) -> float:
-    return sum(float(np.sum(model.residuals(sid)[model.inliers(sid)] ** 2)) for sid in model.surface_ids)
+def _inlier_sets(model: Model) -> dict[str, np.ndarray]:
+    return {sid: model.inliers(sid).copy() for sid in model.surface_ids}
+
+
+def _rss(model: Model, points: dict[str, np.ndarray]) -> float:
+    """The fit's residual sum of squares over the given points of each surface (the inliers
+    before a relation was enforced: the solve re-trims, and a sum over other points is not
+    comparable)."""
+    return sum(float(np.sum(model.residuals(sid)[keep] ** 2)) for sid, keep in points.items())
 
 
 def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
