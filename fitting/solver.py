@@ -349,11 +349,18 @@ def solve_exact(problem: Problem) -> SolveReport:
         # back to the start and the long way.
         start = [t.copy() for t in problem.theta0]
         _select_independent_rows(problem, report)
-        if _kkt_polish(problem, report, WARM_STEPS) and _max_violation(problem) <= TOLERANCE:
+        converged = (_kkt_polish(problem, report, WARM_STEPS)
+                     and _max_violation(problem) <= TOLERANCE)
+        report.dropped_rows = {}
+        if converged:
+            # the rows that add rank where the solution is (the covariance uses them), not
+            # where the steps started
+            _select_independent_rows(problem, report)
             report.warm = True
             return report
         problem.set_chart(start)
         problem.prepare_constraints()
+        problem.row_mask = {}
         report.polish_steps = 0
     if unmet:
         # Not yet near the relations: penalty steps to get close.

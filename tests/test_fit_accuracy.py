@@ -94,3 +94,7 @@ def test_relations_added_one_at_a_time_reach_the_all_at_once_solution(part_name)
         np.testing.assert_allclose(models["one by one"].surface(sid).to_vector(),
                                    models["together"].surface(sid).to_vector(), atol=1e-7)
     assert max(r.residual for r in models["one by one"].records) < 1e-9
+    # and the same uncertainty (the relations' rows chosen where the solution is)
+    cov = {way: m.parameter_covariance() for way, m in models.items()}
+    for sid, together in cov["together"].items():
+        np.testing.assert_allclose(cov["one by one"][sid], together, atol=1e-6 * np.abs(together).max())
