@@ -4,12 +4,9 @@ ones, grow the model warm). A round always takes every view there is when it sta
 arrive during a round are taken together by the next: the model follows the scan view by view as
 far as the processing keeps up, and the loop waits only for what is left when the batch ends.
 
-Used in the re-scans, where the axis is known and the model of a whole sweep is there to grow.
-The first sweep is modelled once it is complete: self-calibration needs every view, and with a
-station calibration file, rounds from the first view on (tried on the flange, 24 views, 19
-rounds) ended in the same model as one round after the sweep (8 surfaces, 25 relations) with no
-shorter wait at the end (10.2 s against 10 s: the last views bring the bolt holes and most of the
-relations), while on 2 cores they slowed the simulated capture (camera 0.72 → 1.0 s per view).
+Used where the turntable axis is known (a station calibration, or the first sweep's
+self-calibration in a re-scan): the first sweep of a self-calibrating scan is modelled once it is
+complete, since its calibration needs every view.
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 session, registered and merged (``merged.ply``, ``registration.json``; ``sim_truth.json`` on the
 sim); the model built from it (segmentation, fit, relation discovery); re-scans where surfaces
 are still uncertain, until the config's targets are met or its view budget is spent; then the
-deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``). In the re-scans
-the model grows beside the capture, view by view (:mod:`acquisition.model_worker`)."""
+deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``). Once the turntable
+axis is known (a station calibration, or in the re-scans) the model grows beside the capture,
+view by view (:mod:`acquisition.model_worker`)."""
 
 from __future__ import annotations
 
@@ -97,8 +98,8 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     rounds = _Rounds(session, config, summary, live, progress)
     try:
         while True:
-            # a re-scan: the model of a whole sweep grows beside the capture, view by view
-            worker = ModelWorker(rounds.run) if rounds.model is not None else None
+            # with the axis known, the model grows beside the capture, view by view
+            worker = ModelWorker(rounds.run) if session.manifest.get("calibration") else None
             start = time.perf_counter()
             try:
                 timings = capture(session, config, part, progress, connection,
