@@ -4,8 +4,7 @@ against a fixed 36-view sweep, with the time per view split into motion, capture
 and modelling, and the model scored against the sim's truth.
 
 Prints per part and run: views, wall time, seconds per view (motion, camera, registration,
-modelling; processing = registration + modelling must stay under motion; wait: what the loop
-waited for processing after the capture, per view), worst standard deviation
+modelling; processing = registration + modelling must stay under motion), worst standard deviation
 (mm), surfaces found / scorable, designed relations recalled, worst designed-dimension error.
 
     python bench/scan_e2e.py [--parts l_bracket flange ...] [--out /tmp/scan_e2e]
@@ -58,7 +57,7 @@ def main() -> None:
     base.mkdir(parents=True, exist_ok=True)
     fixed = _fixed_config(base, 36)
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
-          f"{'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | {'worst std':>9} {'found':>6} {'recall':>7} "
+          f"{'regist':>6} {'model':>6} {'proc<mot':>8} | {'worst std':>9} {'found':>6} {'recall':>7} "
           f"{'dim mm':>7} {'dim °':>6}  stop")
     for part in args.parts:
         for run, config in (("loop", None), ("fixed36", fixed)):
@@ -75,8 +74,7 @@ def main() -> None:
             designed = len(rel["recalled"]) + len(rel["missed"])
             print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} | {sec.get('motion', 0):>6.2f} "
                   f"{sec.get('camera', 0):>6.2f} {sec.get('registration', 0):>6.2f} "
-                  f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} "
-                  f"{sec.get('waited', 0):>5.2f} | "
+                  f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} | "
                   f"{scan['worst_std_mm']:>9.4f} {len(match['found']):>3}/{scored:<2} "
                   f"{len(rel['recalled']):>3}/{designed:<3} {dim_mm:>7.3f} {dim_deg:>6.3f}  "
                   f"{scan['stop_reason']}")
