@@ -260,16 +260,11 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     accepted, reason = _verdict(constraint, test, s)
     if not accepted:
         return _decision(constraint, False, reason, test, stage)
-    sigma2 = model.noise_variance()
-    points = _inlier_sets(model)
-    rss_before = _rss(model, points)
     try:
-        record = model.add_constraint(Constraint(constraint.type, constraint.surfaces,
-                                                 constraint.value, "discovered"))
+        (record,), increase = _enforce(model, [constraint])
     except FitError as error:
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
-    increase = (_rss(model, points) - rss_before) / max(sigma2, 1e-300)
     allowed = _allowed_increase(test, s)
     if increase > allowed:
         model.remove_constraint(len(model.records) - 1)
@@ -294,16 +289,11 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
             decisions.append(_decision(constraint, False, reason, test, "carried"))
     if not admitted:
         return decisions
-    sigma2 = model.noise_variance()
-    points = _inlier_sets(model)
-    rss_before = _rss(model, points)
     allowed = sum(_allowed_increase(t, s) for _, t, _ in admitted)
     try:
-        records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
-                                         for c, _, _ in admitted])
+        records, increase = _enforce(model, [c for c, _, _ in admitted])
     except FitError:
         return decisions
-    increase = (_rss(model, points) - rss_before) / max(sigma2, 1e-300)
     if increase > allowed:
         for _ in records:
             model.records.pop()
@@ -327,14 +317,20 @@ def _z(confidence: float) -> float:
     return float(np.sqrt(chi2.ppf(confidence, 1)))
 
 
-def _inlier_sets(model: Model) -> dict[str, np.ndarray]:
-    return {sid: model.inliers(sid).copy() for sid in model.surface_ids}
+def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
+    """Enforce ``constraints`` as discovered relations, in one solve; returns their records and
+    how much the fit rose (RSS / σ²) over each surface's inliers before (the solve re-trims, and
+    a sum over other points would not compare). Raises FitError if they cannot be enforced."""
+    sigma2 = model.noise_variance()
+    points = {sid: model.inliers(sid).copy() for sid in model.surface_ids}
+    before = _rss(model, points)
+    records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
+                                     for c in constraints])
+    return records, (_rss(model, points) - before) / max(sigma2, 1e-300)
 
 
 def _rss(model: Model, points: dict[str, np.ndarray]) -> float:
-    """The fit's residual sum of squares over the given points of each surface (the inliers
-    before a relation was enforced: the solve re-trims, and a sum over other points is not
-    comparable)."""
+    """The fit's residual sum of squares over the given points of each surface."""
     return sum(float(np.sum(model.residuals(sid)[keep] ** 2)) for sid, keep in points.items())
 
 
