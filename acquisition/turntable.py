@@ -20,7 +20,8 @@ import serial.tools.list_ports
 from .errors import (PortBusy, PortLost, PortNotFound, TurntableAlarm, TurntableError,
                      TurntableTimeout)
 
-__all__ = ["GrblTurntable", "TableStatus", "parse_status", "find_grbl_port", "describe_ports", "KNOWN_BOARDS"]
+__all__ = ["GrblTurntable", "TableStatus", "parse_status", "find_grbl_port", "describe_ports",
+           "KNOWN_BOARDS"]
 
 # USB VID:PID of the boards GRBL turntables are built on.
 KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno",
@@ -225,11 +226,14 @@ class GrblTurntable:
             self._halted = True
         return line or None
 
-    def _drain(self) -> None:
+    def _reset_if_halted(self) -> None:
         """Read what the controller has already said (a ``[MSG:Reset to continue]`` after an
-        alarm, late status reports) until it is silent for the serial timeout."""
+        alarm, late status reports) until it is silent for the serial timeout; soft-reset it if
+        a limit alarm halted it."""
         while self._readline() is not None:
             pass
+        if self._halted:
+            self.reset()
 
     def _check_halted(self, doing: str) -> None:
         if self._halted:
@@ -400,9 +404,7 @@ class GrblTurntable:
     def unlock(self) -> None:
         """Clear an alarm lock (``$X``); after a limit alarm, which halts GRBL until a soft
         reset, reset first."""
-        self._drain()
-        if self._halted:
-            self.reset()
+        self._reset_if_halted()
         self.command("$X")
         if self._pending_wco is not None:
             wco, self._pending_wco = self._pending_wco, None
@@ -411,9 +413,7 @@ class GrblTurntable:
     def home(self, timeout_s: float = 60.0) -> None:
         """Run the homing cycle (``$H``; needs ``$22=1`` and a home switch); after a limit
         alarm, soft reset first. Machine zero is the switch; the work offset is cleared."""
-        self._drain()
-        if self._halted:
-            self.reset()
+        self._reset_if_halted()
         self.command("$H", timeout_s=timeout_s)
         self._wco, self._pending_wco = 0.0, None
 
