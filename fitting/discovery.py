@@ -267,7 +267,7 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
                          test, stage)
     allowed = _allowed_increase(test, s)
     if increase > allowed:
-        model.remove_constraint(len(model.records) - 1)
+        model.undo()
         return _decision(constraint, False, f"the fit got worse by {increase:.3g} σ² (the test "
                                             f"allowed {allowed:.3g})", test, stage)
     _record_test(record, test, increase, stage)
@@ -295,9 +295,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
     except FitError:
         return decisions
     if increase > allowed:
-        for _ in records:
-            model.records.pop()
-        model.solve()
+        model.undo()
         return decisions
     for record, (constraint, test, reason) in zip(records, admitted):
         _record_test(record, test, increase / len(records), "carried")

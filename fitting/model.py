@@ -87,6 +87,7 @@ class Model:
         self.last_report: SolveReport | None = None
         self._solved: Problem | None = None
         self._covariance: tuple[Problem, np.ndarray] | None = None
+        self._before: tuple | None = None       # the state before the last add_constraints
 
     @classmethod
     def at_truth(cls, surfaces: dict[str, tuple[Primitive, np.ndarray]],
@@ -142,7 +143,7 @@ class Model:
         surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool), voxels,
                            float(np.sum(local ** 2)))
         self._surfaces[sid] = surface
-        self._solved = None
+        self._solved, self._before = None, None
         try:
             self._fit_alone(sid)
         except Exception:
@@ -192,17 +193,20 @@ class Model:
         return self.add_constraints([self._make(constraint, surfaces, value, source)])[0]
 
     def add_constraints(self, constraints: list[Constraint]) -> list[ConstraintRecord]:
-        """Add several relations and re-solve once."""
+        """Add several relations and re-solve once (:meth:`undo` takes them back). If the solve
+        fails, the model is left as it was and the error raised."""
         start = time.perf_counter()
         constraints = [self._make(c) for c in constraints]
         rms_before = self.rms()
+        before = self._state()
         new = [ConstraintRecord(c) for c in constraints]
         self.records.extend(new)
         try:
             self.solve()
         except Exception:
-            del self.records[-len(new):]
+            self._restore(before)
             raise
+        self._before = before
         cost = self.rms() - rms_before
         for record in new:
             record.cost_rms = cost
@@ -323,9 +327,39 @@ class Model:
             jac[:, problem.offsets[i]:problem.offsets[i + 1]] += block @ charts[i]
         return np.asarray(r, float), list(units), jac @ cov @ jac.T
 
+    def undo(self) -> list[ConstraintRecord]:
+        """Take back the last :meth:`add_constraints`: its relations leave, and every surface
+        returns to its parameters and inliers from before (no re-solve: a solve that went wrong
+        leaves nothing behind). Returns the records taken out."""
+        if self._before is None:
+            raise FitError("nothing to undo: no relations were added since the last undo")
+        taken = self.records[self._before[0]:]
+        self._restore(self._before)
+        return taken
+
+    def _state(self) -> tuple:
+        """What a solve changes: the relation count, each surface's parameters and inliers, the
+        records' residuals and notes, and the solution's chart and covariance."""
+        return (len(self.records),
+                {sid: (s.theta.copy(), s.inliers.copy()) for sid, s in self._surfaces.items()},
+                [(r.residual, r.note) for r in self.records],
+                self._solved, self._covariance, self.last_report)
+
+    def _restore(self, state: tuple) -> None:
+        count, surfaces, records, self._solved, self._covariance, self.last_report = state
+        del self.records[count:]
+        for sid, (theta, inliers) in surfaces.items():
+            self._surfaces[sid].theta, self._surfaces[sid].inliers = theta.copy(), inliers.copy()
+        for record, (residual, note) in zip(self.records, records):
+            record.residual, record.note = residual, note
+        if self._solved is not None:
+            self._solved.prepare_constraints()     # the relations' reference bases at its chart
+        self._before = None
+
     def remove_constraint(self, index: int) -> ConstraintRecord:
         """Take relation ``index`` out of the model and re-solve; returns its record."""
         record = self.records.pop(index)
+        self._before = None
         self.solve()
         return record
 

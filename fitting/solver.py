@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 import nlopt
 import numpy as np
 import scipy.linalg
+import scipy.sparse
+import scipy.sparse.csgraph
 
 from .constraints import Constraint
 from .errors import ConflictingConstraintsError, FitError
@@ -96,6 +98,31 @@ class Problem:
         return Problem(self.kinds, self.theta0, self.data,
                        self.constraints[:k] + self.constraints[k + 1:], self.length_scale,
                        self.objective_scale)
+
+    def blocks(self) -> list[tuple[list[int], list[int]]]:
+        """The independent parts of the problem: (surface indices, constraint indices) of each
+        set of surfaces joined through relations, in surface order."""
+        n = len(self.kinds)
+        rows = [i for _, idx in self.constraints for i in idx[1:]]
+        cols = [idx[0] for _, idx in self.constraints for _ in idx[1:]]
+        graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+        _, part = scipy.sparse.csgraph.connected_components(graph, directed=False)
+        order = list(dict.fromkeys(part))
+        return [([i for i in range(n) if part[i] == p],
+                 [k for k, (_, idx) in enumerate(self.constraints) if part[idx[0]] == p])
+                for p in order]
+
+    def subproblem(self, surfaces: list[int], constraints: list[int]) -> "Problem":
+        """The problem of some surfaces and the relations among them, at the same point; its
+        objective normalised by its own points' mean square (floor 1e-12 mm²)."""
+        data = [self.data[i] for i in surfaces]
+        sq = sum(float(np.sum(d.rows(self.theta0[i]) ** 2)) for d, i in zip(data, surfaces))
+        n = sum(d.n_points for d in data)
+        index = {i: j for j, i in enumerate(surfaces)}
+        cons = [(self.constraints[k][0], tuple(index[i] for i in self.constraints[k][1]))
+                for k in constraints]
+        return Problem([self.kinds[i] for i in surfaces], [self.theta0[i] for i in surfaces], data,
+                       cons, self.length_scale, max(sq, n * 1e-12))
 
     def prepare_constraints(self) -> None:
         for c, idx in self.constraints:
@@ -335,6 +362,34 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
 
 
 def solve_exact(problem: Problem) -> SolveReport:
+    """Each independent part of the problem (surfaces joined by relations; a surface no relation
+    touches stands alone) solved on its own by :func:`_solve_connected`, then put together: the
+    optimum is the same, and a weakly determined surface (a hole seen in part) cannot drift in a
+    quasi-Newton solve of relations it is not in."""
+    blocks = problem.blocks()
+    if len(blocks) == 1 or not problem.constraints:
+        return _solve_connected(problem)
+    report = SolveReport("slsqp", warm=True)
+    thetas, row_mask = list(problem.theta0), {}
+    for surfaces, constraints in blocks:
+        part = problem.subproblem(surfaces, constraints)
+        done = _solve_connected(part)
+        for i, theta in zip(surfaces, part.theta0):
+            thetas[i] = theta
+        for k, mask in part.row_mask.items():
+            row_mask[constraints[k]] = mask
+        report.dropped_rows.update({constraints[k]: rows for k, rows in done.dropped_rows.items()})
+        report.iterations += done.iterations
+        report.polish_steps += done.polish_steps
+        report.lambda_max = max(report.lambda_max, done.lambda_max)
+        report.warm &= done.warm or not constraints
+    problem.set_chart(thetas)
+    problem.prepare_constraints()
+    problem.row_mask = row_mask
+    return report
+
+
+def _solve_connected(problem: Problem) -> SolveReport:
     """KKT steps alone for a few new relations; else penalty warm-up, redundancy analysis,
     nlopt SLSQP, KKT polish (see module docstring)."""
     report = SolveReport("slsqp")

@@ -4,7 +4,8 @@ constraints, never a traceback from deep inside numpy or nlopt."""
 import numpy as np
 import pytest
 
-from fitting import (ConflictingConstraintsError, ConstraintError, DegenerateSurfaceError, Model)
+from fitting import (ConflictingConstraintsError, ConstraintError, DegenerateSurfaceError, FitError,
+                     Model)
 from hardware_sim.surface_samples import sample_plane
 
 RNG = np.random.default_rng(9)
@@ -93,3 +94,37 @@ def test_redundant_constraint_is_dropped_with_a_note():
 def _c(ctype, *sids, value=None):
     from fitting import Constraint
     return Constraint(ctype, tuple(sids), value)
+
+
+def test_a_refused_or_undone_relation_leaves_the_model_as_it_was():
+    """After a relation the solve refuses (a conflict), or one taken back with ``undo``, every
+    surface has its parameters and inliers from before, and the same uncertainty."""
+    model = Model()
+    model.add_surface("S0", "plane", _plane([0, 0, 1], 0))
+    model.add_surface("S1", "plane", _plane([0, 0.05, 1], 10))
+    model.add_surface("S2", "plane", _plane([1, 0, 0.02], 5))
+    model.add_constraint("parallel", ["S0", "S1"])
+
+    def state():
+        return ({sid: (model.surface(sid).to_vector(), model.inliers(sid).copy())
+                 for sid in model.surface_ids}, model.parameter_std())
+
+    before = state()
+
+    def same_as_before():
+        now = state()
+        for sid, (theta, inliers) in before[0].items():
+            np.testing.assert_array_equal(now[0][sid][0], theta)
+            np.testing.assert_array_equal(now[0][sid][1], inliers)
+            np.testing.assert_array_equal(now[1][sid], before[1][sid])
+
+    with pytest.raises(ConflictingConstraintsError):
+        model.add_constraint("orthogonal", ["S0", "S1"])
+    same_as_before()
+    model.add_constraint("orthogonal", ["S0", "S2"])
+    assert not np.array_equal(model.surface("S2").to_vector(), before[0]["S2"][0])
+    assert [r.constraint.type for r in model.undo()] == ["orthogonal"]
+    assert [r.constraint.type for r in model.records] == ["parallel"]
+    same_as_before()
+    with pytest.raises(FitError, match="nothing to undo"):
+        model.undo()

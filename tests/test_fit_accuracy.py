@@ -10,7 +10,7 @@ estimates error / CRB: 1 for an efficient estimator. With T trials its sampling 
 import numpy as np
 import pytest
 
-from fitting import Model
+from fitting import Constraint, Model
 from hardware_sim.synthetic_parts import PARTS, random_pose
 
 TRIALS = 24
@@ -98,3 +98,45 @@ def test_relations_added_one_at_a_time_reach_the_all_at_once_solution(part_name)
     cov = {way: m.parameter_covariance() for way, m in models.items()}
     for sid, together in cov["together"].items():
         np.testing.assert_allclose(cov["one by one"][sid], together, atol=1e-6 * np.abs(together).max())
+
+
+
+def test_independent_parts_are_solved_apart_to_the_same_optimum():
+    """Two parts in one model, no relation between them: each is solved as a problem of its
+    own (a weak surface of one cannot drift in the other's solve). The result is each part's
+    own optimum, with the same uncertainty per unit noise, and a relation implied by others in the second part
+    is reported as such on that relation."""
+    rng = np.random.default_rng(8)
+    parts = {"a": PARTS["stepped_block"](rng, sigma=0.2, pose=random_pose(rng)),
+             "b": PARTS["bored_block"](rng, sigma=0.2, pose=random_pose(rng))}
+    shift = {"a": np.zeros(3), "b": np.array([300.0, 0.0, 0.0])}
+
+    def build(names):
+        model = Model()
+        for name in names:
+            for sid, points in parts[name].points.items():
+                model.add_surface(f"{name}{sid}", parts[name].truth[sid].kind, points + shift[name])
+        return model
+
+    def renamed(name, c):
+        return Constraint(c.type, tuple(f"{name}{sid}" for sid in c.surfaces), c.value)
+
+    redundant = Constraint("parallel", ("bottom", "bore"))   # top ∥ bottom and top ∥ bore
+    relations = {name: [renamed(name, c) for c in part.constraints] for name, part in parts.items()}
+    relations["b"].append(renamed("b", redundant))
+    both = build(["a", "b"])
+    both.add_constraints(relations["a"] + relations["b"])
+    assert max(r.residual for r in both.records) < 1e-9
+    assert both.records[-1].note.startswith("redundant"), both.records[-1].note
+    assert all(r.note is None for r in both.records[:-1])
+    # the uncertainty per unit noise (σ² is estimated from the residuals of the whole model)
+    std = {sid: v / np.sqrt(both.noise_variance()) for sid, v in both.parameter_std().items()}
+    for name in parts:
+        alone = build([name])
+        alone.add_constraints(relations[name])
+        alone_std = {sid: v / np.sqrt(alone.noise_variance())
+                     for sid, v in alone.parameter_std().items()}
+        for sid in alone.surface_ids:
+            np.testing.assert_allclose(both.surface(sid).to_vector(), alone.surface(sid).to_vector(),
+                                       atol=1e-7)
+            np.testing.assert_allclose(std[sid], alone_std[sid], rtol=1e-5)
