@@ -2,7 +2,9 @@
 session, registered and merged (``merged.ply``, ``registration.json``; ``sim_truth.json`` on the
 sim); the model built from it (segmentation, fit, relation discovery); re-scans where surfaces
 are still uncertain, until the config's targets are met or its view budget is spent; then the
-deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``)."""
+deliverables (``model.json``, ``model.stl``, ``model.step``, ``report.html``). Once the turntable
+axis is known (a station calibration, or in the re-scans) the model grows beside the capture,
+view by view (:mod:`acquisition.model_worker`)."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from .calibration import TurntableCalibration, calibrate, load_calibration
 from .config import StationConfig, load_config
 from .devices import open_devices
 from .live_view import LiveView, open_live_view
+from .model_worker import ModelWorker
 from .errors import SessionError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
@@ -91,50 +94,38 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                progress: bool, live: LiveView | None) -> ScanSession:
     status, reason = "failed", "interrupted"
     connection = Connection(session, config, part)
-    loaded = {}                           # views read and cleaned, kept across rounds
-    earlier = None                        # the part's points and model of the round before
-    registration = None                   # and its registration
+    summary = {"part": session.manifest.get("part"), "seconds": {}}
+    rounds = _Rounds(session, config, summary, live, progress)
     try:
-        summary = {"part": session.manifest.get("part"), "seconds": {}}
         while True:
+            # with the axis known, the model grows beside the capture, view by view
+            worker = ModelWorker(rounds.run) if session.manifest.get("calibration") else None
             start = time.perf_counter()
-            timings = capture(session, config, part, progress, connection)
-            _add(summary, "capture", time.perf_counter() - start)
+            try:
+                timings = capture(session, config, part, progress, connection,
+                                  on_view=worker.poke if worker else None)
+            finally:
+                _add(summary, "capture", time.perf_counter() - start)
+                start = time.perf_counter()
+                if worker is not None:
+                    worker.close()
             for key, value in timings.items():
                 _add(summary, key, value)
-            start = time.perf_counter()
-            shown = set(registration.views) if registration is not None else set()
-            registration = register_session(session, config, loaded, registration)
-            _add(summary, "registration", time.perf_counter() - start)
-            if live is not None:
-                for index, angle, pose in zip(registration.views, registration.angles_deg,
-                                              registration.poses):
-                    if index not in shown:
-                        live.view(index, angle, transform(pose, loaded[index][1]), pose)
-            start = time.perf_counter()
-            merged = Merged(registration.points, registration.normals, registration.view_index)
-            keep, result = model_cloud(merged, config, earlier)
-            earlier = (merged.points[keep], result)
-            _add(summary, "modelling", time.perf_counter() - start)
-            model = result.to_dict()
-            if live is not None:
-                live.model(len(registration.views), merged.points[keep], result.labels, model)
-            worst_mm, worst_deg, where = worst_uncertainty(model)
+            if rounds.views != session.views_done():
+                rounds.run()                   # what the worker has not covered yet
+            _add(summary, "waited", time.perf_counter() - start)
             done = session.views_done()
-            more = _rescan(session, config, model, merged, keep, result, registration)
-            line = (f"model: {len(model['surfaces'])} surfaces, {len(model['constraints'])} "
-                    f"relations, worst std {worst_mm:.4f} mm ({where}) / {worst_deg:.4f}°, "
-                    f"{len(done)} views")
-            log.info(line)
-            if progress:
-                print(line, flush=True)
+            more = _rescan(session, config, rounds.model, rounds.merged, rounds.keep,
+                           rounds.result, rounds.registration)
             if not more:
                 break
+        model = rounds.model
+        worst_mm, worst_deg, _ = worst_uncertainty(model)
         stop = _stop_reason(config, len(done), worst_mm, worst_deg)
         summary.update(views=len(done), stop_reason=stop, worst_std_mm=worst_mm,
                        worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
-                       relations=len(model["constraints"]))
-        deliver(session, merged, keep, result, summary)
+                       relations=len(model["constraints"]), model_rounds=rounds.count)
+        deliver(session, rounds.merged, rounds.keep, rounds.result, summary)
         status, reason = "complete", f"{len(done)} views; {stop}"
     except KeyboardInterrupt:
         reason = "stopped by the user (Ctrl-C); resume with --resume"
@@ -150,6 +141,54 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
             session.finish(status, reason)
             log.info("run ended: %s (%s)", status, reason)
     return session
+
+
+class _Rounds:
+    """The scan's model as it grows. Each :meth:`run` registers the views on disk that are not
+    yet (the others keep their poses once the axis is known), merges them in, and grows the model
+    warm from the one before: segmentation grows the earlier surfaces first, discovery re-tests
+    the earlier relations, then looks for new ones. One round at a time: the loop's, or the
+    :class:`~acquisition.model_worker.ModelWorker`'s beside the capture."""
+
+    def __init__(self, session: ScanSession, config: StationConfig, summary: dict,
+                 live: LiveView | None, progress: bool):
+        self.session, self.config, self.summary = session, config, summary
+        self.live, self.progress = live, progress
+        self.loaded = {}                   # views read and cleaned, kept across rounds
+        self.registration: Registration | None = None
+        self.earlier = None                # the part's points and reconstruction of the round before
+        self.views: list[int] = []
+        self.count = 0
+        self.merged = self.keep = self.result = self.model = None
+
+    def run(self) -> None:
+        start = time.perf_counter()
+        shown = set(self.views)
+        registration = register_session(self.session, self.config, self.loaded, self.registration)
+        _add(self.summary, "registration", time.perf_counter() - start)
+        if self.live is not None:
+            for index, angle, pose in zip(registration.views, registration.angles_deg,
+                                          registration.poses):
+                if index not in shown:
+                    self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
+        start = time.perf_counter()
+        merged = Merged(registration.points, registration.normals, registration.view_index)
+        keep, result = model_cloud(merged, self.config, self.earlier)
+        _add(self.summary, "modelling", time.perf_counter() - start)
+        model = result.to_dict()
+        if self.live is not None:
+            self.live.model(len(registration.views), merged.points[keep], result.labels, model)
+        self.registration, self.earlier = registration, (merged.points[keep], result)
+        self.merged, self.keep, self.result, self.model = merged, keep, result, model
+        self.views = list(registration.views)
+        self.count += 1
+        worst_mm, worst_deg, where = worst_uncertainty(model)
+        line = (f"model: {len(model['surfaces'])} surfaces, {len(model['constraints'])} "
+                f"relations, worst std {worst_mm:.4f} mm ({where}) / {worst_deg:.4f}°, "
+                f"{len(self.views)} views")
+        log.info(line)
+        if self.progress:
+            tqdm.write(line)
 
 
 def _seeded(config: StationConfig, sim_seed: int | None) -> StationConfig:
@@ -248,9 +287,10 @@ class Connection:
 
 
 def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool,
-            connection: Connection | None = None) -> dict:
+            connection: Connection | None = None, on_view=None) -> dict:
     """Capture every planned view not yet on disk; returns seconds spent moving and capturing.
-    Uses ``connection``'s devices, or connects for this call only."""
+    Uses ``connection``'s devices, or connects for this call only; ``on_view()`` is called after
+    each view is on disk."""
     todo = session.views_to_do()
     timings = {"motion": 0.0, "camera": 0.0}
     if not todo:
@@ -278,6 +318,8 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
                 session.write_json("sim_truth.json", truth)
             session.write_view(index, view, angle, status.wpos)
             log.info("view %d at %.3f° (table reports %.3f°)", index, angle, status.wpos)
+            if on_view is not None:
+                on_view()
     finally:
         if own:
             connection.close()

@@ -1,10 +1,11 @@
 """End-to-end scans on the simulated station, per library part: the station loop (default config:
 a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
-against a fixed 36-view sweep, with the time per view split into motion, capture, registration
+against a fixed 36-view sweep and against the loop with a target it re-scans for (0.001 mm), with the time per view split into motion, capture, registration
 and modelling, and the model scored against the sim's truth.
 
 Prints per part and run: views, wall time, seconds per view (motion, camera, registration,
-modelling; processing = registration + modelling must stay under motion), worst standard deviation
+modelling; processing = registration + modelling must stay under motion; wait: what the loop
+waited for processing after the capture, per view), worst standard deviation
 (mm), surfaces found / scorable, designed relations recalled, worst designed-dimension error.
 
     python bench/scan_e2e.py [--parts l_bracket flange ...] [--out /tmp/scan_e2e]
@@ -27,12 +28,13 @@ from hardware_sim.parts import PART_LIBRARY
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _fixed_config(directory: Path, views: int) -> Path:
+def _config(directory: Path, name: str, values: dict[str, str]) -> Path:
+    """config/sim.toml with some of its keys set otherwise, written to ``directory``."""
     lines = []
     for line in (REPO / "config" / "sim.toml").read_text().splitlines():
         key = line.split("=")[0].strip()
-        lines.append({"views": f"views = {views}", "max_views": "max_views = 0"}.get(key, line))
-    path = directory / f"fixed{views}.toml"
+        lines.append(f"{key} = {values[key]}" if key in values else line)
+    path = directory / f"{name}.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -55,12 +57,16 @@ def main() -> None:
     args = parser.parse_args()
     base = Path(args.out)
     base.mkdir(parents=True, exist_ok=True)
-    fixed = _fixed_config(base, 36)
+    runs = (("loop", None),
+            ("fixed36", _config(base, "fixed36", {"views": "36", "max_views": "0"})),
+            # a target the first sweep does not meet: every part is re-scanned to the budget,
+            # and the model is grown beside the capture, view by view
+            ("rescan", _config(base, "rescan", {"target_std_mm": "0.001"})))
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
-          f"{'regist':>6} {'model':>6} {'proc<mot':>8} | {'worst std':>9} {'found':>6} {'recall':>7} "
+          f"{'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | {'worst std':>9} {'found':>6} {'recall':>7} "
           f"{'dim mm':>7} {'dim °':>6}  stop")
     for part in args.parts:
-        for run, config in (("loop", None), ("fixed36", fixed)):
+        for run, config in runs:
             out = base / f"{part}-{run}"
             model, wall = _scan(config, part, out)
             scan = model["scan"]
@@ -74,7 +80,8 @@ def main() -> None:
             designed = len(rel["recalled"]) + len(rel["missed"])
             print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} | {sec.get('motion', 0):>6.2f} "
                   f"{sec.get('camera', 0):>6.2f} {sec.get('registration', 0):>6.2f} "
-                  f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} | "
+                  f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} "
+                  f"{sec.get('waited', 0):>5.2f} | "
                   f"{scan['worst_std_mm']:>9.4f} {len(match['found']):>3}/{scored:<2} "
                   f"{len(rel['recalled']):>3}/{designed:<3} {dim_mm:>7.3f} {dim_deg:>6.3f}  "
                   f"{scan['stop_reason']}")

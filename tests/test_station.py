@@ -42,9 +42,10 @@ def test_rescans_until_the_budget_and_says_why(session):
     model = json.loads((out / "model.json").read_text())
     assert model["scan"]["views"] == 12
     assert model["scan"]["stop_reason"].startswith("view budget of 12 spent")
-    assert stdout.count("model: ") >= 3         # a model line after each round
+    assert stdout.count("relations, worst std") == model["scan"]["model_rounds"] >= 3  # a line per round
     seconds = model["scan"]["seconds"]
-    assert {"capture", "motion", "camera", "registration", "modelling", "exports"} <= set(seconds)
+    assert {"capture", "motion", "camera", "registration", "modelling", "waited",
+            "exports"} <= set(seconds)
     # the session's log keeps the record: every view, the calibration, each model, each re-scan
     log = (out / "scan.log").read_text()
     assert all(f"view {i} at {a:.3f}°" in log for i, a in enumerate(plan))
@@ -129,7 +130,8 @@ def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):
         columns[entity] = columns.get(entity, "") + line
     assert all(rows.get(f"/part/views/{i}") == 1 for i in range(12))
     assert rows["/part/camera"] == 12 and "Transform3D:translation" in columns["/part/camera"]
-    assert rows["/part/cloud"] == 3 and "Points3D:colors" in columns["/part/cloud"]   # 3 rounds
     model = json.loads((out / "model.json").read_text())
-    assert all(rows.get(f"/part/surfaces/{s['id']}") == 3 and
+    rounds = model["scan"]["model_rounds"]              # the first sweep's, then beside the capture
+    assert rows["/part/cloud"] == rounds >= 3 and "Points3D:colors" in columns["/part/cloud"]
+    assert all(1 <= rows.get(f"/part/surfaces/{s['id']}", 0) <= rounds and
                "Mesh3D:vertex_positions" in columns[f"/part/surfaces/{s['id']}"] for s in model["surfaces"])
