@@ -1,7 +1,8 @@
 """End-to-end scans on the simulated station, per library part: the station loop (default config:
 a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
-against a fixed 36-view sweep and against the loop with a target it re-scans for (0.001 mm), with the time per view split into motion, capture, registration
-and modelling, and the model scored against the sim's truth.
+against a fixed 36-view sweep and against the loop with a target it re-scans for (0.001 mm), with
+the time per view split into motion, capture, registration and modelling, and the model scored
+against the sim's truth.
 
 Prints per part and run: views, wall time, seconds per view (motion, camera, registration,
 modelling; processing = registration + modelling must stay under motion; wait: what the loop
