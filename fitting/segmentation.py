@@ -271,11 +271,11 @@ class _Segmenter:
                 break
         return kind, theta, support, eps
 
-    def drop_debris(self, found: list) -> list:
+    def drop_debris(self, found: list) -> list[int]:
         """Dissolve patches made of the edges of larger ones: a patch most of whose points lie
         within a larger surface's band, next to that surface's points, is the seam where
         blurred normals kept points out of their faces (a cone fitted into a box corner), not a
-        surface of its own."""
+        surface of its own. Returns the indices (into ``found``, in order) of the patches kept."""
         order = sorted(range(len(found)), key=lambda k: -len(found[k][2]))
         trees = {k: cKDTree(self.g.points[found[k][2]]) for k in order}
         keep = []
@@ -291,7 +291,7 @@ class _Segmenter:
                 keep.append(k)
             else:
                 self.free[found[k][2]] = True
-        return [found[k] for k in sorted(keep)]
+        return sorted(keep)
 
     def kill(self, seed):
         """A seed that found nothing: neither it nor its nearest neighbours are tried again."""
@@ -478,12 +478,14 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         found = seg.detect([], progress)
         found = seg.reclaim(found)
         found = seg.detect(found, progress)      # in the points the reclaiming freed
-        found = seg.drop_debris(found)
         origin = [None] * len(found)
     else:
         found, origin = seg.resume(*earlier)
         found = seg.detect(found, progress)      # new surfaces, in what the earlier ones leave
         origin += [None] * (len(found) - len(origin))
+    # the seams between faces are not surfaces (in a warm start too: new views add edge points)
+    kept = seg.drop_debris(found)
+    found, origin = [found[k] for k in kept], [origin[k] for k in kept]
     work_labels = np.full(len(work), -1)
     for k, (_, _, support, _) in enumerate(found):
         work_labels[support] = k
