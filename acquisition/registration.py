@@ -36,6 +36,12 @@ from .turntable_adjustment import (adjust_turntable, angle_error_inflation, corr
 __all__ = ["Registration", "register_views", "write_merged_ply"]
 
 
+# The median per-view angle std (deg) above which the views do not pin their angles: 0.04-0.4°
+# on the library's parts with 24-36 views (0.05° with 8 views of the chamfered block), 1.1° with
+# 8 views of the stepped block, where a re-scan view was then put 7.4° off.
+LOOSE_ANGLE_STD_DEG = 0.75
+
+
 @dataclass
 class Registration:
     """Per view: final camera → part pose, correction from the turntable model (deg, mm), the
@@ -57,6 +63,18 @@ class Registration:
     angle_error_inflation: float
     offsets_deg: list[float]
     voxels: "_Voxels"
+
+    def overlap_warning(self) -> str | None:
+        """A warning when the views pin their table angles too loosely to check them (median
+        angle std above LOOSE_ANGLE_STD_DEG: views too far apart for the part's shape), else
+        None."""
+        median = float(np.median(self.angle_std_deg)) if self.angle_std_deg else 0.0
+        if median <= LOOSE_ANGLE_STD_DEG:
+            return None
+        return (f"the views pin their table angles only to ±{median:.2f}° (1σ, median; "
+                f"{LOOSE_ANGLE_STD_DEG:g}° at most is usual): they overlap too little to check "
+                "the table, and a view may be put at a wrong angle and its surfaces doubled; "
+                "take more views in the first sweep ([scan] views: 24 or more)")
 
     def to_json(self) -> dict:
         return {"views": [{"view": v, "table_angle_deg": a, "camera_to_part": p.tolist(),

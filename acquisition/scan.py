@@ -166,6 +166,13 @@ class _Rounds:
         shown = set(self.views)
         registration = register_session(self.session, self.config, self.loaded, self.registration)
         _add(self.summary, "registration", time.perf_counter() - start)
+        warning = registration.overlap_warning()
+        if warning:
+            if "warnings" not in self.summary:      # said once, kept up to date in the summary
+                log.warning(warning)
+                if self.progress:
+                    tqdm.write("warning: " + warning)
+            self.summary["warnings"] = [warning]
         if self.live is not None:
             for index, angle, pose in zip(registration.views, registration.angles_deg,
                                           registration.poses):

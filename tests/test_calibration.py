@@ -66,3 +66,25 @@ def test_the_adjustment_jacobian_matches_central_differences(per_view):
     numeric = np.column_stack([(residuals(e) - residuals(-e)) / 2e-6
                                for e in np.eye(n_params) * 1e-6])
     np.testing.assert_allclose(jac, numeric, atol=1e-6 * np.abs(numeric).max())
+
+
+@pytest.mark.parametrize("part,flagged", [("stepped_block", True), ("chamfered_block", False)])
+def test_a_first_sweep_too_sparse_for_the_part_is_flagged(tmp_path, part, flagged):
+    """Eight views 45° apart pin the chamfered block's table angles to ~0.05°, and the stepped
+    block's (broad faces slide past each other) only to ~1°: too little to check the table. The
+    registration says so, naming the fix."""
+    from acquisition.calibrate_command import capture_sweep
+    from acquisition.calibration import calibrate
+    from acquisition.registration import LOOSE_ANGLE_STD_DEG, register_views
+
+    config = load_config(station_config(tmp_path, views=8))
+    records = capture_sweep(config, part, progress=False)
+    calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg)
+    registration = register_views(records, calibration, config.registration)
+    warning = registration.overlap_warning()
+    median = float(np.median(registration.angle_std_deg))
+    assert (median > LOOSE_ANGLE_STD_DEG) == flagged, median
+    assert (warning is not None) == flagged
+    if flagged:
+        assert f"±{median:.2f}°" in warning and "[scan] views" in warning
+
