@@ -36,9 +36,9 @@ from .turntable_adjustment import (adjust_turntable, angle_error_inflation, corr
 __all__ = ["Registration", "register_views", "write_merged_ply"]
 
 
-# The median per-view angle std (deg) above which the views do not pin their angles: 0.04-0.4°
-# on the library's parts with 24-36 views (0.05° with 8 views of the chamfered block), 1.1° with
-# 8 views of the stepped block, where a re-scan view was then put 7.4° off.
+# The median per-view angle std (deg) above which the views do not pin their angles: 0.04-0.39°
+# on the library's parts with 24-36 views, 0.05-0.61° with 8 views (the round ball-end shaft the
+# most), but 1.07° with 8 views of the stepped block, where a re-scan view was then put 7.4° off.
 LOOSE_ANGLE_STD_DEG = 0.75
 
 
