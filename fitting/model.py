@@ -24,14 +24,14 @@ from .constraints import ANGLE_VALUED, Constraint, make_constraint
 from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
 from .primitives import PRIMITIVES, Primitive, to_fields
-from .solver import Problem, SolveReport, solve_exact, solve_penalty
+from .solver import (MIN_SCALE_MM, Problem, SolveReport, objective_scale, solve_exact,
+                     solve_penalty)
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
 from .uncertainty import tangent_covariance
 
 __all__ = ["Model", "ConstraintRecord"]
 
 SOLVERS = {"slsqp": solve_exact, "penalty": solve_penalty}
-_MIN_SCALE = 1e-6  # mm: floor of the noise scale (exact synthetic data has none)
 
 
 @dataclass
@@ -172,7 +172,7 @@ class Model:
             return False
         s = self._surfaces[sid]
         r = np.abs(s.kind.distance(s.theta, s.points))
-        scale = max(1.4826 * np.median(r[s.inliers]), _MIN_SCALE)
+        scale = max(1.4826 * np.median(r[s.inliers]), MIN_SCALE_MM)
         inliers = r <= self.trim_sigma * scale
         if inliers.sum() < max(s.kind.dof + 1, 0.5 * len(r)):
             return False
@@ -225,13 +225,11 @@ class Model:
         index = {sid: i for i, sid in enumerate(sids)}
         surfaces = [self._surfaces[sid] for sid in sids]
         data = [s.data() for s in surfaces]
-        n_total = sum(d.n_points for d in data)
-        sq = sum(float(np.sum(d.rows(s.theta) ** 2)) for d, s in zip(data, surfaces))
-        scale2 = max(sq / n_total, _MIN_SCALE ** 2)
+        thetas = [s.theta for s in surfaces]
         length = max(np.sqrt(sum(s.sq_norm for s in surfaces) / sum(len(s.points) for s in surfaces)), 1.0)
         cons = [(r.constraint, tuple(index[sid] for sid in r.constraint.surfaces)) for r in records]
-        return Problem([s.kind for s in surfaces], [s.theta for s in surfaces], data, cons,
-                       length_scale=length, objective_scale=n_total * scale2)
+        return Problem([s.kind for s in surfaces], thetas, data, cons, length_scale=length,
+                       objective_scale=objective_scale(data, thetas))
 
     def solve(self) -> SolveReport:
         """Solve all surfaces with all relations (warm from the current parameters)."""

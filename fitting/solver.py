@@ -34,11 +34,20 @@ from .surface_data import SurfaceData
 __all__ = ["Problem", "SolveReport", "solve_penalty", "solve_exact", "TOLERANCE"]
 
 TOLERANCE = 1e-10        # |c_k| target: unitless for directions, mm for lengths
+MIN_SCALE_MM = 1e-6      # floor of the noise scale (exact synthetic data has none)
 CONFLICT_TOLERANCE = 1e-4  # scaled residual that a feasible set never keeps at λ = 1e8
 RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied by earlier ones
 CONVERGED_STEP = 1e-9    # tangent step (mm, rad) below which the KKT steps have converged
 WARM_STEPS = 25          # KKT steps tried before the penalty warm-up ...
 WARM_NEW = 3             # ... when at most this many relations are not yet met
+
+
+def objective_scale(data: list[SurfaceData], thetas: list[np.ndarray]) -> float:
+    """``N·s²``: the point count times the mean square distance at ``thetas`` (floored at
+    MIN_SCALE_MM², exact synthetic data having none), the objective's normalisation."""
+    n = sum(d.n_points for d in data)
+    sq = sum(float(np.sum(d.rows(t) ** 2)) for d, t in zip(data, thetas))
+    return n * max(sq / n, MIN_SCALE_MM ** 2)
 
 
 @dataclass
@@ -114,15 +123,14 @@ class Problem:
 
     def subproblem(self, surfaces: list[int], constraints: list[int]) -> "Problem":
         """The problem of some surfaces and the relations among them, at the same point; its
-        objective normalised by its own points' mean square (floor 1e-12 mm²)."""
+        objective normalised by its own points (:func:`objective_scale`)."""
         data = [self.data[i] for i in surfaces]
-        sq = sum(float(np.sum(d.rows(self.theta0[i]) ** 2)) for d, i in zip(data, surfaces))
-        n = sum(d.n_points for d in data)
+        thetas = [self.theta0[i] for i in surfaces]
         index = {i: j for j, i in enumerate(surfaces)}
         cons = [(self.constraints[k][0], tuple(index[i] for i in self.constraints[k][1]))
                 for k in constraints]
-        return Problem([self.kinds[i] for i in surfaces], [self.theta0[i] for i in surfaces], data,
-                       cons, self.length_scale, max(sq, n * 1e-12))
+        return Problem([self.kinds[i] for i in surfaces], thetas, data, cons, self.length_scale,
+                       objective_scale(data, thetas))
 
     def prepare_constraints(self) -> None:
         for c, idx in self.constraints:
