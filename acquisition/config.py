@@ -15,7 +15,7 @@ from .camera import CaptureSettings, StereoSettings
 from .errors import ConfigError
 
 __all__ = ["StationConfig", "TurntableConfig", "CameraConfig", "ScanConfig",
-           "RegistrationConfig", "load_config", "DEFAULT_CONFIG"]
+           "RegistrationConfig", "load_config", "write_config_variant", "DEFAULT_CONFIG"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
 
@@ -132,3 +132,16 @@ def load_config(path: str | Path | None = None) -> StationConfig:
     if config.scan.views < 3:
         raise ConfigError(f"{path}: scan.views must be at least 3")
     return StationConfig(**{**config.__dict__, "sim": sim_settings, "source": str(path)})
+
+
+def write_config_variant(path: str | Path, values: dict[str, object]) -> Path:
+    """The default config (config/sim.toml) with the keys in ``values`` set to them (each key
+    name once in the file, e.g. ``views``, ``target_std_mm``), written to ``path``: a station
+    variant for a test or a bench run. Returns ``path``."""
+    lines = []
+    for line in DEFAULT_CONFIG.read_text().splitlines():
+        key = line.split("=")[0].strip()
+        lines.append(f"{key} = {values[key]}" if key in values else line)
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path

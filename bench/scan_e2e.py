@@ -23,21 +23,11 @@ import sys
 import time
 from pathlib import Path
 
+from acquisition.config import write_config_variant
 from hardware_sim.evaluate import score_session, worst_dimension_errors
 from hardware_sim.parts import PART_LIBRARY
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _config(directory: Path, name: str, values: dict[str, str]) -> Path:
-    """config/sim.toml with some of its keys set otherwise, written to ``directory``."""
-    lines = []
-    for line in (REPO / "config" / "sim.toml").read_text().splitlines():
-        key = line.split("=")[0].strip()
-        lines.append(f"{key} = {values[key]}" if key in values else line)
-    path = directory / f"{name}.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _scan(config: Path | None, part: str, out: Path) -> tuple[dict, float]:
@@ -59,10 +49,10 @@ def main() -> None:
     base = Path(args.out)
     base.mkdir(parents=True, exist_ok=True)
     runs = (("loop", None),
-            ("fixed36", _config(base, "fixed36", {"views": "36", "max_views": "0"})),
+            ("fixed36", write_config_variant(base / "fixed36.toml", {"views": 36, "max_views": 0})),
             # a target the first sweep does not meet: every part is re-scanned to the budget,
             # and the model is grown beside the capture, view by view
-            ("rescan", _config(base, "rescan", {"target_std_mm": "0.001"})))
+            ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.001})))
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
           f"{'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | {'worst std':>9} {'found':>6} {'recall':>7} "
           f"{'dim mm':>7} {'dim °':>6}  stop")
