@@ -40,7 +40,7 @@ from .errors import FitError
 from .initial import estimate_normals, quick_fit
 from .model import Model
 from .primitives import PRIMITIVES
-from .type_selection import choose, fit_types
+from .type_selection import choose, fit_types, one_explains_both, simplest_close
 
 __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment",
            "surface_normals"]
@@ -62,6 +62,10 @@ class SegmentationSettings:
     seeds_per_round : seed points tried for each new surface.
     working_points : clouds larger than this are segmented on a subsample of this size.
     seed : the random stream of seeds (fixed: same cloud, same result).
+    max_spread_sigmas : a surface's own robust spread may reach this many σ. σ comes from
+        neighbourhoods of a few points, and correlated sensor noise is smoother than that: on
+        real Kinect-class, stereo and RealSense scans a flat face spreads 2.5-3× the local σ
+        (table 1.56 mm against 0.61 mm; a box face 5 mm against 1.6 mm).
     """
 
     noise_mm: float | None = None
@@ -72,6 +76,7 @@ class SegmentationSettings:
     seeds_per_round: int = 12
     working_points: int = 60_000
     seed: int = 0
+    max_spread_sigmas: float = 3.0
 
 
 @dataclass
@@ -197,13 +202,15 @@ class _Segmenter:
 
     def band(self, kind, theta, support) -> float:
         """The surface's own inlier band (mm): ``distance_sigmas`` × the robust spread of its
-        residuals, kept within [0.5, 1.5] × the cloud's σ (noise differs between surfaces: one
-        seen square-on by many views is measured better than one seen at a slant); None when
-        the spread exceeds 1.5σ (points that no surface of this type explains)."""
+        residuals, kept within [0.5, ``max_spread_sigmas``] × the cloud's σ (noise differs
+        between surfaces: one seen square-on by many views is measured better than one seen at
+        a slant); None when the spread exceeds that (points that no surface of this type
+        explains)."""
         spread = self.spread(kind, theta, support)
-        if spread > 1.5 * self.sigma:     # not a surface of the part: edge and corner debris
+        if spread > self.s.max_spread_sigmas * self.sigma:    # edge and corner debris
             return None
-        return self.s.distance_sigmas * float(np.clip(spread, 0.5 * self.sigma, 1.5 * self.sigma))
+        return self.s.distance_sigmas * float(np.clip(spread, 0.5 * self.sigma,
+                                                      self.s.max_spread_sigmas * self.sigma))
 
     def compatible(self, kind, theta, idx, eps=None) -> np.ndarray:
         """Boolean over ``idx``: within ``eps`` (default 3σ) of the surface, normal within the angle."""
@@ -334,8 +341,8 @@ class _Segmenter:
             # a type it degenerates to is within 10 % of its spread (then that simpler one)
             most = max(len(g[2]) for g in grown)
             close = {g[0]: g for g in grown if len(g[2]) >= 0.9 * most}
-            spreads = {kind: (self.spread(*g[:3]),) * 2 for kind, g in close.items()}
-            return self.retype(*close[choose(spreads)], seed=seed)
+            spreads = {kind: self.spread(*g[:3]) for kind, g in close.items()}
+            return self.retype(*close[simplest_close(spreads)], seed=seed)
         return "retry"
 
     def retype(self, kind, theta, support, eps, seed):
@@ -512,7 +519,8 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
 
 
 def _merge_patches(found, work_labels, graph, seg):
-    """Merge adjacent same-type patches that one surface fits as well as two (BIC)."""
+    """Merge adjacent same-type patches that one surface fits as well as two
+    (:func:`fitting.type_selection.one_explains_both`)."""
     merged = True
     while merged:
         merged = False
@@ -522,10 +530,10 @@ def _merge_patches(found, work_labels, graph, seg):
             kind = found[a][0]
             union = np.concatenate([found[a][2], found[b][2]])
             pts, nrm = graph.points[union], graph.normals[union]
-            joint = fit_types(pts, nrm, (kind,))
-            split = sum(fit_types(graph.points[found[k][2]], graph.normals[found[k][2]], (kind,))
-                        .get(kind, (np.inf,))[0] for k in (a, b))
-            if kind not in joint or joint[kind][0] > split:
+            joint = fit_types(pts, nrm, (kind,)).get(kind)
+            split = [fit_types(graph.points[found[k][2]], graph.normals[found[k][2]], (kind,)).get(kind)
+                     for k in (a, b)]
+            if joint is None or None in split or not one_explains_both(joint, *split):
                 continue
             model = Model(trim_sigma=3.0)
             model.add_surface("p", kind, pts, nrm)

@@ -1,27 +1,73 @@
-"""Choosing a patch's surface type by an information criterion on its geometric residuals.
+"""Choosing a patch's surface type by an information criterion that knows the noise is correlated.
 
 Every candidate type is fitted alone; the one with the lowest Bayesian information criterion
-``n·log(RSS/n) + k·log(n)`` wins, so a plane is not promoted to a huge-radius cylinder (two more
-parameters buy almost nothing) and a bore is not a plane (its residuals are far too large).
+``n_eff·log(RSS/n) + k·log(n_eff)`` wins, where ``n_eff = n / κ²`` is the number of independent
+samples the patch's residuals are worth (:mod:`fitting.noise_correlation`, measured on the
+residuals of the tightest candidate, which leaves only the noise). Counting every point as
+independent lets a flexible type (a near-flat cone, a huge sphere, a cylinder of a kilometre's
+radius) win on a plane's correlated ripple: real depth sensors bend a plane by more than their
+pixel noise over tens of millimetres. Two guards refuse more, never admit:
 
-Scanner noise is not independent from point to point (correlated disparity noise, depth
-quantisation), and BIC's ``k·log(n)`` undercharges a flexible type that bends to such structure:
-a near-flat cone or a huge sphere can win on a plane by BIC alone. So a type with more
-parameters is chosen only if it also lowers the RMS distance by at least ``min_gain`` (10 %)
-against each simpler type it degenerates to (a plane for all, a cylinder for a cone).
+* curvature within reach: a curved type whose radius of curvature at its points is more than
+  ``MAX_RADIUS_RATIO`` times the patch's footprint is a plane that bent to the noise;
+* a real gain: a type is chosen over a simpler one it degenerates to only if it lowers the RMS
+  distance enough. Against a cylinder (a cone's limit) by ``min_gain`` (10 %). Against a plane
+  (every curved type's limit) by a factor ``PLANE_GAIN``: on a real sensor a flat face keeps
+  smooth bends of a few times its remaining noise (sensor distortion, a cardboard face bulging
+  by 2-4 mm), and a curved fit removes them. Its RMS ratio to the plane measures the bend it
+  explains, the sagitta ``s ≈ √(rms_plane² − rms²) / 0.3`` over the patch (a parabolic bend
+  about its chord has an RMS of 0.3 s); at ``PLANE_GAIN`` = 3.2 the bend must be ten times the
+  remaining RMS. Measured on real scans: box and carton faces bend by 1-4.5× their remaining
+  RMS, the sides of cans and mugs by 30-40×; a bore on the simulated station by hundreds.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import FitError
 from .model import Model
+from .noise_correlation import effective_samples, patch_cell_mm, CELLS_ACROSS
 from .primitives import PRIMITIVES
 
-__all__ = ["select_type", "fit_types", "choose"]
+__all__ = ["TypeFit", "select_type", "fit_types", "choose", "simplest_close", "one_explains_both",
+           "KINDS"]
 
 KINDS = ("plane", "sphere", "cylinder", "cone")
+# A curved type whose radius of curvature is more than this many times the patch's footprint
+# bends less than a sensor's own distortion over it: a box face fitted as a cylinder of 0.9 m.
+MAX_RADIUS_RATIO = 3.0
+PLANE_GAIN = 3.2
+JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of their inliers
+# The simpler types each type tends to in a limit (infinite radius, half-angle to 90° or 0°).
+LIMITS = {"plane": (), "sphere": ("plane",), "cylinder": ("plane",), "cone": ("plane", "cylinder")}
+
+
+@dataclass
+class TypeFit:
+    """One type fitted alone to a patch: its residuals over its inliers (mm), the inlier points
+    (n, 3, mm), and its radius of curvature at the points (mm; inf for a plane)."""
+
+    kind: str
+    residuals: np.ndarray
+    points: np.ndarray
+    curvature_radius: float
+
+    @property
+    def n(self) -> int:
+        return len(self.residuals)
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.residuals ** 2)))
+
+    def bic(self, n_eff: float) -> float:
+        """``n_eff·log(mean r²) + dof·log(n_eff)``."""
+        msq = max(float(np.mean(self.residuals ** 2)), 1e-300)
+        return n_eff * np.log(msq) + PRIMITIVES[self.kind].dof * np.log(max(n_eff, 1.0))
+
 
 
 def select_type(points: np.ndarray, normals: np.ndarray | None = None,
@@ -30,9 +76,23 @@ def select_type(points: np.ndarray, normals: np.ndarray | None = None,
     return choose(fit_types(points, normals, candidates), min_gain)
 
 
+def _curvature_radius(model: Model, kind: str, points: np.ndarray) -> float:
+    """Radius of curvature (mm) of the fitted surface at its points: the radius for a sphere or
+    cylinder, the mean radial distance over cos(half-angle) for a cone."""
+    surface = model.surface("patch")
+    if kind == "plane":
+        return np.inf
+    if kind in ("sphere", "cylinder"):
+        return float(surface.radius)
+    axis = np.asarray(surface.axis_direction)
+    w = points - np.asarray(surface.apex)
+    radial = np.linalg.norm(w - np.outer(w @ axis, axis), axis=1)
+    return float(np.mean(radial) / max(np.cos(surface.half_angle), 1e-12))
+
+
 def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
-              candidates: tuple[str, ...] = KINDS) -> dict[str, tuple[float, float]]:
-    """(BIC, RMS mm) of each type in ``candidates`` that can be fitted to ``points`` alone."""
+              candidates: tuple[str, ...] = KINDS) -> dict[str, TypeFit]:
+    """Each type in ``candidates`` that can be fitted to ``points`` (n, 3, mm) alone."""
     out = {}
     for kind in candidates:
         model = Model()
@@ -40,23 +100,49 @@ def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
             model.add_surface("patch", kind, points, normals)
         except FitError:
             continue
-        r = model.residuals("patch")[model.inliers("patch")]
-        n = len(r)
-        rss = max(float(r @ r), 1e-300)
-        out[kind] = (n * np.log(rss / n) + PRIMITIVES[kind].dof * np.log(n), float(np.sqrt(rss / n)))
+        keep = model.inliers("patch")
+        inliers = points[keep]
+        out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers,
+                            _curvature_radius(model, kind, inliers))
     return out
 
 
-# The simpler types each type tends to in a limit (infinite radius, half-angle to 90° or 0°).
-LIMITS = {"plane": (), "sphere": ("plane",), "cylinder": ("plane",), "cone": ("plane", "cylinder")}
+def simplest_close(rms: dict[str, float], min_gain: float = 0.1) -> str:
+    """The type of the smallest RMS in ``rms`` (mm per type), unless a type it degenerates to
+    (:data:`LIMITS`) is within ``min_gain`` of it (a plane: within ``PLANE_GAIN`` times): then
+    the simplest such type."""
+    best = min(rms, key=rms.get)
+    simpler = [k for k in rms if k in LIMITS[best]
+               and rms[k] <= (PLANE_GAIN if k == "plane" else 1 + min_gain) * rms[best]]
+    return min(simpler, key=lambda k: (PRIMITIVES[k].dof, rms[k])) if simpler else best
 
 
-def choose(fits: dict[str, tuple[float, float]], min_gain: float = 0.1) -> str:
-    """The lowest-BIC type, unless a type it degenerates to (:data:`LIMITS`) is within
-    ``min_gain`` of its RMS (then the simplest such type)."""
+def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
+    """The type of the lowest BIC at the patch's effective number of samples, among the types
+    whose curvature is within reach, unless a type it degenerates to is within ``min_gain`` of
+    its RMS (then the simplest such type). See the module docstring."""
     if not fits:
         raise FitError("no surface type fits these points")
-    best = min(fits, key=lambda k: fits[k][0])
-    simpler = [k for k in fits if k in LIMITS[best]
-               and fits[k][1] <= (1 + min_gain) * fits[best][1]]
-    return min(simpler, key=lambda k: (PRIMITIVES[k].dof, fits[k][0])) if simpler else best
+    tightest = min(fits.values(), key=lambda f: f.rms)
+    n_eff = effective_samples(tightest.points, tightest.residuals)
+    footprint = patch_cell_mm(tightest.points) * CELLS_ACROSS
+    within = {k: f for k, f in fits.items() if f.curvature_radius <= MAX_RADIUS_RATIO * footprint}
+    if not within:
+        within = {k: f for k, f in fits.items() if k == "plane"} or fits
+    best = min(within, key=lambda k: within[k].bic(n_eff))
+    return simplest_close({k: f.rms for k, f in within.items() if k == best or k in LIMITS[best]},
+                          min_gain)
+
+
+def one_explains_both(joint: TypeFit, a: TypeFit, b: TypeFit) -> bool:
+    """Whether one surface (``joint``, fitted to the union of two patches) explains them as well
+    as two (``a``, ``b``, the same type): it keeps nearly all of their inliers (a robust fit
+    that trims one patch away explains only the other) and its BIC is no higher, both counted at
+    the effective samples of the two separate fits (the tighter model leaves only the noise)."""
+    if joint.n < JOINT_INLIERS * (a.n + b.n):
+        return False
+    residuals = np.concatenate([a.residuals, b.residuals])
+    n_eff = (effective_samples(a.points, a.residuals) + effective_samples(b.points, b.residuals))
+    split = TypeFit(a.kind, residuals, np.vstack([a.points, b.points]), np.inf)
+    dof = PRIMITIVES[a.kind].dof
+    return joint.bic(n_eff) <= split.bic(n_eff) + dof * np.log(max(n_eff, 1.0))
