@@ -56,7 +56,10 @@ class SegmentationSettings:
 
     noise_mm : σ of the points about their surfaces; None estimates it from the cloud.
     distance_sigmas : a point belongs to a surface within this many σ.
-    max_normal_deg : ... and with its normal within this angle of the surface's.
+    max_normal_deg : ... and with its normal within this angle of the surface's, or within
+        ``normal_sigmas`` times the cloud's typical normal error where that is larger (normals
+        from a few neighbours stray 8° on the simulated station and a Kinect-class table, 13°
+        on a RealSense box face at 2 m, whose depth is terraced by quantisation).
     min_points : smallest patch kept (on the working subsample).
     neighbours : k of the k-nearest-neighbour graph.
     seeds_per_round : seed points tried for each new surface.
@@ -71,6 +74,7 @@ class SegmentationSettings:
     noise_mm: float | None = None
     distance_sigmas: float = 3.0
     max_normal_deg: float = 25.0
+    normal_sigmas: float = 3.0
     min_points: int = 150
     neighbours: int = 10
     seeds_per_round: int = 12
@@ -172,21 +176,50 @@ class _Graph:
         return idx[np.isin(comp, seed_comps)]
 
 
-def _estimate_noise(points, tree, k=16) -> tuple[float, float]:
-    """σ (mm) from the smallest PCA eigenvalue of each point's neighbourhood, and the surface
-    variation λ₀/(λ₀+λ₁+λ₂) (0 on a surface, 1/3 for a volume of noise); medians."""
+def _estimate_noise(points, tree, k=16, surface_k=400, samples=300) -> tuple[float, float]:
+    """σ (mm) of the points about their surfaces, and the surface variation λ₀/(λ₀+λ₁+λ₂)
+    (0 on a surface, 1/3 for a volume of noise; median over neighbourhoods of ``k``).
+
+    σ is the larger of two estimates: the median smallest PCA eigenvalue of neighbourhoods of
+    ``k`` points, and the robust spread (1.4826·MAD) about a plane through ``surface_k``
+    points, at the lower quartile of sample neighbourhoods (the flat ones: curvature and edges
+    only raise it). The first is the noise of independent points; the second takes in noise
+    correlated over more than a few points, as real depth sensors have (a RealSense box face
+    at 2 m: 1.6 mm from 16 points, 4.1 mm from 400, and the face spreads 5 mm about its plane;
+    on the simulated station the two agree to 10 %)."""
     sample = points[:: max(1, len(points) // 5000)]
     _, idx = tree.query(sample, k=k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
     lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)
     variation = lam[:, 0] / np.maximum(lam.sum(axis=1), 1e-300)
-    return float(np.sqrt(np.median(lam[:, 0]) * k / (k - 3))), float(np.median(variation))
+    local = float(np.sqrt(np.median(lam[:, 0]) * k / (k - 3)))
+    seeds = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
+    _, idx = tree.query(points[seeds], k=min(surface_k, len(points)))
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    r = np.einsum("nki,ni->nk", nb, normal)
+    spread = 1.4826 * np.median(np.abs(r - np.median(r, axis=1, keepdims=True)), axis=1)
+    return max(local, float(np.percentile(spread, 25))), float(np.median(variation))
+
+
+def _normal_noise_deg(graph: _Graph, samples: int = 300, k: int = 64) -> float:
+    """How far (deg) the points' normals typically stray from their surface: the median over
+    sample points of the median angle between the normals of a point's ``k`` neighbours and the
+    plane through them."""
+    rng = np.random.default_rng(0)
+    seeds = rng.choice(len(graph.points), min(samples, len(graph.points)), replace=False)
+    _, idx = graph.tree.query(graph.points[seeds], k=min(k, len(graph.points)))
+    nb = graph.points[idx] - graph.points[idx].mean(axis=1, keepdims=True)
+    plane = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    cos = np.abs(np.einsum("nkj,nj->nk", graph.normals[idx], plane))
+    return float(np.median(np.median(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), axis=1)))
 
 
 class _Segmenter:
     def __init__(self, graph: _Graph, settings: SegmentationSettings, sigma: float):
         self.g, self.s, self.sigma = graph, settings, sigma
-        self.cos_max = np.cos(np.radians(settings.max_normal_deg))
+        self.normal_deg = max(settings.max_normal_deg, settings.normal_sigmas * _normal_noise_deg(graph))
+        self.cos_max = np.cos(np.radians(self.normal_deg))
         self.rng = np.random.default_rng(settings.seed)
         self.free = np.ones(len(graph.points), bool)
         self.dead_seed = np.zeros(len(graph.points), bool)
@@ -342,20 +375,30 @@ class _Segmenter:
             most = max(len(g[2]) for g in grown)
             close = {g[0]: g for g in grown if len(g[2]) >= 0.9 * most}
             spreads = {kind: self.spread(*g[:3]) for kind, g in close.items()}
-            return self.retype(*close[simplest_close(spreads)], seed=seed)
+            typed = self.retype(*close[simplest_close(spreads)], seed=seed)
+            if typed is None:
+                self.kill(seed)
+                continue
+            return typed
         return "retry"
 
     def retype(self, kind, theta, support, eps, seed):
-        """Choose the type by BIC on the support; regrow with the winner if it changed."""
+        """Choose the type on the support (:func:`fitting.type_selection.choose`); regrow with
+        the winner if it changed. The winner stands even where it holds fewer points (a cone
+        bent over a box's corner holds more than the face's plane): the points it leaves go
+        back to the free ones. None when the winner cannot be grown into a surface there (the
+        support was more than one surface: other seeds will find them)."""
         pts, nrm = self.g.points[support], self.g.normals[support]
         fits = fit_types(pts, nrm)
         best = choose(fits) if fits else kind
-        theta_best = self.local_fit(best, support) if best != kind else None
-        if theta_best is not None:
-            refined = self.refine(best, theta_best, support, np.array([seed]))
-            if refined is not None and len(refined[2]) >= 0.9 * len(support):
-                kind, theta, support, eps = refined
-        return kind, theta, support, eps
+        if best == kind:
+            return kind, theta, support, eps
+        theta_best = self.local_fit(best, support)
+        refined = None if theta_best is None else self.refine(best, theta_best, support,
+                                                               np.array([seed]))
+        if refined is None or len(refined[2]) < self.s.min_points:
+            return None
+        return refined
 
     def accept(self, kind, theta, support, eps):
         self.free[support] = False

@@ -126,9 +126,8 @@ def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
     tightest = min(fits.values(), key=lambda f: f.rms)
     n_eff = effective_samples(tightest.points, tightest.residuals)
     footprint = patch_cell_mm(tightest.points) * CELLS_ACROSS
-    within = {k: f for k, f in fits.items() if f.curvature_radius <= MAX_RADIUS_RATIO * footprint}
-    if not within:
-        within = {k: f for k, f in fits.items() if k == "plane"} or fits
+    within = {k: f for k, f in fits.items()
+              if k == "plane" or f.curvature_radius <= MAX_RADIUS_RATIO * footprint} or fits
     best = min(within, key=lambda k: within[k].bic(n_eff))
     return simplest_close({k: f.rms for k, f in within.items() if k == best or k in LIMITS[best]},
                           min_gain)

@@ -26,6 +26,7 @@ from scipy.ndimage import gaussian_filter
 from .world import World
 
 __all__ = ["DepthPhysics", "CameraFaults", "SimDepthCamera", "oak_d_calibration", "render_depth",
+           "disparity_error",
            "REFERENCE_SOCKET", "RIGHT_SOCKET"]
 
 REFERENCE_SOCKET = dai.CameraBoardSocket.CAM_B   # left mono: the rectified reference camera
@@ -41,10 +42,24 @@ class DepthPhysics:
     focal_px_800p : focal length at 1280×800; OAK-D's OV9282 with 71.9° HFOV gives ≈ 880 px.
     baseline_mm : OAK-D stereo baseline, 7.5 cm.
     subpixel_bits : StereoDepth subpixel fractional bits, 3 by default (3–5 available).
-    disparity_noise_px : σ of the disparity error of block matching; 0.05–0.4 px reported, 0.1
-        typical on textured surfaces at subpixel precision.
-    noise_correlation_px : σ (px) of the Gaussian that correlates neighbouring errors (block
-        matching compares 7×7 windows, so neighbours share most of their error).
+    disparity_noise_px : σ of the disparity error of block matching, all its parts together;
+        0.05–0.4 px reported, 0.1 typical on textured surfaces at subpixel precision (a textured
+        stereo table scan, PCL's ``table_scene_mug_stereo_textured``, measures 0.08 px).
+    noise_correlation_px : σ (px) of the Gaussian that correlates neighbouring errors of the
+        fine part (the matching window: neighbours share most of their error).
+    long_range_px, long_range_share : a second, smooth part of the error (σ of its Gaussian,
+        px; its share of the variance): rectification and calibration residue that bends a
+        whole plane. With the fine part's 3 px, these reproduce what
+        :mod:`acquisition.depth_noise` measures on the textured stereo scan: autocorrelation
+        0.94, 0.80, 0.60, 0.38, 0.25, 0.20 at 1, 3, 5, 8, 20, 40 px (sim: 0.91, 0.75, 0.58,
+        0.38, 0.26, 0.21), correlation length 8.2 px (8.5), 38 % of the variance above a
+        15 px moving average (38 %). Kinect-class scans (mOSD tables) keep more: 0.3-0.5 at
+        20-40 px.
+    static_share : the share of the fine part that is the same in every frame of a static
+        scene (the texture decides the matching error, not the sensor's noise); the long-range
+        part is static too. Averaging frames of one view removes only the rest. Single frames
+        cannot measure it: 0.5 is an assumption, to be measured with a real OAK-D on a still
+        scene (σ of the mean of N frames against N).
     extended_disparity : search 190 px of disparity instead of 95: halves the minimum depth.
     grazing_start_deg, grazing_limit_deg : matches start to fail at this incidence angle and all
         fail beyond the limit (foreshortened texture).
@@ -59,7 +74,10 @@ class DepthPhysics:
     baseline_mm: float = 75.0
     subpixel_bits: int = 3
     disparity_noise_px: float = 0.1
-    noise_correlation_px: float = 1.5
+    noise_correlation_px: float = 3.0
+    long_range_px: float = 40.0
+    long_range_share: float = 0.35
+    static_share: float = 0.5
     extended_disparity: bool = True
     grazing_start_deg: float = 70.0
     grazing_limit_deg: float = 82.0
@@ -153,7 +171,9 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
     """One depth image (h, w) uint16 in millimetres, 0 where invalid, of ``world`` at the given
     physical table angle, seen by the reference camera with intrinsics ``k``.
 
-    ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm)."""
+    ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm).
+    The static part of the error (:func:`disparity_error`) is drawn from ``world.seed`` and the
+    angle, so frames of one view share it."""
     w, h = physics.size
     scene = _scene(world.scene_in_camera(table_angle_deg))
     rays = _rays(k, (w, h))
@@ -180,14 +200,40 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
         return np.round(z).astype(np.uint16)
     fb = physics.focal_px() * physics.baseline_mm
     disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
-    noise = gaussian_filter(rng.standard_normal((h, w)), physics.noise_correlation_px)
-    noise *= physics.disparity_noise_px / max(noise.std(), 1e-12)
+    noise = disparity_error(physics, (h, w), rng, _view_rng(world, table_angle_deg))
     steps = 2 ** physics.subpixel_bits
     disparity = np.round((disparity + noise) * steps) / steps
     valid &= (disparity > 0) & (disparity <= physics.max_disparity_px)
     depth = np.where(valid, fb / np.where(valid, disparity, 1.0), 0.0)
     depth = _flying_pixels(depth, valid, physics, rng)
     return np.clip(np.round(depth), 0, 65535).astype(np.uint16)
+
+
+def _view_rng(world: World, table_angle_deg: float) -> np.random.Generator:
+    """The random stream of a view's static error: the same for every frame at one table angle
+    (to 0.001°) on one bench."""
+    return np.random.default_rng([world.seed, int(round(table_angle_deg * 1000)) % 2 ** 32])
+
+
+def _unit_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> np.ndarray:
+    """Gaussian-correlated noise of zero mean and unit variance over the frame (a mean offset
+    of the whole frame would be a depth-scale error, which this model leaves out)."""
+    field = gaussian_filter(rng.standard_normal(shape), sigma_px)
+    field -= field.mean()
+    return field / max(field.std(), 1e-12)
+
+
+def disparity_error(physics: DepthPhysics, shape: tuple[int, int], rng: np.random.Generator,
+                    static_rng: np.random.Generator) -> np.ndarray:
+    """One frame's disparity error (px, shape h × w): a fine part correlated over the matching
+    window, partly static (``static_rng``: the view's own stream) and partly new each frame
+    (``rng``), and a static long-range part; σ ``disparity_noise_px`` in all."""
+    long_share, static = physics.long_range_share, physics.static_share
+    fine = physics.noise_correlation_px
+    total = (np.sqrt(long_share) * _unit_field(static_rng, shape, physics.long_range_px)
+             + np.sqrt((1 - long_share) * static) * _unit_field(static_rng, shape, fine)
+             + np.sqrt((1 - long_share) * (1 - static)) * _unit_field(rng, shape, fine))
+    return total * physics.disparity_noise_px / max(total.std(), 1e-12)
 
 
 def _flying_pixels(depth: np.ndarray, valid: np.ndarray, physics: DepthPhysics,

@@ -71,28 +71,32 @@ def match_segments(predicted: np.ndarray, predicted_kinds: list[str], truth: np.
     A truth surface with at least ``min_points`` points is *found* by the patch holding most of
     its points when that patch also draws most of its own points from it; *typed right* if the
     patch's type is the designed one. Patches found for no surface are *spurious*. Returns counts,
-    the lists behind them and the mapping truth id → patch index."""
+    the lists behind them and the mapping truth id → patch index (smaller surfaces too, matched
+    the same way but not scored: relations on them are scored like the others)."""
     ids = [s["id"] for s in part.surfaces]
     found, missed, wrong_type, mapping = [], [], [], {}
     used = set()
     for k, sid in enumerate(ids):
         members = truth == k
-        if members.sum() < min_points:
-            continue
+        scored = members.sum() >= min_points
         pred = predicted[members]
         pred = pred[pred >= 0]
         if len(pred) == 0:
-            missed.append(sid)
+            if scored:
+                missed.append(sid)
             continue
         values, counts = np.unique(pred, return_counts=True)
         best = int(values[np.argmax(counts)])
         overlap = counts.max()
         purity = overlap / max(int((predicted == best).sum()), 1)
         if overlap < 0.5 * members.sum() or purity < 0.5 or best in used:
-            missed.append(sid)
+            if scored:
+                missed.append(sid)
             continue
         used.add(best)
         mapping[sid] = best
+        if not scored:
+            continue
         found.append(sid)
         if predicted_kinds[best] != part.surfaces[k]["type"]:
             wrong_type.append(f"{sid}: {predicted_kinds[best]} for {part.surfaces[k]['type']}")

@@ -18,12 +18,17 @@ def test_a_table_turning_short_is_measured_and_its_scale_used(tmp_path):
     cal = run_calibration(config, "l_bracket")
     # every error bar is the adjustment's covariance times the measured angle scatter (≥ 1)
     assert cal.error_inflation >= 1.0
-    assert abs(cal.angle_scale - 0.99) < 3.5 * cal.scale_std and cal.scale_std < 5e-4
+    # measured within its error, and that error resolves the 1 % shortfall ten times over
+    assert abs(cal.angle_scale - 0.99) < 3.5 * cal.scale_std and cal.scale_std < 0.01 / 10
     assert cal.angle_scale == cal.angle_scale_measured
     sim = load_config(config).sim
     true_axis = np.linalg.inv(World(load_part("l_bracket"), sim.world, seed=sim.seed).camera_to_table)[:3, 2]
     error_deg = np.degrees(np.arccos(min(1.0, np.asarray(cal.axis_direction_camera) @ true_axis)))
-    assert error_deg < 3.5 * cal.axis_std_deg and cal.axis_std_deg < 0.05
+    # the axis within its error; that error, over the part's 30 mm radius, moves a point by
+    # less than 0.13 mm (one view's depth noise at the station's distance: 0.25 mm). The
+    # simulated views carry a static error bent over ~40 px, as real stereo depth does, so
+    # the axis is known to ~0.15°, not to the 0.02° that independent noise would allow
+    assert error_deg < 3.5 * cal.axis_std_deg and cal.axis_std_deg < np.degrees(0.13 / 30.0)
 
 
 @pytest.mark.parametrize("per_view", [False, True])

@@ -18,7 +18,10 @@ K = np.array(oak_d_calibration(PHYSICS).getCameraIntrinsics(REFERENCE_SOCKET, 64
 
 
 class Scene:
-    """A stand-in world: fixed triangle meshes given directly in the camera frame."""
+    """A stand-in world: fixed triangle meshes given directly in the camera frame (``seed``
+    draws each view's static error, as a :class:`hardware_sim.world.World`'s does)."""
+
+    seed = 0
 
     def __init__(self, *meshes):
         self.meshes = list(meshes)
