@@ -14,10 +14,13 @@ Each candidate is tested at the current constrained solution with the fitted cov
 ``χ² = cᵀ (κ² C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
 station's systematic accuracy floor (calibration, registration) that no amount of points averages
 away — for a direction, the larger of the angular floor and the length floor over the surface's
-half-extent, per surface involved — and κ² inflates Σ for noise that is not independent from point to point (a stereo camera's
-disparity noise is correlated over pixels; Σ assumes independence): κ² is measured on the
-residuals themselves as ``Σ_g n_g·r̄_g² / Σ r²`` over cells of ``correlation_cell_mm`` (1 for
-independent noise, the effective number of points per independent sample otherwise). The
+half-extent, per surface involved — and κ² inflates Σ for noise that is not independent from
+point to point (a stereo camera's disparity noise is correlated over pixels, a depth sensor bends
+whole planes; Σ assumes independence): each surface's κ² (:mod:`fitting.noise_correlation`, the
+variance inflation of its residuals' sums over cells of ``correlation_cell_mm``, by default a
+quarter of the surface's footprint) scales the variance of its own parameters, and the fit's
+rise on enforcing a relation is counted in independent samples (divided by the touched
+surfaces' mean κ²). The
 deviation must also be within the practical tolerance, unless the data cannot resolve that
 tolerance but do rule out the nearest other round value (a poorly seen surface keeps the relation
 the designer most probably meant, and the record says so). A candidate that already holds to
@@ -41,6 +44,7 @@ from scipy.stats import chi2
 from .constraints import ANGLE_VALUED, CONSTRAINT_TYPES, Constraint
 from .errors import FitError
 from .model import Model
+from .noise_correlation import correlation_inflation, patch_cell_mm
 
 __all__ = ["DiscoverySettings", "Decision", "discover", "STAGES"]
 
@@ -69,7 +73,9 @@ class DiscoverySettings:
         defaults are what the simulated OAK-D station shows: surfaces fitted to truth-labelled
         points of its clouds sit up to 0.07 mm off where the depth noise would allow 0.01 (a Ø8
         bore seen over 8 mm of its length comes out tilted by up to 1°).
-    correlation_cell_mm : cell size over which noise correlation is measured (κ²).
+    correlation_cell_mm : cell size over which noise correlation is measured (κ²); None: a
+        quarter of each surface's footprint (residual correlation on real scans reaches across
+        25-50 mm; a fixed 2 mm cell holds one or two points of a RealSense or Kinect cloud).
     confidence : of the χ² tests.
     min_points : surfaces with fewer inliers take part in no candidate.
     """
@@ -86,7 +92,7 @@ class DiscoverySettings:
     length_floor_mm: float = 0.08
     confidence: float = 0.999
     min_points: int = 300
-    correlation_cell_mm: float = 2.0
+    correlation_cell_mm: float | None = None
 
 
 @dataclass
@@ -157,24 +163,21 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
 
 @dataclass
 class _Settings(DiscoverySettings):
-    inflation: float = 1.0
+    inflation: dict = field(default_factory=dict)
     extents: dict = field(default_factory=dict)
 
 
 def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
-    """The settings with κ², measured on the residuals (see the module docstring)."""
-    num = den = 0.0
+    """The settings with each surface's κ², measured on its residuals (see the module
+    docstring)."""
+    inflation = {}
     for sid in sids:
         keep = model.inliers(sid)
-        r = model.residuals(sid)[keep]
-        cells = np.floor(model.points(sid)[keep] / s.correlation_cell_mm).astype(np.int64)
-        _, group, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-        sums = np.bincount(group.ravel(), weights=r)
-        num += float(np.sum(sums ** 2 / counts))
-        den += float(r @ r)
-    kappa2 = max(num / den, 1.0) if den > 0 else 1.0
+        points = model.points(sid)[keep]
+        cell = s.correlation_cell_mm or patch_cell_mm(points)
+        inflation[sid] = correlation_inflation(points, model.residuals(sid)[keep], cell)
     return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
-                     inflation=kappa2, extents={sid: _half_extent(model, sid) for sid in sids})
+                     inflation=inflation, extents={sid: _half_extent(model, sid) for sid in sids})
 
 
 def _half_extent(model: Model, sid: str) -> float:
@@ -261,7 +264,7 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     if not accepted:
         return _decision(constraint, False, reason, test, stage)
     try:
-        (record,), increase = _enforce(model, [constraint])
+        (record,), increase = _enforce(model, [constraint], s)
     except FitError as error:
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
@@ -291,7 +294,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
         return decisions
     allowed = sum(_allowed_increase(t, s) for _, t, _ in admitted)
     try:
-        records, increase = _enforce(model, [c for c, _, _ in admitted])
+        records, increase = _enforce(model, [c for c, _, _ in admitted], s)
     except FitError:
         return decisions
     if increase > allowed:
@@ -315,16 +318,20 @@ def _z(confidence: float) -> float:
     return float(np.sqrt(chi2.ppf(confidence, 1)))
 
 
-def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
+def _enforce(model: Model, constraints: list[Constraint], s: "_Settings") -> tuple[list, float]:
     """Enforce ``constraints`` as discovered relations, in one solve; returns their records and
-    how much the fit rose (RSS / σ²) over each surface's inliers before (the solve re-trims, and
-    a sum over other points would not compare). Raises FitError if they cannot be enforced."""
+    how much the fit rose, RSS / (κ²σ²) with κ² the mean of the surfaces they touch (correlated
+    residuals rise together: the rise in independent samples' worth), over each surface's
+    inliers before (the solve re-trims, and a sum over other points would not compare). Raises
+    FitError if they cannot be enforced."""
+    touched = {sid for c in constraints for sid in c.surfaces}
+    inflation = float(np.mean([s.inflation.get(sid, 1.0) for sid in touched]))
     sigma2 = model.noise_variance()
     points = {sid: model.inliers(sid).copy() for sid in model.surface_ids}
     before = _rss(model, points)
     records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                      for c in constraints])
-    return records, (_rss(model, points) - before) / max(sigma2, 1e-300)
+    return records, (_rss(model, points) - before) / max(inflation * sigma2, 1e-300)
 
 
 def _rss(model: Model, points: dict[str, np.ndarray]) -> float:
@@ -333,7 +340,7 @@ def _rss(model: Model, points: dict[str, np.ndarray]) -> float:
 
 
 def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
-    r, units, cov = model.constraint_test(constraint)
+    r, units, cov = model.constraint_test(constraint, s.inflation)
     angle = np.array([u == "angle" for u in units])
     extents = s.extents
     # a direction's systematic floor: the station's angular one, or its length floor over the
@@ -341,7 +348,7 @@ def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
     angle_floor2 = sum(max(np.radians(s.angle_floor_deg), s.length_floor_mm / extents.get(sid, np.inf)) ** 2
                        for sid in constraint.surfaces)
     floor = np.where(angle, angle_floor2, s.length_floor_mm ** 2)
-    cov = 0.5 * (cov + cov.T) * s.inflation
+    cov = 0.5 * (cov + cov.T)
     stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
     bare = max(float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r), 0.0)
     dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))

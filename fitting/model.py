@@ -308,12 +308,20 @@ class Model:
             self._covariance = result
         return result
 
-    def constraint_test(self, constraint: Constraint) -> tuple[np.ndarray, list[str], np.ndarray]:
+    def constraint_test(self, constraint: Constraint, inflation: dict[str, float] | None = None
+                        ) -> tuple[np.ndarray, list[str], np.ndarray]:
         """A relation not (yet) in the model, at the current solution: its residual rows
         (natural units: mm, or cosines/sines), their units, and their covariance (m, m) from the
-        parameters' covariance — what a χ² test of the relation needs."""
+        parameters' covariance — what a χ² test of the relation needs. ``inflation``: a variance
+        factor per surface (κ², for residuals correlated from point to point), applied to that
+        surface's parameters (their correlations with others kept)."""
         constraint = self._make(constraint)
         problem, cov = self.tangent_covariance()
+        if inflation:
+            scale = np.ones(problem.dof)
+            for i, sid in enumerate(self.surface_ids):
+                scale[problem.offsets[i]:problem.offsets[i + 1]] = np.sqrt(inflation.get(sid, 1.0))
+            cov = cov * np.outer(scale, scale)
         index = [self.surface_ids.index(sid) for sid in constraint.surfaces]
         kinds = [problem.kinds[i] for i in index]
         thetas = [problem.theta0[i] for i in index]
