@@ -70,6 +70,11 @@ class Primitive:
         raise NotImplementedError
 
     @classmethod
+    def normals(cls, theta: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Unit normals (n, 3) at (near-surface) ``points``: the gradient of ``distance``."""
+        raise NotImplementedError
+
+    @classmethod
     def jacobian(cls, theta: np.ndarray, points: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
@@ -133,6 +138,10 @@ class Plane(Primitive):
         return points @ theta[:3] - theta[3]
 
     @classmethod
+    def normals(cls, theta, points):
+        return np.broadcast_to(theta[:3], (len(points), 3))
+
+    @classmethod
     def jacobian(cls, theta, points):
         return np.column_stack([points, -np.ones(len(points))])
 
@@ -170,6 +179,11 @@ class Sphere(Primitive):
     @classmethod
     def distance(cls, theta, points):
         return np.linalg.norm(points - theta[:3], axis=1) - theta[3]
+
+    @classmethod
+    def normals(cls, theta, points):
+        w = points - theta[:3]
+        return w / np.maximum(np.linalg.norm(w, axis=1), _EPS)[:, None]
 
     @classmethod
     def jacobian(cls, theta, points):
@@ -229,6 +243,10 @@ class Cylinder(Primitive):
         return cls._radial(theta, points)[3] - theta[6]
 
     @classmethod
+    def normals(cls, theta, points):
+        return cls._radial(theta, points)[2]
+
+    @classmethod
     def jacobian(cls, theta, points):
         _, h, u, _ = cls._radial(theta, points)
         return np.column_stack([-h[:, None] * u, -u, -np.ones(len(points))])
@@ -282,6 +300,11 @@ class Cone(Primitive):
     def distance(cls, theta, points):
         _, h, _, rho = cls._parts(theta, points)
         return rho * np.cos(theta[6]) - h * np.sin(theta[6])
+
+    @classmethod
+    def normals(cls, theta, points):
+        u = cls._parts(theta, points)[2]
+        return np.cos(theta[6]) * u - np.sin(theta[6]) * theta[3:6]
 
     @classmethod
     def jacobian(cls, theta, points):

@@ -42,8 +42,7 @@ from .model import Model
 from .primitives import PRIMITIVES
 from .type_selection import choose, fit_types, one_explains_both, simplest_close
 
-__all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment",
-           "surface_normals"]
+__all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment"]
 
 _KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
@@ -134,15 +133,6 @@ class Segmentation:
 
     def patch(self, sid: str) -> Patch:
         return next(p for p in self.patches if p.id == sid)
-
-
-def surface_normals(kind: str, theta: np.ndarray, points: np.ndarray, h: float = 1e-4) -> np.ndarray:
-    """Unit normals (n, 3) of surface ``kind``/``theta`` at (near-surface) ``points``: the
-    gradient of the signed distance, by central differences."""
-    dist = PRIMITIVES[kind].distance
-    grad = np.column_stack([(dist(theta, points + h * e) - dist(theta, points - h * e)) / (2 * h)
-                            for e in np.eye(3)])
-    return grad / np.maximum(np.linalg.norm(grad, axis=1, keepdims=True), 1e-12)
 
 
 class _Graph:
@@ -251,7 +241,7 @@ class _Segmenter:
         eps = self.eps if eps is None else eps
         with np.errstate(invalid="ignore"):
             near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
-            nrm = surface_normals(kind, theta, pts)
+            nrm = PRIMITIVES[kind].normals(theta, pts)
             agree = np.abs(np.einsum("ij,ij->i", nrm, self.g.normals[idx])) >= self.cos_max
         return near & agree
 

@@ -88,3 +88,17 @@ def test_shifted_describes_the_same_surface():
         moved = kind.shifted(theta, origin)
         np.testing.assert_allclose(kind.distance(moved, points - origin),
                                    kind.distance(theta, points), atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["plane", "sphere", "cylinder", "cone"])
+def test_normals_are_the_gradient_of_the_distance(kind):
+    theta = {"plane": np.r_[np.array([0.2, -0.3, 0.93]) / np.linalg.norm([0.2, -0.3, 0.93]), 4.0],
+             "sphere": np.array([1.0, 2.0, -1.0, 7.0]),
+             "cylinder": PRIMITIVES["cylinder"].canonical(np.r_[np.array([0.1, 0.2, 0.97]) / np.linalg.norm([0.1, 0.2, 0.97]), 1.0, -2.0, 0.0, 5.0]),
+             "cone": np.r_[0.0, 1.0, -3.0, np.array([0.1, -0.2, 0.97]) / np.linalg.norm([0.1, -0.2, 0.97]), 0.5]}[kind]
+    points = np.random.default_rng(3).normal(size=(50, 3)) * 4 + [0, 0, 6]
+    h = 1e-6
+    numeric = np.column_stack([(PRIMITIVES[kind].distance(theta, points + h * e)
+                                - PRIMITIVES[kind].distance(theta, points - h * e)) / (2 * h)
+                               for e in np.eye(3)])
+    np.testing.assert_allclose(PRIMITIVES[kind].normals(theta, points), numeric, atol=1e-6)
