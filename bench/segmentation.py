@@ -81,7 +81,8 @@ def main() -> None:
         match = match_segments(seg.labels, [p.kind for p in seg.patches], cloud.labels, cloud.part)
         mapping = {t: f"S{k}" for t, k in match["mapping"].items()}
         surfaces = {sid: rec.model.surface(sid) for sid in rec.model.surface_ids}
-        scores = relation_scores(surfaces, rec.model.to_dict()["constraints"], cloud.part, mapping)
+        scores = relation_scores(surfaces, rec.model.to_dict()["constraints"], cloud.part, mapping,
+                                 small={t: f"S{k}" for t, k in match["small"].items()})
         dim_mm, dim_deg = worst_dimension_errors(scores["dimensions"])
         ceil_rms = ceiling(cloud)
         o3d_labels, o3d_kinds = open3d_planes(cloud.points, 3 * seg.noise_mm)

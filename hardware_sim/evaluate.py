@@ -71,10 +71,10 @@ def match_segments(predicted: np.ndarray, predicted_kinds: list[str], truth: np.
     A truth surface with at least ``min_points`` points is *found* by the patch holding most of
     its points when that patch also draws most of its own points from it; *typed right* if the
     patch's type is the designed one. Patches found for no surface are *spurious*. Returns counts,
-    the lists behind them and the mapping truth id → patch index (smaller surfaces too, matched
-    the same way but not scored: relations on them are scored like the others)."""
+    the lists behind them, the mapping truth id → patch index, and ``small``: the same for the
+    truth surfaces below ``min_points`` (matched alike, not scored)."""
     ids = [s["id"] for s in part.surfaces]
-    found, missed, wrong_type, mapping = [], [], [], {}
+    found, missed, wrong_type, mapping, small = [], [], [], {}, {}
     used = set()
     for k, sid in enumerate(ids):
         members = truth == k
@@ -94,16 +94,17 @@ def match_segments(predicted: np.ndarray, predicted_kinds: list[str], truth: np.
                 missed.append(sid)
             continue
         used.add(best)
-        mapping[sid] = best
         if not scored:
+            small[sid] = best
             continue
+        mapping[sid] = best
         found.append(sid)
         if predicted_kinds[best] != part.surfaces[k]["type"]:
             wrong_type.append(f"{sid}: {predicted_kinds[best]} for {part.surfaces[k]['type']}")
     spurious = [int(p) for p in range(len(predicted_kinds)) if p not in used
                 and not _belongs_to_small_truth(predicted == p, truth, ids, min_points)]
     return {"found": found, "missed": missed, "wrong_type": wrong_type, "spurious": spurious,
-            "mapping": mapping}
+            "mapping": mapping, "small": small}
 
 
 def _belongs_to_small_truth(patch: np.ndarray, truth: np.ndarray, ids, min_points) -> bool:
@@ -127,7 +128,8 @@ def relation_residual(rtype: str, surfaces, value, primitives: dict) -> float:
 
 
 def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Part,
-                    mapping: dict[str, str], tolerance: float = 1e-6) -> dict:
+                    mapping: dict[str, str], tolerance: float = 1e-6,
+                    small: dict[str, str] | None = None) -> dict:
     """Recall and precision of a model's relations against a part's designed ones.
 
     ``mapping``: truth surface id → model surface id (from :func:`match_segments`). A designed
@@ -136,9 +138,10 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
     relation with a value, the model's largest deviation from it (mm, or degrees). A discovered
     relation is *correct*
     when it holds on the true surfaces (it need not be on the designer's list: parallel faces of a
-    box that the list does not name are still parallel)."""
+    box that the list does not name are still parallel); ``small`` (truth id → model id of the
+    surfaces too small to score) lets relations on those be judged too."""
     truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
-    back = {m: t for t, m in mapping.items()}
+    back = {m: t for t, m in {**(small or {}), **mapping}.items()}
     recalled, missed, dimensions = [], [], []
     for r in part.relations:
         if not all(sid in mapping for sid in r["surfaces"]):
