@@ -24,6 +24,11 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--no-discover", action="store_true",
                      help="do not add relations found in the data (only the given ones)")
     fit.add_argument("--out", default="model.json", help="model file to write (default model.json)")
+    fit.add_argument("--labels-out", metavar="FILE.npy|FILE.ply",
+                     help="write which surface each point went to: .npy (one label per point of "
+                          "the file, -1 unassigned) or .ply (the points with a 'label' property)")
+    fit.add_argument("--report", metavar="FILE.html",
+                     help="write a report: surfaces coloured, deviation map, residuals, relations")
     fit.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the cloud file")
     fit.add_argument("--solver", choices=["slsqp", "penalty"], default="slsqp",
                      help="exact constrained solve (default) or the paper's penalty method")
@@ -72,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
             from .fit_command import run_fit
 
             result = run_fit(args.cloud, args.labels, args.constraints, args.out, args.units,
-                             args.solver, discover=not args.no_discover)
+                             args.solver, discover=not args.no_discover,
+                             labels_out=args.labels_out, report=args.report)
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")

@@ -11,18 +11,22 @@ import numpy as np
 from fitting import CONSTRAINT_TYPES, PRIMITIVES, FitError
 from fitting.constraints import ANGLE_VALUED
 
-__all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile"]
+__all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile",
+           "write_cloud_ply", "write_labels"]
 
 UNIT_SCALE = {"mm": 1.0, "m": 1000.0}
 
 
 @dataclass
 class Cloud:
-    """Points (n, 3, mm), optional normals (n, 3) and optional per-point labels (n,)."""
+    """Points (n, 3, mm), optional normals (n, 3) and optional per-point labels (n,);
+    ``kept`` (m,) marks which of the file's m points these are (the others had NaN
+    coordinates)."""
 
     points: np.ndarray
     normals: np.ndarray | None = None
     labels: np.ndarray | None = None
+    kept: np.ndarray | None = None
 
 
 def read_cloud(path: str | Path, units: str = "mm") -> Cloud:
@@ -48,7 +52,45 @@ def read_cloud(path: str | Path, units: str = "mm") -> Cloud:
     if not keep.any():
         raise FitError(f"{path}: every point has NaN or infinite coordinates")
     return Cloud(points[keep], None if normals is None else normals[keep],
-                 None if labels is None else labels[keep])
+                 None if labels is None else labels[keep], keep)
+
+
+def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
+                    labels: np.ndarray | None = None, views: np.ndarray | None = None) -> None:
+    """Binary PLY, written atomically: positions (mm), and where given normals, ``label``
+    (−1 unassigned) and ``view`` per point."""
+    import tempfile
+
+    import open3d as o3d
+
+    from .session import atomic_write
+
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
+    if normals is not None:
+        cloud.point.normals = o3d.core.Tensor(np.asarray(normals, np.float32))
+    for name, values in (("label", labels), ("view", views)):
+        if values is not None:
+            setattr(cloud.point, name, o3d.core.Tensor(np.asarray(values, np.int32)[:, None]))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp_path = Path(tmp) / "cloud.ply"
+        o3d.t.io.write_point_cloud(str(tmp_path), cloud)
+        atomic_write(Path(path), tmp_path.read_bytes())
+
+
+def write_labels(path: str | Path, cloud: Cloud, labels: np.ndarray) -> None:
+    """The segmentation of a cloud for a person to look at: ``.npy``, one integer per point of
+    the file (−1: unassigned, or a NaN point), in the file's order; or ``.ply``, the valid
+    points (mm) with their ``label``."""
+    path = Path(path)
+    if path.suffix.lower() == ".ply":
+        write_cloud_ply(path, cloud.points, cloud.normals, labels)
+        return
+    if path.suffix.lower() != ".npy":
+        raise FitError(f"--labels-out {path}: give a .npy (labels per point) or .ply (labelled cloud)")
+    full = np.full(len(cloud.kept), -1, np.int64)
+    full[cloud.kept] = labels
+    with open(path, "wb") as fh:
+        np.save(fh, full)
 
 
 def read_labels(path: str | Path, n_points: int) -> np.ndarray:

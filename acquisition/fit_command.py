@@ -10,7 +10,7 @@ from tqdm import tqdm
 
 from fitting.reconstruction import Reconstruction, reconstruct
 
-from .cloud_io import read_cloud, read_constraint_file, read_labels
+from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
 from .session import atomic_write
 
 __all__ = ["run_fit"]
@@ -18,11 +18,14 @@ __all__ = ["run_fit"]
 
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             units: str = "mm", solver: str = "slsqp", discover: bool = True,
-            progress: bool = True) -> dict:
+            progress: bool = True, labels_out: str | None = None,
+            report: str | None = None) -> dict:
     """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
     Labels come from ``labels`` (.npy), else from the PLY's ``label`` property when any point
-    carries one (≥ 0), else the cloud is segmented."""
+    carries one (≥ 0), else the cloud is segmented. ``labels_out``: where to write the label of
+    every point (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply);
+    ``report``: an HTML report of the fit (surfaces, deviation map, residuals, relations)."""
     data = read_cloud(cloud, units)
     if labels is not None:
         point_labels = read_labels(labels, len(data.points))
@@ -39,7 +42,16 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
                              solver=solver, progress=lambda stage: bar.set_postfix_str(stage))
     finally:
         bar.close()
-    return write_model(result, out)
+    model = write_model(result, out)
+    if labels_out:
+        write_labels(labels_out, data, result.labels)
+    if report:
+        from .report import write_report
+
+        write_report(report, model, data.points, result.labels, None, {},
+                     {"cloud": str(cloud), "points": len(data.points),
+                      "seconds": result.seconds})
+    return model
 
 
 def write_model(result: Reconstruction, out: str | Path) -> dict:

@@ -18,9 +18,7 @@
 
 from __future__ import annotations
 
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import open3d as o3d
@@ -29,7 +27,8 @@ from scipy.spatial.transform import Rotation
 from .calibration import TurntableCalibration
 from .clouds import clean_points, rz, to_o3d, transform
 from .config import RegistrationConfig
-from .session import ViewRecord, atomic_write
+from .cloud_io import write_cloud_ply
+from .session import ViewRecord
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, correction_threshold,
                                    view_cloud)
 
@@ -192,12 +191,5 @@ class _Voxels:
 def write_merged_ply(path, points: np.ndarray, normals: np.ndarray, view_index: np.ndarray,
                      labels: np.ndarray | None = None) -> None:
     """Binary PLY with positions, normals, ``label`` (−1 unassigned) and ``view`` per point."""
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
-    cloud.point.normals = o3d.core.Tensor(normals.astype(np.float32))
-    lab = np.full(len(points), -1, np.int32) if labels is None else labels.astype(np.int32)
-    cloud.point.label = o3d.core.Tensor(lab[:, None])
-    cloud.point.view = o3d.core.Tensor(view_index.astype(np.int32)[:, None])
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp_path = Path(tmp) / "merged.ply"
-        o3d.t.io.write_point_cloud(str(tmp_path), cloud)
-        atomic_write(Path(path), tmp_path.read_bytes())
+    write_cloud_ply(path, points, normals,
+                    np.full(len(points), -1) if labels is None else labels, view_index)

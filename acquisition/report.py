@@ -119,8 +119,10 @@ def _fmt(v) -> str:
 
 
 def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.ndarray,
-                 view_index: np.ndarray, angles: dict[int, float], summary: dict) -> Path:
-    """Write the report for a model (model.json dict) and its labelled merged cloud."""
+                 view_index: np.ndarray | None, angles: dict[int, float], summary: dict) -> Path:
+    """Write the report for a model (model.json dict) and its labelled cloud: a scan's merged
+    cloud, with the view of each point (``view_index``) and the views' table angles, or a
+    fitted cloud from elsewhere (``view_index`` None: no coverage section)."""
     ids = [s["id"] for s in model["surfaces"]]
     deviation = np.zeros(len(points))
     for i, s in enumerate(model["surfaces"]):
@@ -162,10 +164,11 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
         _table(["type", "surfaces", "value", "source", "residual", "test", "note"], relation_rows),
         f"<h2>Candidates rejected ({len(rejected)}; the closest {len(rejected_rows)} shown)</h2>",
         _table(["type", "surfaces", "value", "why not"], rejected_rows),
-        "<h2>Coverage</h2>",
-        f'<img alt="coverage per view" src="{_coverage_figure(view_index, labels, ids, angles)}">',
-        "<h2>Timings</h2>", _table(["stage", "time"], timing_rows),
     ]
+    if view_index is not None:
+        sections += ["<h2>Coverage</h2>", f'<img alt="coverage per view" '
+                     f'src="{_coverage_figure(view_index, labels, ids, angles)}">']
+    sections += ["<h2>Timings</h2>", _table(["stage", "time"], timing_rows)]
     style = ("body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;"
              "margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"
              "th{background:#eee}img{max-width:100%}")

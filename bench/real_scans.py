@@ -1,0 +1,299 @@
+"""Segmentation, type choice and relation discovery on real sensor scans, against what is known.
+
+Every cloud in DIR (default: the small set the tests ship, ``tests/data/real``) is fitted as
+``scan2model fit`` would (segmentation, a type per surface, discovery), and checked against what
+is known of it:
+
+* tabletop scenes with per-object labels (mOSD, ``learn*.pcd``: Kinect-class): the table plane
+  (fitted to the table's labelled points) found within 1° and 3 mm; each object separated from
+  it (share of its points not on the table's surface ≥ 0.95); in the box scenes every surface
+  on an object a plane; in the can scenes (learn33 and up) each object's sides a cylinder with
+  its axis orthogonal to the table (within 3°);
+* the stereo mug scene: the table (its largest RANSAC plane) within 1° and 3 mm, the mug's side a
+  cylinder orthogonal to it;
+* RealSense box crops (``caixa*.ply``) and the milk carton: their three largest faces planes,
+  their raw angles beside the enforced 90° relations.
+
+Beside them, in the same run: open3d's ``segment_plane`` loop (planes only: how many planes, the
+table), a RANSAC cylinder from ``pyransac3d`` on each can (radius, axis to the table), and the
+error structure of the real organized scans and of the simulated OAK-D by one estimator
+(:mod:`acquisition.depth_noise`). Seconds per stage and per 10⁵ points; the targets: every known
+face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10⁵ in ≤ 20 s.
+
+    python bench/real_scans.py [DIR] [--only NAME ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from acquisition.depth_noise import measure_depth_noise, organized_from_depth
+from fitting.reconstruction import reconstruct
+from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
+from hardware_sim.parts import load_part
+from hardware_sim.world import World, WorldSettings
+
+KINECT_FOCAL_PX, KINECT_BASELINE_MM = 575.0, 75.0
+SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
+
+
+def load(path: Path) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:
+    """Points (n, 3, mm; NaN kept for organized clouds), labels or None, image shape or None."""
+    pcd = o3d.t.io.read_point_cloud(str(path))
+    points = pcd.point.positions.numpy().astype(float) * 1000.0
+    labels = pcd.point.label.numpy().ravel().astype(int) if "label" in pcd.point else None
+    shape = (480, 640) if len(points) == 480 * 640 else None
+    return points, labels, shape
+
+
+def plane_angle_deg(n1, n2) -> float:
+    return float(np.degrees(np.arccos(np.clip(abs(np.dot(n1, n2)), 0.0, 1.0))))
+
+
+def reference_plane(points: np.ndarray) -> np.ndarray:
+    """Unit normal of a robust plane fit (4 robust σ trim, iterated)."""
+    keep = np.ones(len(points), bool)
+    for _ in range(4):
+        centre = points[keep].mean(axis=0)
+        normal = np.linalg.eigh(np.cov((points[keep] - centre).T))[1][:, 0]
+        r = (points - centre) @ normal
+        keep = np.abs(r) <= 4 * 1.4826 * np.median(np.abs(r[keep]))
+    return normal
+
+
+def table_surface(rec, normal, centre) -> tuple[str | None, float, float]:
+    """The model's plane through the reference table plane's centre (the nearest there, among
+    planes within 5° of it): id, angle (deg), offset at the table's centre (mm)."""
+    best = (None, 90.0, np.inf)
+    for sid in rec.model.surface_ids:
+        if rec.model.kind(sid) != "plane":
+            continue
+        s = rec.model.surface(sid)
+        angle = plane_angle_deg(s.normal, normal)
+        offset = abs(np.asarray(s.normal) @ centre - s.d)
+        if offset < best[2] and angle < 5.0:
+            best = (sid, angle, offset)
+    return best
+
+
+def _object_surfaces(rec, members: np.ndarray) -> list[str]:
+    """Surfaces that draw most of their points from ``members``."""
+    out = []
+    for sid in rec.model.surface_ids:
+        mine = rec.labels == int(sid[1:])
+        if mine.sum() and members[mine].mean() > 0.5:
+            out.append(sid)
+    return out
+
+
+def ransac_cylinder(points: np.ndarray, threshold_mm: float):
+    """pyransac3d's cylinder (the baseline): axis, radius, or None where it is not installed."""
+    try:
+        import pyransac3d
+    except ImportError:
+        return None
+    pick = points[np.random.default_rng(0).choice(len(points), min(len(points), 3000), replace=False)]
+    result = pyransac3d.Cylinder().fit(pick, thresh=threshold_mm, maxIteration=1000)
+    return np.asarray(result.axis, float), float(result.radius)
+
+
+def open3d_planes(points: np.ndarray, distance: float, min_points: int = 500) -> list:
+    """open3d's segment_plane (RANSAC) repeatedly on what is left: (normal, d, inliers)."""
+    rest = np.arange(len(points))
+    out = []
+    while len(rest) >= min_points and len(out) < 20:
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[rest]))
+        model, inliers = cloud.segment_plane(distance, 3, 1000)
+        if len(inliers) < min_points:
+            break
+        n = np.asarray(model[:3])
+        out.append((n / np.linalg.norm(n), -model[3] / np.linalg.norm(n), rest[inliers]))
+        rest = np.delete(rest, inliers)
+    return out
+
+
+def check(path: Path, baselines: bool = True) -> dict:
+    """Fit one real cloud and check it against what is known (see the module docstring); with
+    ``baselines``, run open3d's plane loop and pyransac3d's cylinder beside it."""
+    points, labels, shape = load(path)
+    valid = np.isfinite(points).all(axis=1)
+    xyz = points[valid]
+    lab = labels[valid] if labels is not None else None
+    start = time.perf_counter()
+    rec = reconstruct(xyz)
+    total = time.perf_counter() - start
+    kinds = [rec.model.kind(sid) for sid in rec.model.surface_ids]
+    row = {"cloud": path.name, "points": len(xyz), "seconds": total, "stages": rec.seconds,
+           "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
+           "checks": [], "baseline": []}
+    checks, sigma = row["checks"], rec.segmentation.noise_mm
+    if baselines:
+        start = time.perf_counter()
+        o3d_planes = open3d_planes(xyz, 3 * sigma)
+        row["baseline"].append(f"open3d segment_plane: {len(o3d_planes)} planes "
+                               f"({time.perf_counter() - start:.1f} s)")
+    table = None
+    if lab is not None:
+        table = (lab >= 1) & (lab <= 9)
+    elif shape is not None:            # the stereo scene: its table is its largest plane
+        table = np.zeros(len(xyz), bool)
+        table[open3d_planes(xyz, 6.0)[0][2]] = True
+    if table is not None:
+        normal = reference_plane(xyz[table])
+        centre = xyz[table].mean(axis=0)
+        sid, angle, offset = table_surface(rec, normal, centre)
+        checks.append((f"table plane: {sid} {angle:.2f}° {offset:.2f} mm",
+                       sid is not None and angle <= 1.0 and offset <= 3.0))
+        if baselines:
+            base = min(o3d_planes, key=lambda p: abs(p[0] @ centre - p[1])
+                       if plane_angle_deg(p[0], normal) < 5.0 else np.inf)
+            row["baseline"].append(f"open3d table: {plane_angle_deg(base[0], normal):.2f}° "
+                                   f"{abs(base[0] @ centre - base[1]):.2f} mm")
+        on_table = rec.labels == (int(sid[1:]) if sid else -2)
+        objects = sorted({int(v) // 10 for v in np.unique(lab)} - {0}) if lab is not None else []
+        cans = path.stem.startswith("learn") and int(path.stem[5:]) >= 33
+        for obj in objects:
+            members = lab // 10 == obj
+            apart = 1.0 - on_table[members].mean()
+            checks.append((f"object {obj}: {apart:.3f} of {members.sum()} points off the table",
+                           apart >= 0.95))
+            surfaces = _object_surfaces(rec, members)
+            types = [rec.model.kind(s) for s in surfaces]
+            if not cans:
+                checks.append((f"object {obj}: {len(surfaces)} surfaces, {', '.join(types) or 'none'}",
+                               bool(types) and set(types) == {"plane"}))
+                continue
+            cylinders = [s for s in surfaces if rec.model.kind(s) == "cylinder"]
+            tilt = [plane_angle_deg(rec.model.surface(s).axis_direction, normal) for s in cylinders]
+            text = ", ".join(f"{s} r {rec.model.surface(s).radius:.1f} mm, axis {t:.1f}° off "
+                             "the table's normal" for s, t in zip(cylinders, tilt))
+            checks.append((f"object {obj}: {', '.join(types) or 'no surface'}; {text}",
+                           any(t <= 3.0 for t in tilt)))
+            baseline = ransac_cylinder(xyz[members], 2 * sigma) if baselines else None
+            if baseline is not None:
+                axis, radius = baseline
+                row["baseline"].append(f"pyransac3d object {obj}: r {radius:.1f} mm, axis "
+                                       f"{plane_angle_deg(axis, normal):.1f}° off the normal")
+    else:
+        largest = sorted(rec.model.surface_ids, key=lambda s: -int(rec.model.inliers(s).sum()))[:3]
+        types = [rec.model.kind(s) for s in largest]
+        checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
+        enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
+                    if c.constraint.type == "orthogonal"}
+        raw = _raw_normals(xyz, rec, largest)
+        for a, b in [(0, 1), (0, 2), (1, 2)]:
+            if types[a] != "plane" or types[b] != "plane":
+                continue
+            pair = frozenset((largest[a], largest[b]))
+            angle = 90.0 - plane_angle_deg(raw[a], raw[b])
+            now = 90.0 - plane_angle_deg(rec.model.surface(largest[a]).normal,
+                                         rec.model.surface(largest[b]).normal)
+            checks.append((f"{largest[a]}-{largest[b]}: raw {90 - angle:.2f}°, model {90 - now:.2f}°"
+                           f"{' (orthogonal enforced)' if pair in enforced else ''}",
+                           abs(angle) > 10 or pair in enforced))
+    row["passed"] = all(ok for _, ok in checks)
+    return row
+
+
+def _raw_normals(xyz, rec, sids) -> list[np.ndarray]:
+    """Each surface's normal fitted alone to its points (before any relation)."""
+    return [reference_plane(xyz[rec.labels == int(s[1:])]) for s in sids]
+
+
+def noise_table(directory: Path) -> list[tuple[str, dict]]:
+    """The error structure of every organized real scan (on its table) and of the simulated
+    OAK-D (on the platter at the station's distance, and on a wall at the real scans' depth)."""
+    rows = []
+    for path in sorted(directory.glob("*.pcd")):
+        points, labels, shape = load(path)
+        if shape is None:
+            continue
+        cloud = points.reshape(*shape, 3)
+        valid = np.isfinite(cloud).all(axis=-1)
+        if labels is not None:
+            mask = ((labels >= 1) & (labels <= 9)).reshape(shape)
+        else:
+            legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud[valid]))
+            _, inliers = legacy.segment_plane(6.0, 3, 2000)
+            mask = np.zeros(valid.size, bool)
+            mask[np.flatnonzero(valid.ravel())[inliers]] = True
+            mask = mask.reshape(shape)
+        rows.append((path.stem, measure_depth_noise(cloud, mask, KINECT_FOCAL_PX,
+                                                    KINECT_BASELINE_MM).to_dict()))
+    physics = DepthPhysics()
+    k = _intrinsics(physics, oak_d_calibration(physics))
+    world = World(load_part("countersunk_block"), WorldSettings(), seed=1)
+    rng = np.random.default_rng(0)
+    depth = render_depth(world, 0.0, physics, k, rng)
+    ideal = organized_from_depth(render_depth(world, 0.0, physics, k, rng, ideal=True), k)
+    pose = world.camera_to_part(0.0)
+    height = (ideal.reshape(-1, 3) @ pose[:3, :3].T + pose[:3, 3])[:, 2].reshape(depth.shape)
+    rows.append(("sim platter 29 cm", measure_depth_noise(organized_from_depth(depth, k),
+                                                          np.abs(height) < 1.0, physics.focal_px(),
+                                                          physics.baseline_mm).to_dict()))
+    wall = _wall_depth(830.0, k, physics, rng)
+    rows.append(("sim wall 83 cm", measure_depth_noise(organized_from_depth(wall, k), wall > 0,
+                                                       physics.focal_px(),
+                                                       physics.baseline_mm).to_dict()))
+    return rows
+
+
+def _wall_depth(z_mm: float, k: np.ndarray, physics: DepthPhysics, rng) -> np.ndarray:
+    class Wall:
+        seed = 0
+
+        def scene_in_camera(self, angle):
+            v = np.array([[-4e3, -4e3, z_mm], [4e3, -4e3, z_mm], [4e3, 4e3, z_mm], [-4e3, 4e3, z_mm]])
+            return [(v, np.array([[0, 1, 2], [0, 2, 3]], np.int32))]
+
+    return render_depth(Wall(), 0.0, physics, k, rng)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("directory", nargs="?", default=str(SHIPPED),
+                        help="folder of real scans (PLY/PCD, metres); searched recursively")
+    parser.add_argument("--only", nargs="*", help="cloud file names to run")
+    args = parser.parse_args()
+    directory = Path(args.directory)
+    paths = sorted(p for p in directory.rglob("*") if p.suffix in (".pcd", ".ply")
+                   and (not args.only or p.name in args.only))
+    print(f"{'cloud':<40} {'points':>7} {'P':>3} {'C':>3} {'S':>3} {'K':>3} | {'seg s':>6} "
+          f"{'fit s':>6} {'disc s':>6} {'total':>6} {'s/1e5':>6} | checks")
+    rows = []
+    for path in paths:
+        row = check(path)
+        rows.append(row)
+        t, st = row["types"], row["stages"]
+        print(f"{row['cloud']:<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
+              f"{t['sphere']:>3} {t['cone']:>3} | {st.get('segmentation', 0):>6.1f} "
+              f"{st.get('fit', 0):>6.1f} {st.get('discovery', 0):>6.1f} {row['seconds']:>6.1f} "
+              f"{row['seconds'] / row['points'] * 1e5:>6.1f} | "
+              f"{sum(ok for _, ok in row['checks'])}/{len(row['checks'])}", flush=True)
+        for text, ok in row["checks"]:
+            print(f"{'':<8}{'ok  ' if ok else 'FAIL'} {text}")
+        for text in row["baseline"]:
+            print(f"{'':<8}base {text}")
+    checks = [ok for r in rows for _, ok in r["checks"]]
+    curved = sum(r["types"]["sphere"] + r["types"]["cone"] for r in rows)
+    slow = [r["cloud"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
+    print(f"\n{len(rows)} clouds: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
+          f"{curved}; over 10 s per 10⁵ points: {', '.join(slow) or 'none'}")
+    print(f"\n{'error structure':<34} {'depth':>6} {'σ_z mm':>7} {'σ_d px':>7} {'corr 1':>6} "
+          f"{'5':>5} {'20':>5} {'40':>5} {'len px':>6} {'fine':>5} {'step px':>7} {'flying':>6} "
+          f"{'holes':>6}")
+    for name, s in noise_table(directory):
+        c = s["correlation"]
+        print(f"{name:<34} {s['depth_mm']:>6.0f} {s['sigma_z_mm']:>7.2f} {s['sigma_d_px']:>7.3f} "
+              f"{c[1]:>6.2f} {c[5]:>5.2f} {c[20]:>5.2f} {c[40]:>5.2f} "
+              f"{s['correlation_length_px']:>6.1f} {s['fine_share']:>5.2f} "
+              f"{s['disparity_step_px']:>7.3f} {s['flying_share']:>6.3f} {s['hole_share']:>6.3f}")
+
+
+if __name__ == "__main__":
+    main()
