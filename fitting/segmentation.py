@@ -65,9 +65,9 @@ class SegmentationSettings:
     working_points : clouds larger than this are segmented on a subsample of this size.
     seed : the random stream of seeds (fixed: same cloud, same result).
     max_spread_sigmas : a surface's own robust spread may reach this many σ. σ comes from
-        neighbourhoods of a few points, and correlated sensor noise is smoother than that: on
-        real Kinect-class, stereo and RealSense scans a flat face spreads 2.5-3× the local σ
-        (table 1.56 mm against 0.61 mm; a box face 5 mm against 1.6 mm).
+        neighbourhoods of at most a few hundred points, and correlated sensor noise bends a
+        whole face: on a real Kinect-class table the face spreads 1.56 mm about its plane,
+        against a σ of 0.91 mm (0.61 mm from 16 points alone).
     """
 
     noise_mm: float | None = None
