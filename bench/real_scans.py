@@ -193,9 +193,10 @@ def check(path: Path, baselines: bool = True) -> dict:
             angle = 90.0 - plane_angle_deg(raw[a], raw[b])
             now = 90.0 - plane_angle_deg(rec.model.surface(largest[a]).normal,
                                          rec.model.surface(largest[b]).normal)
+            held = pair in enforced or abs(now) < 1e-4        # enforced, or implied by others
             checks.append((f"{largest[a]}-{largest[b]}: raw {90 - angle:.2f}°, model {90 - now:.2f}°"
                            f"{' (orthogonal enforced)' if pair in enforced else ''}",
-                           abs(angle) > 10 or pair in enforced))
+                           abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
 
@@ -209,7 +210,7 @@ def noise_table(directory: Path) -> list[tuple[str, dict]]:
     """The error structure of every organized real scan (on its table) and of the simulated
     OAK-D (on the platter at the station's distance, and on a wall at the real scans' depth)."""
     rows = []
-    for path in sorted(directory.glob("*.pcd")):
+    for path in sorted(directory.rglob("*.pcd")):
         points, labels, shape = load(path)
         if shape is None:
             continue
