@@ -154,6 +154,12 @@ def check(path: Path, baselines: bool = True) -> dict:
                        if plane_angle_deg(p[0], normal) < 5.0 else np.inf)
             row["baseline"].append(f"open3d table: {plane_angle_deg(base[0], normal):.2f}° "
                                    f"{abs(base[0] @ centre - base[1]):.2f} mm")
+        if lab is None:            # the stereo mug scene: its side stands on the table
+            tilt = {c: plane_angle_deg(rec.model.surface(c).axis_direction, normal)
+                    for c in rec.model.surface_ids if rec.model.kind(c) == "cylinder"}
+            checks.append(("cylinders: " + (", ".join(
+                f"{c} r {rec.model.surface(c).radius:.1f} mm, axis {t:.1f}° off the table's normal"
+                for c, t in tilt.items()) or "none"), any(t <= 3.0 for t in tilt.values())))
         on_table = rec.labels == (int(sid[1:]) if sid else -2)
         objects = sorted({int(v) // 10 for v in np.unique(lab)} - {0}) if lab is not None else []
         cans = path.stem.startswith("learn") and int(path.stem[5:]) >= 33
