@@ -146,7 +146,7 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
     settings = settings or DiscoverySettings()
     supported = [sid for sid in model.surface_ids
                  if int(model.inliers(sid).sum()) >= settings.min_points]
-    settings = _with_inflation(model, supported, settings)
+    settings = _measured_settings(model, supported, settings)
     decisions: list[Decision] = _carry(model, [c for c in carried or []
                                                if set(c.surfaces) <= set(supported)], settings)
     for stage, types in STAGES.items():
@@ -165,11 +165,12 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
 class _Settings(DiscoverySettings):
     inflation: dict = field(default_factory=dict)
     extents: dict = field(default_factory=dict)
+    objects: dict = field(default_factory=dict)
 
 
-def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
-    """The settings with each surface's κ², measured on its residuals (see the module
-    docstring)."""
+def _measured_settings(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
+    """The settings with what is measured on the model: each surface's κ² (see the module
+    docstring), its half-extent, and the object it belongs to (:func:`_objects`)."""
     inflation = {}
     for sid in sids:
         keep = model.inliers(sid)
@@ -177,7 +178,46 @@ def _with_inflation(model: Model, sids: list[str], s: DiscoverySettings) -> _Set
         cell = s.correlation_cell_mm or patch_cell_mm(points)
         inflation[sid] = correlation_inflation(points, model.residuals(sid)[keep], cell)
     return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
-                     inflation=inflation, extents={sid: _half_extent(model, sid) for sid in sids})
+                     inflation=inflation, extents={sid: _half_extent(model, sid) for sid in sids},
+                     objects=_objects(model, sids))
+
+
+def _objects(model: Model, sids: list[str]) -> dict[str, int]:
+    """Which object each surface belongs to, so that relations are sought within one object
+    only (a can's axis is not designed parallel to another can's on the same table). Objects
+    are the groups of surfaces whose bounding boxes, grown by a twentieth of their diagonals,
+    overlap, merged while a group's box overlaps another's (a bore inside a block joins the
+    block's faces); the largest surface (a table, a platter, a part's main face) is on every
+    object (-1)."""
+    if not sids:
+        return {}
+    largest = max(range(len(sids)), key=lambda i: int(model.inliers(sids[i]).sum()))
+    groups = []
+    for i, sid in enumerate(sids):
+        if i == largest:
+            continue
+        points = model.points(sid)[model.inliers(sid)]
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        reach = 0.05 * float(np.linalg.norm(hi - lo))
+        groups.append(({sid}, lo - reach, hi + reach))
+    merged = True
+    while merged:
+        merged = False
+        for a, b in itertools.combinations(range(len(groups)), 2):
+            (sa, la, ha), (sb, lb, hb) = groups[a], groups[b]
+            if np.all(la <= hb) and np.all(lb <= ha):
+                groups[a] = (sa | sb, np.minimum(la, lb), np.maximum(ha, hb))
+                del groups[b]
+                merged = True
+                break
+    objects = {sid: k for k, (members, _, _) in enumerate(groups) for sid in members}
+    objects[sids[largest]] = -1
+    return objects
+
+
+def _one_object(combo, objects: dict[str, int]) -> bool:
+    """Whether the surfaces of ``combo`` are all on one object."""
+    return len({objects.get(sid, -1) for sid in combo} - {-1}) <= 1
 
 
 def _half_extent(model: Model, sid: str) -> float:
@@ -370,13 +410,15 @@ def _sigma_along(r: np.ndarray, cov: np.ndarray, unit: float) -> float:
 
 
 # --- candidates -----------------------------------------------------------------------------
-def _candidates(model: Model, sids: list[str], types: tuple[str, ...], s: DiscoverySettings):
+def _candidates(model: Model, sids: list[str], types: tuple[str, ...], s: "_Settings"):
     kinds = {sid: model.kind(sid) for sid in sids}
     surfaces = {sid: model.surface(sid) for sid in sids}
     for rtype in types:
         signatures, needs_value = CONSTRAINT_TYPES[rtype]
         arity = len(next(iter(signatures)))
         for combo in _combinations(sids, arity, rtype):
+            if not _one_object(combo, s.objects):
+                continue
             sig = tuple(kinds[c] for c in combo)
             if sig not in signatures and not (arity == 2 and sig[::-1] in signatures):
                 continue

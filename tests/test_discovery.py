@@ -71,3 +71,21 @@ def test_every_accepted_relation_carries_its_statistics():
     discover(model)
     entries = [c for c in model.to_dict()["constraints"] if c["source"] == "discovered"]
     assert entries and all({"chi2", "dof", "p_value", "stage"} <= set(c["test"]) for c in entries)
+
+
+def test_relations_are_sought_within_one_object_only():
+    """Two cans on a table: each stands on it (its axis parallel to the table's normal), but
+    nothing relates one can to the other (no equal radius, no parallel axes, no distance)."""
+    rng = np.random.default_rng(5)
+    model = Model()
+    model.add_surface("S0", "plane", sample_plane(rng, [0, 0, 1], 0.0, 8000, size=(400, 400),
+                                                  sigma=SIGMA)[0])
+    for sid, x in (("S1", -120.0), ("S2", 120.0)):
+        model.add_surface(sid, "cylinder", sample_cylinder(rng, [x, 0, 0], [0, 0, 1], 30.0, 3000,
+                                                           length=100, sigma=SIGMA)[0])
+    model.solve()
+    decisions = discover(model)
+    assert not [d for d in decisions if {"S1", "S2"} <= set(d.surfaces)]
+    found = {(d.type, d.surfaces) for d in decisions if d.accepted}
+    assert {("parallel", ("S0", "S1")), ("parallel", ("S0", "S2"))} <= \
+        {(t, tuple(sorted(s))) for t, s in found}
