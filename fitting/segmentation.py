@@ -3,14 +3,16 @@
 Model-driven region growing seeded by local fits (in the spirit of Schnabel et al.'s Efficient
 RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
 
-1. Normals (given, or by PCA of neighbours), a noise estimate σ (mm) from the local PCA residuals,
-   refined by the robust RMS of the first surfaces found.
+1. Normals (given, or by PCA of neighbours), a noise estimate σ (mm) from the PCA residuals of
+   small and of large neighbourhoods (real sensor noise is correlated: a few points see only
+   part of it), and the normals' own typical error, which widens the normal tolerance.
 2. Rounds: from a few seed points among the unassigned, fit each surface type to the seed's
    neighbourhood, score each candidate by its compatible support near the seed (distance ≤ 3σ,
    normal within ``max_normal_deg``, connected to the seed), take the simplest type within 10 %
    of the best score; grow the best candidate over the whole graph, refit it by least squares
    (robust, :class:`fitting.Model`) and regrow until its support is stable; choose its type by BIC
-   (:mod:`fitting.type_selection`); accept it when it holds ``min_points``.
+   at the patch's effective number of samples (:mod:`fitting.type_selection`); accept it when it
+   holds ``min_points``.
 3. Patches that are mostly the edge band of larger surfaces (points kept out of their faces by
    normals blurred at the edge) are dissolved; adjacent patches of the same type that one
    surface explains as well are merged; ids ``S0``,
