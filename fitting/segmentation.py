@@ -185,24 +185,27 @@ def _estimate_noise(points, tree, k=16, surface_k=400, samples=300) -> tuple[flo
     lam = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)
     variation = lam[:, 0] / np.maximum(lam.sum(axis=1), 1e-300)
     local = float(np.sqrt(np.median(lam[:, 0]) * k / (k - 3)))
-    seeds = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
-    _, idx = tree.query(points[seeds], k=min(surface_k, len(points)))
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    normal = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    _, nb, normal = _sample_planes(points, tree, surface_k, samples)
     r = np.einsum("nki,ni->nk", nb, normal)
     spread = 1.4826 * np.median(np.abs(r - np.median(r, axis=1, keepdims=True)), axis=1)
     return max(local, float(np.percentile(spread, 25))), float(np.median(variation))
+
+
+def _sample_planes(points, tree, k, samples):
+    """``samples`` neighbourhoods of ``k`` points around fixed random seeds: their indices
+    (s, k), their points about their centroids (s, k, 3) and the normal of the plane through
+    each (s, 3)."""
+    seeds = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
+    _, idx = tree.query(points[seeds], k=min(k, len(points)))
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    return idx, nb, np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
 
 
 def _normal_noise_deg(graph: _Graph, samples: int = 300, k: int = 64) -> float:
     """How far (deg) the points' normals typically stray from their surface: the median over
     sample points of the median angle between the normals of a point's ``k`` neighbours and the
     plane through them."""
-    rng = np.random.default_rng(0)
-    seeds = rng.choice(len(graph.points), min(samples, len(graph.points)), replace=False)
-    _, idx = graph.tree.query(graph.points[seeds], k=min(k, len(graph.points)))
-    nb = graph.points[idx] - graph.points[idx].mean(axis=1, keepdims=True)
-    plane = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    idx, _, plane = _sample_planes(graph.points, graph.tree, k, samples)
     cos = np.abs(np.einsum("nkj,nj->nk", graph.normals[idx], plane))
     return float(np.median(np.median(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))), axis=1)))
 
