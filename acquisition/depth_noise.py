@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.ndimage import binary_closing, uniform_filter
 
-__all__ = ["DepthNoise", "measure_depth_noise", "organized_from_depth"]
+__all__ = ["DepthNoise", "measure_depth_noise", "organized_from_depth", "robust_plane"]
 
 LAGS = (1, 2, 3, 5, 8, 12, 20, 30, 40)
 FINE_WINDOW_PX = 15
@@ -62,8 +62,9 @@ def organized_from_depth(depth_mm: np.ndarray, k: np.ndarray) -> np.ndarray:
     return np.stack([(u - k[0, 2]) / k[0, 0] * z, (v - k[1, 2]) / k[1, 1] * z, z], axis=-1)
 
 
-def _plane_residuals(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Robust plane through ``points`` (n, 3): signed residuals along z (mm) and the inliers."""
+def robust_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane through ``points`` (n, 3, mm) by PCA, refitted four times on the points within 4
+    robust σ (1.4826·median |distance|): unit normal, centroid, inliers (n,)."""
     keep = np.ones(len(points), bool)
     for _ in range(4):
         centre = points[keep].mean(axis=0)
@@ -71,8 +72,14 @@ def _plane_residuals(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         dist = (points - centre) @ normal
         spread = 1.4826 * np.median(np.abs(dist[keep]))
         keep = np.abs(dist) <= 4.0 * max(spread, 1e-9)
+    return normal, centre, keep
+
+
+def _plane_residuals(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Robust plane through ``points`` (n, 3): signed residuals along z (mm) and the inliers."""
+    normal, centre, keep = robust_plane(points)
     # the distance along the normal, as a depth error: divide by the normal's z component
-    return dist / max(abs(normal[2]), 1e-3), keep
+    return (points - centre) @ normal / max(abs(normal[2]), 1e-3), keep
 
 
 def _autocorrelation(image: np.ndarray, lag: int) -> float:

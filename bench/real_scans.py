@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from acquisition.depth_noise import measure_depth_noise, organized_from_depth
+from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
 from fitting.reconstruction import reconstruct
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
@@ -55,15 +55,17 @@ def plane_angle_deg(n1, n2) -> float:
     return float(np.degrees(np.arccos(np.clip(abs(np.dot(n1, n2)), 0.0, 1.0))))
 
 
-def reference_plane(points: np.ndarray) -> np.ndarray:
-    """Unit normal of a robust plane fit (4 robust σ trim, iterated)."""
-    keep = np.ones(len(points), bool)
-    for _ in range(4):
-        centre = points[keep].mean(axis=0)
-        normal = np.linalg.eigh(np.cov((points[keep] - centre).T))[1][:, 0]
-        r = (points - centre) @ normal
-        keep = np.abs(r) <= 4 * 1.4826 * np.median(np.abs(r[keep]))
-    return normal
+def table_of(points: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
+    """Which points (n,; NaN points False) are the table: its labels (mOSD: 1-9), else the
+    largest plane open3d's RANSAC finds (6 mm, 2000 iterations)."""
+    valid = np.isfinite(points).all(axis=1)
+    if labels is not None:
+        return valid & (labels >= 1) & (labels <= 9)
+    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[valid]))
+    _, inliers = legacy.segment_plane(6.0, 3, 2000)
+    mask = np.zeros(len(points), bool)
+    mask[np.flatnonzero(valid)[inliers]] = True
+    return mask
 
 
 def table_surface(rec, normal, centre) -> tuple[str | None, float, float]:
@@ -137,14 +139,10 @@ def check(path: Path, baselines: bool = True) -> dict:
         o3d_planes = open3d_planes(xyz, 3 * sigma)
         row["baseline"].append(f"open3d segment_plane: {len(o3d_planes)} planes "
                                f"({time.perf_counter() - start:.1f} s)")
-    table = None
-    if lab is not None:
-        table = (lab >= 1) & (lab <= 9)
-    elif shape is not None:            # the stereo scene: its table is its largest plane
-        table = np.zeros(len(xyz), bool)
-        table[open3d_planes(xyz, 6.0)[0][2]] = True
+    # a table where the scan has one: labelled (mOSD), or an organized scene's largest plane
+    table = table_of(points, labels)[valid] if lab is not None or shape is not None else None
     if table is not None:
-        normal = reference_plane(xyz[table])
+        normal = robust_plane(xyz[table])[0]
         centre = xyz[table].mean(axis=0)
         sid, angle, offset = table_surface(rec, normal, centre)
         checks.append((f"table plane: {sid} {angle:.2f}° {offset:.2f} mm",
@@ -209,7 +207,7 @@ def check(path: Path, baselines: bool = True) -> dict:
 
 def _raw_normals(xyz, rec, sids) -> list[np.ndarray]:
     """Each surface's normal fitted alone to its points (before any relation)."""
-    return [reference_plane(xyz[rec.labels == int(s[1:])]) for s in sids]
+    return [robust_plane(xyz[rec.labels == int(s[1:])])[0] for s in sids]
 
 
 def noise_table(directory: Path) -> list[tuple[str, dict]]:
@@ -220,18 +218,9 @@ def noise_table(directory: Path) -> list[tuple[str, dict]]:
         points, labels, shape = load(path)
         if shape is None:
             continue
-        cloud = points.reshape(*shape, 3)
-        valid = np.isfinite(cloud).all(axis=-1)
-        if labels is not None:
-            mask = ((labels >= 1) & (labels <= 9)).reshape(shape)
-        else:
-            legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud[valid]))
-            _, inliers = legacy.segment_plane(6.0, 3, 2000)
-            mask = np.zeros(valid.size, bool)
-            mask[np.flatnonzero(valid.ravel())[inliers]] = True
-            mask = mask.reshape(shape)
-        rows.append((path.stem, measure_depth_noise(cloud, mask, KINECT_FOCAL_PX,
-                                                    KINECT_BASELINE_MM).to_dict()))
+        rows.append((path.stem, measure_depth_noise(points.reshape(*shape, 3),
+                                                    table_of(points, labels).reshape(shape),
+                                                    KINECT_FOCAL_PX, KINECT_BASELINE_MM).to_dict()))
     physics = DepthPhysics()
     k = _intrinsics(physics, oak_d_calibration(physics))
     world = World(load_part("countersunk_block"), WorldSettings(), seed=1)

@@ -4,10 +4,10 @@ acquisition.depth_noise, on both), and its static part survives frame averaging.
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 import pytest
 
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth
+from bench.real_scans import load, table_of
 from hardware_sim.depth_camera import DepthPhysics, render_depth
 from test_depth_camera import K, PHYSICS, Scene, analytic_depth, wall
 
@@ -16,15 +16,9 @@ REAL = Path(__file__).parent / "data" / "real"
 
 def _real_stereo_table():
     """PCL's textured stereo scan of a mug on a table (organized 640×480, metres): the cloud
-    in mm and the pixels of its table (the largest plane, RANSAC)."""
-    pcd = o3d.t.io.read_point_cloud(str(REAL / "table_scene_mug_stereo_textured.pcd"))
-    cloud = pcd.point.positions.numpy().astype(float).reshape(480, 640, 3) * 1000.0
-    valid = np.isfinite(cloud).all(axis=-1)
-    legacy = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud[valid]))
-    _, inliers = legacy.segment_plane(6.0, 3, 2000)
-    mask = np.zeros(valid.size, bool)
-    mask[np.flatnonzero(valid.ravel())[inliers]] = True
-    return cloud, mask.reshape(valid.shape)
+    in mm and the pixels of its table (the largest RANSAC plane)."""
+    points, labels, shape = load(REAL / "table_scene_mug_stereo_textured.pcd")
+    return points.reshape(*shape, 3), table_of(points, labels).reshape(shape)
 
 
 def _sim_wall(z_mm, physics=PHYSICS, seed=0):
