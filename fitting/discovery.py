@@ -171,33 +171,32 @@ class _Settings(DiscoverySettings):
 def _measured_settings(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
     """The settings with what is measured on the model: each surface's κ² (see the module
     docstring), its half-extent, and the object it belongs to (:func:`_objects`)."""
-    inflation = {}
-    for sid in sids:
-        keep = model.inliers(sid)
-        points = model.points(sid)[keep]
-        cell = s.correlation_cell_mm or patch_cell_mm(points)
-        inflation[sid] = correlation_inflation(points, model.residuals(sid)[keep], cell)
+    inliers = {sid: model.inliers(sid) for sid in sids}
+    points = {sid: model.points(sid)[inliers[sid]] for sid in sids}
+    inflation = {sid: correlation_inflation(points[sid], model.residuals(sid)[inliers[sid]],
+                                            s.correlation_cell_mm or patch_cell_mm(points[sid]))
+                 for sid in sids}
     return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
-                     inflation=inflation, extents={sid: _half_extent(model, sid) for sid in sids},
-                     objects=_objects(model, sids))
+                     inflation=inflation,
+                     extents={sid: _half_extent(model, sid, points[sid]) for sid in sids},
+                     objects=_objects(points))
 
 
-def _objects(model: Model, sids: list[str]) -> dict[str, int]:
+def _objects(points: dict[str, np.ndarray]) -> dict[str, int]:
     """Which object each surface belongs to, so that relations are sought within one object
     only (a can's axis is not designed parallel to another can's on the same table). Objects
     are the groups of surfaces whose bounding boxes, grown by a twentieth of their diagonals,
     overlap, merged while a group's box overlaps another's (a bore inside a block joins the
     block's faces); the largest surface (a table, a platter, a part's main face) is on every
-    object (-1)."""
-    if not sids:
+    object (-1). ``points``: each surface's inliers (n, 3, mm)."""
+    if not points:
         return {}
-    largest = max(range(len(sids)), key=lambda i: int(model.inliers(sids[i]).sum()))
+    largest = max(points, key=lambda sid: len(points[sid]))
     groups = []
-    for i, sid in enumerate(sids):
-        if i == largest:
+    for sid, pts in points.items():
+        if sid == largest:
             continue
-        points = model.points(sid)[model.inliers(sid)]
-        lo, hi = points.min(axis=0), points.max(axis=0)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
         reach = 0.05 * float(np.linalg.norm(hi - lo))
         groups.append(({sid}, lo - reach, hi + reach))
     merged = True
@@ -211,7 +210,7 @@ def _objects(model: Model, sids: list[str]) -> dict[str, int]:
                 merged = True
                 break
     objects = {sid: k for k, (members, _, _) in enumerate(groups) for sid in members}
-    objects[sids[largest]] = -1
+    objects[largest] = -1
     return objects
 
 
@@ -220,11 +219,10 @@ def _one_object(combo, objects: dict[str, int]) -> bool:
     return len({objects.get(sid, -1) for sid in combo} - {-1}) <= 1
 
 
-def _half_extent(model: Model, sid: str) -> float:
-    """Half the shorter extent (mm) over which the surface's direction is measured: along the
-    axis for a cylinder or cone, the narrower in-plane side for a plane (uniform spread:
-    length = √12·std)."""
-    pts = model.points(sid)[model.inliers(sid)]
+def _half_extent(model: Model, sid: str, pts: np.ndarray) -> float:
+    """Half the shorter extent (mm) over which the surface's direction is measured, on its
+    inliers ``pts``: along the axis for a cylinder or cone, the narrower in-plane side for a
+    plane (uniform spread: length = √12·std)."""
     if model.kind(sid) == "sphere":
         return np.inf
     centred = pts - pts.mean(axis=0)

@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import FitError
 from .model import Model
-from .noise_correlation import effective_samples, patch_cell_mm, CELLS_ACROSS
+from .noise_correlation import CELLS_ACROSS, effective_samples, patch_cell_mm
 from .primitives import PRIMITIVES
 
 __all__ = ["TypeFit", "select_type", "fit_types", "choose", "simplest_close", "one_explains_both",
