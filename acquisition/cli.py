@@ -32,6 +32,15 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the cloud file")
     fit.add_argument("--solver", choices=["slsqp", "penalty"], default="slsqp",
                      help="exact constrained solve (default) or the paper's penalty method")
+    fit.add_argument("--sensor", metavar="FILE.toml",
+                     help="sensor profile: the sensor's systematic error per surface "
+                          "([systematic] surface_mm, surface_deg, depth_scale), added to the "
+                          "statistical error in every std and test")
+    fit.add_argument("--systematic-mm", type=float, metavar="MM",
+                     help="systematic error of a surface's position (1σ, mm; over the profile's)")
+    fit.add_argument("--systematic-deg", type=float, metavar="DEG",
+                     help="systematic error of a surface's direction (1σ, degrees; over the "
+                          "profile's). Without these and --sensor the stds are statistical only")
     scan = sub.add_parser("scan", help="scan the part on the table into a session")
     scan.add_argument("--config", help="station config (default config/sim.toml)")
     scan.add_argument("--part", help="simulated part: library name or mesh file")
@@ -75,13 +84,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "fit":
             from .fit_command import run_fit
+            from .sensor_profile import fit_systematic
 
             result = run_fit(args.cloud, args.labels, args.constraints, args.out, args.units,
                              args.solver, discover=not args.no_discover,
-                             labels_out=args.labels_out, report=args.report)
+                             labels_out=args.labels_out, report=args.report,
+                             systematic=fit_systematic(args.sensor, args.systematic_mm,
+                                                       args.systematic_deg))
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")
+            if result["error_model"]["statistical_only"]:
+                print("note: no sensor profile given: the stds are statistical only "
+                      "(--sensor FILE.toml or --systematic-mm/--systematic-deg adds the "
+                      "sensor's systematic error)")
         elif args.command == "scan":
             from .scan import run_scan
 

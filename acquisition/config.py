@@ -38,10 +38,14 @@ class TurntableConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     """backend: "sim" or "depthai"; capture: frames per view, settle time, bad-frame rules;
-    stereo: the OAK-D StereoDepth settings (depthai backend)."""
+    stereo: the OAK-D StereoDepth settings (depthai backend); sensor_profile: the camera's
+    systematic error per surface (a TOML of :mod:`acquisition.sensor_profile`, relative to the
+    config file; "" for none), added to what the station's calibration and registration
+    measure."""
 
     backend: str = "sim"
     device_id: str | None = None
+    sensor_profile: str = ""
     capture: CaptureSettings = field(default_factory=CaptureSettings)
     stereo: StereoSettings = field(default_factory=StereoSettings)
 
@@ -106,8 +110,15 @@ class StationConfig:
 
     @property
     def calibration_path(self) -> Path:
+        return self._relative(self.calibration_file)
+
+    @property
+    def sensor_profile_path(self) -> Path | None:
+        return self._relative(self.camera.sensor_profile) if self.camera.sensor_profile else None
+
+    def _relative(self, name: str) -> Path:
         base = Path(self.source).parent if self.source else DEFAULT_CONFIG.parent
-        return base / self.calibration_file
+        return base / name
 
 
 def load_config(path: str | Path | None = None) -> StationConfig:
@@ -137,10 +148,14 @@ def load_config(path: str | Path | None = None) -> StationConfig:
 def write_config_variant(path: str | Path, values: dict[str, object]) -> Path:
     """The default config (config/sim.toml) with the keys in ``values`` set to them (each key
     name once in the file, e.g. ``views``, ``target_std_mm``), written to ``path``: a station
-    variant for a test or a bench run. Returns ``path``."""
+    variant for a test or a bench run; the default's sensor profile is named by its absolute
+    path. Returns ``path``."""
     lines = []
     for line in DEFAULT_CONFIG.read_text().splitlines():
         key = line.split("=")[0].strip()
+        if key == "sensor_profile" and key not in values:
+            name = tomllib.loads(line.split("#")[0])[key]
+            values = {**values, key: f'"{(DEFAULT_CONFIG.parent / name).as_posix()}"'}
         lines.append(f"{key} = {values[key]}" if key in values else line)
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from fitting import Systematic
 from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
@@ -19,13 +20,15 @@ __all__ = ["run_fit"]
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             units: str = "mm", solver: str = "slsqp", discover: bool = True,
             progress: bool = True, labels_out: str | None = None,
-            report: str | None = None) -> dict:
+            report: str | None = None, systematic: Systematic | None = None) -> dict:
     """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
     Labels come from ``labels`` (.npy), else from the PLY's ``label`` property when any point
     carries one (≥ 0), else the cloud is segmented. ``labels_out``: where to write the label of
     every point (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply);
-    ``report``: an HTML report of the fit (surfaces, deviation map, residuals, relations)."""
+    ``report``: an HTML report of the fit (surfaces, deviation map, residuals, relations);
+    ``systematic``: the sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for
+    statistical error bars only."""
     data = read_cloud(cloud, units)
     if labels is not None:
         point_labels = read_labels(labels, len(data.points))
@@ -39,7 +42,8 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
         result = reconstruct(data.points, data.normals, point_labels,
                              spec.surface_types if spec else None,
                              spec.constraints if spec else None, discover_relations=discover,
-                             solver=solver, progress=lambda stage: bar.set_postfix_str(stage))
+                             solver=solver, progress=lambda stage: bar.set_postfix_str(stage),
+                             systematic=systematic)
     finally:
         bar.close()
     model = write_model(result, out)

@@ -26,7 +26,9 @@ from .errors import SessionError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
-from .station import Merged, deliver, model_cloud, next_views, worst_uncertainty
+from .sensor_profile import read_sensor_profile
+from .station import (Merged, deliver, model_cloud, next_views, station_systematic,
+                      worst_uncertainty)
 
 __all__ = ["run_scan", "run_batch", "register_session"]
 
@@ -121,7 +123,8 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                 break
         model = rounds.model
         worst_mm, worst_deg, _ = worst_uncertainty(model)
-        stop = _stop_reason(config, len(done), worst_mm, worst_deg)
+        stop = _stop_reason(config, len(done), worst_mm, worst_deg,
+                            worst_uncertainty(model, "std_systematic")[:2])
         summary.update(views=len(done), stop_reason=stop, worst_std_mm=worst_mm,
                        worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
                        relations=len(model["constraints"]), model_rounds=rounds.count)
@@ -160,6 +163,8 @@ class _Rounds:
         self.views: list[int] = []
         self.count = 0
         self.merged = self.keep = self.result = self.model = None
+        path = config.sensor_profile_path
+        self.sensor = read_sensor_profile(path) if path else None
 
     def run(self) -> None:
         start = time.perf_counter()
@@ -180,7 +185,10 @@ class _Rounds:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
         start = time.perf_counter()
         merged = Merged(registration.points, registration.normals, registration.view_index)
-        keep, result = model_cloud(merged, self.config, self.earlier)
+        systematic = station_systematic(registration.views, registration.angles_deg,
+                                        registration.angle_std_deg,
+                                        self.session.manifest["calibration"], self.sensor)
+        keep, result = model_cloud(merged, self.config, self.earlier, systematic)
         _add(self.summary, "modelling", time.perf_counter() - start)
         model = result.to_dict()
         if self.live is not None:
@@ -256,13 +264,21 @@ def _rescan(session, config, model, merged, keep, result, registration) -> bool:
     return True
 
 
-def _stop_reason(config, views, worst_mm, worst_deg) -> str:
+def _stop_reason(config, views, worst_mm, worst_deg, floor: tuple[float, float]) -> str:
+    """Why the scan stopped, in terms of the total std against the targets; ``floor``: the
+    worst systematic std (mm, degrees), which no number of views averages away."""
     met = worst_mm <= config.scan.target_std_mm and worst_deg <= config.scan.target_std_deg
     if config.scan.max_views <= config.scan.views:
         return f"fixed sweep of {views} views (no re-scan budget: [scan] max_views)"
     if met:
         return (f"targets met: worst std {worst_mm:.4f} mm ≤ {config.scan.target_std_mm} mm and "
                 f"{worst_deg:.4f}° ≤ {config.scan.target_std_deg}°")
+    if floor[0] >= config.scan.target_std_mm or floor[1] >= config.scan.target_std_deg:
+        return (f"targets not reachable: the station's systematic error alone is {floor[0]:.4f} mm "
+                f"/ {floor[1]:.4f}° (worst surface), at or above the targets "
+                f"{config.scan.target_std_mm} mm / {config.scan.target_std_deg}°, and no number of "
+                f"views averages it away; worst total std {worst_mm:.4f} mm / {worst_deg:.4f}° "
+                "(better calibration, or targets in [scan] at the station's floor)")
     if views >= config.scan.max_views:
         return f"view budget of {config.scan.max_views} spent (worst std {worst_mm:.4f} mm, {worst_deg:.4f}°)"
     return "no further view would see the uncertain surfaces better"

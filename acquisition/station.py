@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from fitting import Systematic
 from fitting.discovery import DiscoverySettings
 from fitting.reconstruction import Reconstruction, reconstruct
 from fitting.segmentation import SegmentationSettings
@@ -29,8 +30,8 @@ from .registration import write_merged_ply
 from .report import write_report
 from .session import ScanSession, atomic_write
 
-__all__ = ["Merged", "model_cloud", "worst_uncertainty", "next_views", "deliver",
-           "rewrite_report"]
+__all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "next_views",
+           "deliver", "rewrite_report"]
 
 
 @dataclass
@@ -42,17 +43,39 @@ class Merged:
     view_index: np.ndarray
 
 
+def station_systematic(views: list[int], angles_deg: list[float], angle_std_deg: list[float],
+                       calibration: dict, sensor: Systematic | None = None) -> Systematic:
+    """The station's systematic errors, as measured: each view's table angle after registration
+    (``angle_std_deg``, per view index in ``views``), the turntable calibration's axis
+    direction, axis position and angle scale (its ``axis_std_deg``, ``point_std_mm``,
+    ``scale_std``), and the camera's own per surface (``sensor``, its profile). The views'
+    points were turned by −angle about the axis into the part frame."""
+    sensor = sensor or Systematic()
+    return Systematic(surface_mm=sensor.surface_mm, surface_deg=sensor.surface_deg,
+                      depth_scale=sensor.depth_scale,
+                      axis_deg=float(calibration.get("axis_std_deg", 0.0)),
+                      axis_point_mm=float(calibration.get("point_std_mm", 0.0)),
+                      angle_scale=float(calibration.get("scale_std", 0.0)),
+                      view_angle_deg={int(v): -float(a) for v, a in zip(views, angles_deg)},
+                      view_std_deg={int(v): float(e) for v, e in zip(views, angle_std_deg)},
+                      source="the station: turntable calibration and per-view registration"
+                             + (f"; the camera's {sensor.source}" if sensor.source else ""))
+
+
 def model_cloud(merged: Merged, config: StationConfig,
-                earlier: tuple[np.ndarray, Reconstruction] | None = None) -> tuple[np.ndarray, Reconstruction]:
+                earlier: tuple[np.ndarray, Reconstruction] | None = None,
+                systematic: Systematic | None = None) -> tuple[np.ndarray, Reconstruction]:
     """Segment, fit and discover on the part's points (those above the platter); returns the
     indices used and the reconstruction. ``earlier``: the part's points and the reconstruction
-    of the round before (the model grows warm: its surfaces and relations first)."""
+    of the round before (the model grows warm: its surfaces and relations first);
+    ``systematic``: the station's systematic errors (:func:`station_systematic`)."""
     keep = np.flatnonzero(merged.points[:, 2] > config.registration.min_height_mm)
     min_points = max(30, int(config.model.min_patch_mm2 / config.registration.voxel_mm ** 2))
     result = reconstruct(merged.points[keep], merged.normals[keep],
                          discover_relations=config.model.discover,
                          segmentation=SegmentationSettings(min_points=min_points),
-                         discovery=DiscoverySettings(min_points=min_points), earlier=earlier)
+                         discovery=DiscoverySettings(min_points=min_points), earlier=earlier,
+                         systematic=systematic, views=merged.view_index[keep])
     return keep, result
 
 
@@ -60,13 +83,14 @@ _LENGTH_KEYS = ("location_mm", "radius")     # where the surface is, at its own 
 _ANGLE_KEYS = ("normal", "axis_direction")
 
 
-def worst_uncertainty(model: dict) -> tuple[float, float, str]:
+def worst_uncertainty(model: dict, part: str = "std") -> tuple[float, float, str]:
     """The largest standard deviation of any surface's position where its points are, or size
     (mm), and of directions (degrees, from the unit vectors' component deviations), and the
-    surface holding the worst length."""
+    surface holding the worst length. ``part``: ``"std"`` (total), ``"std_systematic"`` (what
+    no number of views averages away) or ``"std_statistical"``."""
     worst_mm, worst_deg, where = 0.0, 0.0, ""
     for s in model["surfaces"]:
-        std = s["std"]
+        std = s[part]
         mm = max((float(np.max(std[k])) for k in _LENGTH_KEYS if k in std), default=0.0)
         deg = max((float(np.degrees(np.max(std[k]))) for k in _ANGLE_KEYS if k in std), default=0.0)
         if "half_angle_deg" in std:
@@ -81,13 +105,16 @@ def next_views(model: dict, points: np.ndarray, normals: np.ndarray, labels: np.
                camera_at_zero: np.ndarray, captured_deg: list[float], config: StationConfig) -> list[float]:
     """Table angles (degrees) to capture next: on a 7.5° grid, not yet captured, scored by how
     many points of each surface still above the uncertainty target would face the camera
-    (within 65° of its line of sight), weighted by how far above the target the surface is.
+    (within 65° of its line of sight), weighted by how far above the target the surface is;
+    a surface whose systematic part alone is above the target gets no weight (no view helps).
     ``camera_at_zero``: the camera centre in the part frame at table angle 0."""
     scan = config.scan
     weights = np.zeros(len(model["surfaces"]))
     for i, s in enumerate(model["surfaces"]):
         mm, deg, _ = worst_uncertainty({"surfaces": [s]})
-        weights[i] = max(mm / scan.target_std_mm, deg / scan.target_std_deg)
+        floor_mm, floor_deg, _ = worst_uncertainty({"surfaces": [s]}, "std_systematic")
+        if floor_mm < scan.target_std_mm and floor_deg < scan.target_std_deg:
+            weights[i] = max(mm / scan.target_std_mm, deg / scan.target_std_deg)
     weights = np.where(weights > 1.0, weights, 0.0)
     if not weights.any():
         return []

@@ -9,7 +9,10 @@ RMS, and beside them two baselines of the same run: open3d's ``segment_plane`` l
 only) and the ceiling, the RMS of the constrained fit given the true labels and true relations.
 Last, the segmentation time per 10⁶ points.
 
-    python bench/segmentation.py [--parts flange l_bracket ...] [--views 12]
+The fits carry the simulated camera's sensor profile (its systematic error per surface), as the
+station's do; ``--sensor none`` leaves it out (statistical error bars only).
+
+    python bench/segmentation.py [--parts flange l_bracket ...] [--views 12] [--sensor FILE]
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import time
 import numpy as np
 import open3d as o3d
 
+from acquisition.config import DEFAULT_CONFIG
+from acquisition.sensor_profile import read_sensor_profile
 from fitting import Model
 from fitting.reconstruction import reconstruct
 from fitting.segmentation import segment
@@ -64,7 +69,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", nargs="*", default=list(PART_LIBRARY))
     parser.add_argument("--views", type=int, default=12)
+    parser.add_argument("--sensor", default=str(DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"),
+                        help="sensor profile TOML ('none': statistical error bars only)")
     args = parser.parse_args()
+    systematic = None if args.sensor == "none" else read_sensor_profile(args.sensor)
     angles = np.arange(args.views) * 360.0 / args.views
     totals = dict(found=0, scored=0, wrong=0, spurious=0, recalled=0, designed=0, correct=0, discovered=0,
                   o3d_found=0, o3d_spurious=0)
@@ -76,7 +84,7 @@ def main() -> None:
         cloud = labelled_cloud(name, angles_deg=angles)
         timing_cloud = cloud if timing_cloud is None or len(cloud.points) > len(timing_cloud.points) \
             else timing_cloud
-        rec = reconstruct(cloud.points)
+        rec = reconstruct(cloud.points, systematic=systematic)
         seg = rec.segmentation
         match = match_segments(seg.labels, [p.kind for p in seg.patches], cloud.labels, cloud.part)
         mapping = {t: f"S{k}" for t, k in match["mapping"].items()}

@@ -10,27 +10,26 @@ Candidates between well-supported surfaces come in four stages, each building on
 4. dimensions: radii, cone half-angles, distances (parallel planes, plane to axis or centre,
    parallel axes, centres) that sit on a round value (multiples of the steps, or configured).
 
-Each candidate is tested at the current constrained solution with the fitted covariance Σ:
-``χ² = cᵀ (κ² C Σ Cᵀ + F)⁻¹ c`` against the χ² quantile at ``confidence``, where F adds the
-station's systematic accuracy floor (calibration, registration) that no amount of points averages
-away — for a direction, the larger of the angular floor and the length floor over the surface's
-half-extent, per surface involved — and κ² inflates Σ for noise that is not independent from
-point to point (a stereo camera's disparity noise is correlated over pixels, a depth sensor bends
-whole planes; Σ assumes independence): each surface's κ² (:mod:`fitting.noise_correlation`, the
-variance inflation of its residuals' sums over cells of ``correlation_cell_mm``, by default a
-quarter of the surface's footprint) scales the variance of its own parameters, and the fit's
-rise on enforcing a relation is counted in independent samples (divided by the touched
-surfaces' mean κ²). The
-deviation must also be within the practical tolerance, unless the data cannot resolve that
-tolerance but do rule out the nearest other round value (a poorly seen surface keeps the relation
-the designer most probably meant, and the record says so). A candidate that already holds to
-1e-8 (implied by the relations before it) is not added. Accepted candidates are added one at a
+Each candidate is tested against the model's total error model (:meth:`Model.constraint_test`:
+the statistical covariance with each surface's own noise and its correlation κ², plus the
+systematic part, both through the constrained solution): at the current solution the linearised
+``χ² = cᵀ (C Σ_total Cᵀ)⁻¹ c`` must be within the χ² quantile at ``confidence``; then the
+relation is enforced, and kept only if the re-solved fit of the points does not reject it — the
+likelihood-ratio statistic, the fit's rise ``Σ_s ΔRSS_s / (κ_s² σ_s²)`` (in independent
+samples), counted against the total error model (scaled by ``χ²_total / χ²_statistical``, the
+share of the deviation the systematic errors can explain), within the same quantile. The
+practical tolerances (``angle_tolerance_deg``, ``length_tolerance_mm``) only ever refuse: where
+the data resolve them (``z σ_total`` within the tolerance) a larger deviation is refused. A
+relation the data do not reject but cannot resolve either (a miss as large as the tolerance
+would pass the test too) is enforced only where the data rule out the next round value (a step
+away), and is recorded as unresolved: consistent with both the exact relation and a near-miss,
+so that a reader knows the data did not decide. A candidate that already holds to 1e-8 (implied by the
+relations before it) is not added. Accepted candidates are added one at a
 time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
 two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
 degenerate intersection the solver should not be asked to find), then the most certain (smallest
-χ² per row) first; each is kept only if the re-solved fit is not significantly worse than the
-linearised test predicted. Every decision is returned with its
-statistic and reason. Units: millimetres and degrees in the settings and records.
+χ² per row) first. Every decision is returned with its statistic and reason. Units: millimetres
+and degrees in the settings and records.
 """
 
 from __future__ import annotations
@@ -44,7 +43,6 @@ from scipy.stats import chi2
 from .constraints import ANGLE_VALUED, CONSTRAINT_TYPES, Constraint
 from .errors import FitError
 from .model import Model
-from .noise_correlation import correlation_inflation, patch_cell_mm
 
 __all__ = ["DiscoverySettings", "Decision", "discover", "STAGES"]
 
@@ -63,19 +61,10 @@ class DiscoverySettings:
 
     angle_step_deg, angles_deg : round angles tried (multiples of the step, and these values).
     distance_step_mm, radius_step_mm, values_mm : round lengths tried.
-    angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted as it stands.
-    alternative_confidence : a larger deviation is still accepted where the data cannot resolve
-        the tolerance (it lies within this confidence's z of σ) but do rule out, at the same
-        confidence, the nearest other round value (one ``angle_step_deg``, ``distance_step_mm``
-        or ``radius_step_mm`` away): a Ø8 hole seen over 3 mm of its depth is parallel to the
-        bore within its 3° error, and not 15° off.
-    angle_floor_deg, length_floor_mm : systematic accuracy of the station, added to Σ. The
-        defaults are what the simulated OAK-D station shows: surfaces fitted to truth-labelled
-        points of its clouds sit up to 0.07 mm off where the depth noise would allow 0.01 (a Ø8
-        bore seen over 8 mm of its length comes out tilted by up to 1°).
-    correlation_cell_mm : cell size over which noise correlation is measured (κ²); None: a
-        quarter of each surface's footprint (residual correlation on real scans reaches across
-        25-50 mm; a fixed 2 mm cell holds one or two points of a RealSense or Kinect cloud).
+    angle_tolerance_deg, length_tolerance_mm : the largest deviation accepted where the data
+        resolve it (they only refuse: the error model decides what is accepted within them; a
+        relation the data cannot resolve to the tolerance is decided by the error model and
+        recorded as unresolved).
     confidence : of the χ² tests.
     min_points : surfaces with fewer inliers take part in no candidate.
     """
@@ -87,12 +76,8 @@ class DiscoverySettings:
     values_mm: tuple[float, ...] = ()
     angle_tolerance_deg: float = 2.0
     length_tolerance_mm: float = 0.1
-    alternative_confidence: float = 0.99
-    angle_floor_deg: float = 0.2
-    length_floor_mm: float = 0.08
     confidence: float = 0.999
     min_points: int = 300
-    correlation_cell_mm: float | None = None
 
 
 @dataclass
@@ -127,14 +112,19 @@ class Decision:
 
 @dataclass
 class _Test:
+    """A candidate's linearised test: χ² against the total and the statistical covariance, its
+    rows, its largest deviations, and the standard deviation of the deviation (total,
+    statistical, systematic) along the residual, for the angle rows (°) and the length rows
+    (mm)."""
+
     chi2: float
-    chi2_no_floor: float
+    chi2_statistical: float
     dof: int
     deviation_angle_deg: float
     deviation_mm: float
     implied: bool
-    sigma_angle_deg: float
-    sigma_mm: float
+    sigma_angle_deg: dict
+    sigma_mm: dict
 
 
 def discover(model: Model, settings: DiscoverySettings | None = None,
@@ -163,22 +153,13 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
 
 @dataclass
 class _Settings(DiscoverySettings):
-    inflation: dict = field(default_factory=dict)
-    extents: dict = field(default_factory=dict)
     objects: dict = field(default_factory=dict)
 
 
 def _measured_settings(model: Model, sids: list[str], s: DiscoverySettings) -> _Settings:
-    """The settings with what is measured on the model: each surface's κ² (see the module
-    docstring), its half-extent, and the object it belongs to (:func:`_objects`)."""
-    inliers = {sid: model.inliers(sid) for sid in sids}
-    points = {sid: model.points(sid)[inliers[sid]] for sid in sids}
-    inflation = {sid: correlation_inflation(points[sid], model.residuals(sid)[inliers[sid]],
-                                            s.correlation_cell_mm or patch_cell_mm(points[sid]))
-                 for sid in sids}
+    """The settings with the object each surface belongs to (:func:`_objects`)."""
+    points = {sid: model.points(sid)[model.inliers(sid)] for sid in sids}
     return _Settings(**{f: getattr(s, f) for f in DiscoverySettings.__dataclass_fields__},
-                     inflation=inflation,
-                     extents={sid: _half_extent(model, sid, points[sid]) for sid in sids},
                      objects=_objects(points))
 
 
@@ -219,21 +200,6 @@ def _one_object(combo, objects: dict[str, int]) -> bool:
     return len({objects.get(sid, -1) for sid in combo} - {-1}) <= 1
 
 
-def _half_extent(model: Model, sid: str, pts: np.ndarray) -> float:
-    """Half the shorter extent (mm) over which the surface's direction is measured, on its
-    inliers ``pts``: along the axis for a cylinder or cone, the narrower in-plane side for a
-    plane (uniform spread: length = √12·std)."""
-    if model.kind(sid) == "sphere":
-        return np.inf
-    centred = pts - pts.mean(axis=0)
-    if model.kind(sid) == "plane":
-        spread = np.sqrt(np.linalg.eigvalsh(centred.T @ centred / len(pts))[1])
-    else:
-        axis = np.asarray(model.surface(sid).axis_direction)
-        spread = float(np.std(centred @ axis))
-    return max(0.5 * np.sqrt(12.0) * spread, 1e-3)
-
-
 def _already(model: Model, c: Constraint) -> bool:
     """The same type on the same surfaces is in the model (user constraints always win)."""
     return any(r.constraint.type == c.type and set(r.constraint.surfaces) == set(c.surfaces)
@@ -261,8 +227,8 @@ def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test 
 
 def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
              tolerances: bool = True) -> tuple[bool, str]:
-    """Whether the test admits the candidate, and why (before it is enforced); without
-    ``tolerances`` only whether the data contradict it (a relation admitted before)."""
+    """Whether the linearised test admits the candidate, and why (before it is enforced);
+    without ``tolerances`` only whether the data reject it (a relation admitted before)."""
     if test.implied:
         return False, "implied by the relations already enforced"
     limit = chi2.ppf(s.confidence, test.dof)
@@ -271,29 +237,52 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
                        f"{limit:.3g} ({test.dof} rows)")
     if not tolerances:
         return True, "still consistent with the data"
-    unresolved = []         # beyond the tolerance, but the data cannot tell it from exact
+    unresolved = []
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
+    z = _z(s.confidence)
     for deviation, sigma, tolerance, step, unit in (
-            (test.deviation_angle_deg, test.sigma_angle_deg, s.angle_tolerance_deg, s.angle_step_deg, "°"),
-            (test.deviation_mm, test.sigma_mm, s.length_tolerance_mm, step_mm, " mm")):
-        if deviation <= tolerance:
+            (test.deviation_angle_deg, test.sigma_angle_deg["total"], s.angle_tolerance_deg,
+             s.angle_step_deg, "°"),
+            (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, step_mm, " mm")):
+        if z * sigma <= tolerance:          # the data resolve the tolerance: it decides
+            if deviation > tolerance:
+                return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
+                               f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
             continue
-        # accepted still if the data cannot resolve the tolerance (it is within z σ of exact)
-        # but do rule out the nearest other value the designer could have meant, a step away
-        z_limit = _z(s.alternative_confidence)
-        z = (step - deviation) / max(sigma, 1e-300)
-        if tolerance >= z_limit * sigma or z < z_limit:
-            return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
-                           f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
-        unresolved.append(f"off by {deviation:.3g}{unit} (σ = {sigma:.2g}{unit}): beyond the "
-                          f"tolerance {tolerance:g}{unit}, but the next round value, {step:g}{unit} "
-                          f"away, is {z:.1f} σ off")
+        # unresolved: the data cannot tell the relation from a miss as large as the tolerance
+        if (step - deviation) < z * sigma:
+            return False, (f"off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}: the data "
+                           f"cannot tell it from the next round value, {step:g}{unit} away")
+        unresolved.append(f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, "
+                          f"consistent with both the exact relation and a miss of "
+                          f"{z * sigma:.2g}{unit}, beyond the tolerance {tolerance:g}{unit}")
     return True, "; ".join(["consistent with the data"] + unresolved)
 
 
-def _record_test(record, test: "_Test", increase: float, stage: str) -> None:
-    record.test = {"chi2": test.chi2, "dof": test.dof, "p_value": float(chi2.sf(test.chi2, test.dof)),
-                   "fit_increase_sigma2": float(increase), "stage": stage}
+def _resolved(reason: str) -> bool:
+    return "unresolved" not in reason
+
+
+def _record_test(record, test: "_Test", rise: float, lr: float, reason: str, stage: str) -> None:
+    record.test = {"chi2": test.chi2, "chi2_statistical": test.chi2_statistical, "dof": test.dof,
+                   "p_value": float(chi2.sf(test.chi2, test.dof)),
+                   "fit_increase_sigma2": float(rise), "likelihood_ratio": float(lr),
+                   "resolved": _resolved(reason), "stage": stage}
+    for name, sigma, deviation in (("angle_deg", test.sigma_angle_deg, test.deviation_angle_deg),
+                                   ("mm", test.sigma_mm, test.deviation_mm)):
+        if sigma["total"] > 0:
+            record.test[f"deviation_{name}"] = deviation
+            record.test[f"std_{name}"] = dict(sigma)
+    if not _resolved(reason):
+        record.test["unresolved"] = reason.split("; ", 1)[1]
+
+
+def _likelihood_ratio(rise: float, tests: list["_Test"]) -> float:
+    """The re-solved fit's rise (in independent samples, against the statistical noise) counted
+    against the total error model: scaled by the share χ²_total / χ²_statistical of the
+    linearised tests (the systematic errors explain the rest)."""
+    stat = sum(t.chi2_statistical for t in tests)
+    return rise * (sum(t.chi2 for t in tests) / stat if stat > 1e-12 else 1.0)
 
 
 def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) -> Decision:
@@ -302,25 +291,27 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     if not accepted:
         return _decision(constraint, False, reason, test, stage)
     try:
-        (record,), increase = _enforce(model, [constraint], s)
+        (record,), rise = _enforce(model, [constraint])
     except FitError as error:
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
-    allowed = _allowed_increase(test, s)
-    if increase > allowed:
+    lr, limit = _likelihood_ratio(rise, [test]), chi2.ppf(s.confidence, test.dof)
+    if lr > limit:
         model.undo()
-        return _decision(constraint, False, f"the fit got worse by {increase:.3g} σ² (the test "
-                                            f"allowed {allowed:.3g})", test, stage)
-    _record_test(record, test, increase, stage)
+        return _decision(constraint, False, f"the re-solved fit rejects it: likelihood ratio "
+                                            f"{lr:.3g} above the quantile {limit:.3g} (fit rise "
+                                            f"{rise:.3g} σ²)", test, stage)
+    _record_test(record, test, rise, lr, reason, stage)
     return _decision(constraint, True, reason, test, stage)
 
 
 def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Decision]:
     """The relations of the model before the last views, tested anew at the current solution
-    and the ones the new data do not contradict (χ²; the practical tolerances were applied when
-    they were admitted) enforced in one solve (a warm start: no re-solve per relation).
-    If the batch does not hold (a solve failure, or a fit worse than the tests together allow),
-    nothing is added and discovery proposes them one by one as before."""
+    and the ones the new data do not reject (χ²; the practical tolerances were applied when
+    they were admitted) enforced in one solve (a warm start: no re-solve per relation), kept if
+    the likelihood ratio of the batch is within the quantile for all their rows. If the batch
+    does not hold (a solve failure, or a rejected fit), nothing is added and discovery proposes
+    them one by one as before."""
     admitted, decisions = [], []
     for constraint, test in _tested(model, carried, s):
         accepted, reason = _verdict(constraint, test, s, tolerances=False)
@@ -330,25 +321,20 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
             decisions.append(_decision(constraint, False, reason, test, "carried"))
     if not admitted:
         return decisions
-    allowed = sum(_allowed_increase(t, s) for _, t, _ in admitted)
     try:
-        records, increase = _enforce(model, [c for c, _, _ in admitted], s)
+        records, rise = _enforce(model, [c for c, _, _ in admitted])
     except FitError:
         return decisions
-    if increase > allowed:
+    tests = [t for _, t, _ in admitted]
+    lr = _likelihood_ratio(rise, tests)
+    if lr > chi2.ppf(s.confidence, sum(t.dof for t in tests)):
         model.undo()
         return decisions
     for record, (constraint, test, reason) in zip(records, admitted):
-        _record_test(record, test, increase / len(records), "carried")
+        _record_test(record, test, rise / len(records), lr / len(records), reason, "carried")
         decisions.append(_decision(constraint, True, reason + " (carried over from the model "
                                    "before the last views)", test, "carried"))
     return decisions
-
-
-def _allowed_increase(test: "_Test", s: "_Settings") -> float:
-    """How much enforcing a relation may raise the fit (RSS / σ²): the test's quantile plus twice
-    its statistic without the systematic floor (the linearised prediction, with slack)."""
-    return chi2.ppf(s.confidence, test.dof) + 2.0 * test.chi2_no_floor
 
 
 def _z(confidence: float) -> float:
@@ -356,45 +342,47 @@ def _z(confidence: float) -> float:
     return float(np.sqrt(chi2.ppf(confidence, 1)))
 
 
-def _enforce(model: Model, constraints: list[Constraint], s: "_Settings") -> tuple[list, float]:
+def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
     """Enforce ``constraints`` as discovered relations, in one solve; returns their records and
-    how much the fit rose, RSS / (κ²σ²) with κ² the mean of the surfaces they touch (correlated
-    residuals rise together: the rise in independent samples' worth), over each surface's
-    inliers before (the solve re-trims, and a sum over other points would not compare). Raises
-    FitError if they cannot be enforced."""
-    touched = {sid for c in constraints for sid in c.surfaces}
-    inflation = float(np.mean([s.inflation.get(sid, 1.0) for sid in touched]))
-    sigma2 = model.noise_variance()
+    how much the fit rose, ``Σ_s ΔRSS_s / (κ_s² σ_s²)`` (each surface's rise in independent
+    samples' worth of its own noise), over each surface's inliers before (the solve re-trims,
+    and a sum over other points would not compare). Raises FitError if they cannot be
+    enforced."""
+    noise = model.surface_noise()
     points = {sid: model.inliers(sid).copy() for sid in model.surface_ids}
     before = _rss(model, points)
     records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                      for c in constraints])
-    return records, (_rss(model, points) - before) / max(inflation * sigma2, 1e-300)
+    after = _rss(model, points)
+    return records, sum((after[sid] - before[sid]) / max(noise[sid][0] * noise[sid][1], 1e-300)
+                        for sid in points)
 
 
-def _rss(model: Model, points: dict[str, np.ndarray]) -> float:
-    """The fit's residual sum of squares over the given points of each surface."""
-    return sum(float(np.sum(model.residuals(sid)[keep] ** 2)) for sid, keep in points.items())
+def _rss(model: Model, points: dict[str, np.ndarray]) -> dict[str, float]:
+    """Each surface's residual sum of squares over the given points."""
+    return {sid: float(np.sum(model.residuals(sid)[keep] ** 2)) for sid, keep in points.items()}
 
 
 def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
-    r, units, cov = model.constraint_test(constraint, s.inflation)
+    r, units, stat, sys = model.constraint_test(constraint)
     angle = np.array([u == "angle" for u in units])
-    extents = s.extents
-    # a direction's systematic floor: the station's angular one, or its length floor over the
-    # surface's own extent, whichever is larger (a short bore's axis is only as good as its ends)
-    angle_floor2 = sum(max(np.radians(s.angle_floor_deg), s.length_floor_mm / extents.get(sid, np.inf)) ** 2
-                       for sid in constraint.surfaces)
-    floor = np.where(angle, angle_floor2, s.length_floor_mm ** 2)
-    cov = 0.5 * (cov + cov.T)
-    stat = float(r @ np.linalg.lstsq(cov + np.diag(floor), r, rcond=None)[0])
-    bare = max(float(r @ np.linalg.pinv(cov + 1e-300 * np.eye(len(r)), hermitian=True) @ r), 0.0)
-    dev_angle = float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0))))
-    dev_mm = float(np.abs(r[~angle]).max(initial=0.0))
-    full = cov + np.diag(floor)
-    return _Test(stat, bare, len(r), dev_angle, dev_mm, bool(np.abs(r).max(initial=0.0) < IMPLIED),
-                 _sigma_along(r[angle], full[np.ix_(angle, angle)], np.degrees(1.0)),
-                 _sigma_along(r[~angle], full[np.ix_(~angle, ~angle)], 1.0))
+    stat, sys = 0.5 * (stat + stat.T), 0.5 * (sys + sys.T)
+    total = stat + sys
+    return _Test(_chi2(r, total), _chi2(r, stat), len(r),
+                 float(np.degrees(np.arcsin(np.minimum(np.abs(r[angle]).max(initial=0.0), 1.0)))),
+                 float(np.abs(r[~angle]).max(initial=0.0)),
+                 bool(np.abs(r).max(initial=0.0) < IMPLIED),
+                 {part: _sigma_along(r[angle], cov[np.ix_(angle, angle)], np.degrees(1.0))
+                  for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))},
+                 {part: _sigma_along(r[~angle], cov[np.ix_(~angle, ~angle)], 1.0)
+                  for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))})
+
+
+def _chi2(r: np.ndarray, cov: np.ndarray) -> float:
+    """``rᵀ cov⁻¹ r``; a row the covariance gives no variance counts as exact (a tiny ridge, so
+    a residual there is refused rather than ignored)."""
+    ridge = 1e-12 * max(float(np.max(np.diag(cov), initial=0.0)), 1e-300)
+    return max(float(r @ np.linalg.solve(cov + ridge * np.eye(len(r)), r)), 0.0)
 
 
 def _sigma_along(r: np.ndarray, cov: np.ndarray, unit: float) -> float:

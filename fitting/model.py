@@ -21,15 +21,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from .constraints import ANGLE_VALUED, Constraint, make_constraint
+from .error_model import SAMPLE_POINTS, SurfaceSample, Systematic, systematic_covariance
 from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
+from .noise_correlation import correlation_inflation, patch_cell_mm
 from .primitives import PRIMITIVES, Primitive, to_fields
 from .solver import (MIN_SCALE_MM, Problem, SolveReport, objective_scale, solve_exact,
                      solve_penalty)
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
-from .uncertainty import tangent_covariance
+from .uncertainty import projection, sandwich_covariance, tangent_covariance
 
-__all__ = ["Model", "ConstraintRecord"]
+__all__ = ["Model", "ConstraintRecord", "COVARIANCE_PARTS"]
+
+COVARIANCE_PARTS = ("total", "statistical", "systematic")
 
 SOLVERS = {"slsqp": solve_exact, "penalty": solve_penalty}
 
@@ -58,6 +62,8 @@ class _Surface:
     inliers: np.ndarray
     voxels: np.ndarray | None = None  # coreset voxel of each point (curved surfaces, many points)
     sq_norm: float = 0.0              # Σ‖x‖² of the points, for the problem's length scale
+    views: np.ndarray | None = None   # the view each point came from (a scan), or None
+    kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
 
     def data(self) -> SurfaceData:
         voxels = None if self.voxels is None else self.voxels[self.inliers]
@@ -73,20 +79,31 @@ class Model:
     trim_sigma : points farther than this many robust standard deviations (1.4826·MAD) from their
         surface are left out of the fit; None keeps every point.
     coreset_budget : reduced points per curved surface.
+    systematic : the measurement's systematic errors (:class:`fitting.error_model.Systematic`),
+        carried into every covariance beside the statistical part; None: statistical only.
+    correlation_cell_mm : cell size over which each surface's noise correlation κ² is measured;
+        None: a quarter of the surface's footprint (:func:`fitting.noise_correlation.patch_cell_mm`).
+
+    The statistical covariance is the sandwich of each surface's own noise variance (from its
+    residuals) and κ² through the constrained solution (:mod:`fitting.uncertainty`); the total
+    adds the systematic part.
     """
 
     def __init__(self, solver: str = "slsqp", trim_sigma: float | None = 3.0,
-                 coreset_budget: int = CORESET_BUDGET):
+                 coreset_budget: int = CORESET_BUDGET, systematic: Systematic | None = None,
+                 correlation_cell_mm: float | None = None):
         if solver not in SOLVERS:
             raise FitError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
         self.solver, self.trim_sigma, self.coreset_budget = solver, trim_sigma, coreset_budget
+        self.systematic = systematic if systematic is not None else Systematic()
+        self.correlation_cell_mm = correlation_cell_mm
         self._surfaces: dict[str, _Surface] = {}
         self.records: list[ConstraintRecord] = []
         self.origin: np.ndarray | None = None
         self.seconds = 0.0
         self.last_report: SolveReport | None = None
         self._solved: Problem | None = None
-        self._covariance: tuple[Problem, np.ndarray] | None = None
+        self._covariance: dict[str, np.ndarray] | None = None   # per part, at _solved
         self._before: tuple | None = None       # the state before the last add_constraints
 
     @classmethod
@@ -120,8 +137,10 @@ class Model:
         return self._surfaces[sid].kind.kind
 
     def add_surface(self, sid: str, kind: str, points: np.ndarray,
-                    normals: np.ndarray | None = None) -> Primitive:
+                    normals: np.ndarray | None = None, views: np.ndarray | None = None) -> Primitive:
         """Add surface ``sid`` of type ``kind`` through ``points`` (n, 3, mm); fit it alone.
+        ``views``: the index of the view each point came from, for the systematic errors per
+        view.
 
         Raises :class:`DegenerateSurfaceError` naming the surface when the points cannot
         determine it.
@@ -140,8 +159,12 @@ class Model:
             normals = np.asarray(normals, dtype=float)
         theta = primitive.canonical(initial_theta(kind, local, normals))
         voxels = None if primitive.kind == "plane" else voxel_index(local, self.coreset_budget)
+        if views is not None:
+            views = np.asarray(views).astype(np.int64).reshape(-1)
+            if len(views) != len(local):
+                raise FitError(f"surface {sid}: {len(views)} view indices for {len(local)} points")
         surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool), voxels,
-                           float(np.sum(local ** 2)))
+                           float(np.sum(local ** 2)), views)
         self._surfaces[sid] = surface
         self._solved, self._before = None, None
         try:
@@ -297,31 +320,68 @@ class Model:
                  for sid, s in self._surfaces.items())
         return sq / max(n - (problem.dof - rank), 1)
 
-    def tangent_covariance(self, sigma2: float | None = None) -> tuple[Problem, np.ndarray]:
-        """The solution's chart and its tangent covariance (σ² from the residuals by default;
-        that one is kept until the next solve)."""
-        if sigma2 is None and self._covariance is not None and self._solved is not None:
-            return self._covariance
-        problem = self._solution_problem()
-        result = problem, tangent_covariance(problem, self.noise_variance() if sigma2 is None else sigma2)
-        if sigma2 is None:
-            self._covariance = result
-        return result
+    def surface_noise(self) -> dict[str, tuple[float, float]]:
+        """Per surface, its noise variance σ² (mm², from its inliers' residuals with its own
+        degrees of freedom) and its correlation inflation κ² (measured once per inlier set)."""
+        out = {}
+        for sid, s in self._surfaces.items():
+            r = self.residuals(sid)[s.inliers]
+            count = int(s.inliers.sum())
+            if s.kappa2 is None or s.kappa2[0] != count:
+                pts = s.points[s.inliers]
+                cell = self.correlation_cell_mm or patch_cell_mm(pts)
+                s.kappa2 = (count, correlation_inflation(pts, r, cell))
+            out[sid] = (float(r @ r) / max(count - s.kind.dof, 1), s.kappa2[1])
+        return out
 
-    def constraint_test(self, constraint: Constraint, inflation: dict[str, float] | None = None
-                        ) -> tuple[np.ndarray, list[str], np.ndarray]:
+    def tangent_covariance(self, sigma2: float | None = None, part: str = "total"
+                           ) -> tuple[Problem, np.ndarray]:
+        """The solution's chart and its tangent covariance: ``part`` of the error model
+        (``"total"``, ``"statistical"`` or ``"systematic"``, kept until the next solve), or, with
+        ``sigma2``, that of independent noise of that variance on every point (the Cramér-Rao
+        bound at true parameters)."""
+        problem = self._solution_problem()
+        if sigma2 is not None:
+            return problem, tangent_covariance(problem, sigma2)
+        if self._covariance is None:
+            proj = projection(problem)
+            noise = self.surface_noise()
+            stat = sandwich_covariance(problem, proj,
+                                       [noise[sid][0] * noise[sid][1] for sid in self.surface_ids])
+            sys = (np.zeros_like(stat) if self.systematic.empty else
+                   systematic_covariance(self._samples(problem), proj, self.systematic))
+            self._covariance = {"statistical": stat, "systematic": sys, "total": stat + sys}
+        if part not in COVARIANCE_PARTS:
+            raise FitError(f"unknown covariance part {part!r}; choose one of "
+                           f"{', '.join(COVARIANCE_PARTS)}")
+        return problem, self._covariance[part]
+
+    def _samples(self, problem: Problem) -> list[SurfaceSample]:
+        """Each surface's inliers, sampled, for the systematic propagation."""
+        charts = problem.chart_jacobians(np.zeros(problem.dof))
+        out = []
+        for i, (sid, s) in enumerate(self._surfaces.items()):
+            index = np.flatnonzero(s.inliers)
+            take = index if len(index) <= SAMPLE_POINTS else \
+                np.random.default_rng(0).choice(index, SAMPLE_POINTS, replace=False)
+            local, theta = s.points[take], problem.theta0[i]
+            out.append(SurfaceSample(local + self.origin, s.kind.normals(theta, local),
+                                     s.kind.jacobian(theta, local) @ charts[i],
+                                     None if s.views is None else s.views[take],
+                                     len(index) / len(take),
+                                     slice(problem.offsets[i], problem.offsets[i + 1]),
+                                     s.kind.kind != "plane"))
+        return out
+
+    def constraint_test(self, constraint: Constraint
+                        ) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
         """A relation not (yet) in the model, at the current solution: its residual rows
         (natural units: mm, or cosines/sines), their units, and their covariance (m, m) from the
-        parameters' covariance — what a χ² test of the relation needs. ``inflation``: a variance
-        factor per surface (κ², for residuals correlated from point to point), applied to that
-        surface's parameters (their correlations with others kept)."""
+        parameters' statistical and systematic covariances — what a χ² test of the relation
+        needs."""
         constraint = self._make(constraint)
-        problem, cov = self.tangent_covariance()
-        if inflation:
-            scale = np.ones(problem.dof)
-            for i, sid in enumerate(self.surface_ids):
-                scale[problem.offsets[i]:problem.offsets[i + 1]] = np.sqrt(inflation.get(sid, 1.0))
-            cov = cov * np.outer(scale, scale)
+        problem, stat = self.tangent_covariance(part="statistical")
+        _, sys = self.tangent_covariance(part="systematic")
         index = [self.surface_ids.index(sid) for sid in constraint.surfaces]
         kinds = [problem.kinds[i] for i in index]
         thetas = [problem.theta0[i] for i in index]
@@ -331,7 +391,7 @@ class Model:
         jac = np.zeros((len(r), problem.dof))
         for i, block in zip(index, blocks):
             jac[:, problem.offsets[i]:problem.offsets[i + 1]] += block @ charts[i]
-        return np.asarray(r, float), list(units), jac @ cov @ jac.T
+        return np.asarray(r, float), list(units), jac @ stat @ jac.T, jac @ sys @ jac.T
 
     def undo(self) -> list[ConstraintRecord]:
         """Take back the last :meth:`add_constraints`: its relations leave, and every surface
@@ -369,16 +429,17 @@ class Model:
         self.solve()
         return record
 
-    def quantity_std(self, quantity, sigma2: float | None = None) -> float:
-        """Standard deviation of ``quantity(model_surfaces: dict[id, Primitive]) -> float``."""
-        problem, cov = self.tangent_covariance(sigma2)
+    def quantity_std(self, quantity, sigma2: float | None = None, part: str = "total") -> float:
+        """Standard deviation of ``quantity(model_surfaces: dict[id, Primitive]) -> float``
+        (``part`` and ``sigma2`` as for :meth:`tangent_covariance`)."""
+        problem, cov = self.tangent_covariance(sigma2, part)
         grad = _tangent_gradient(problem, self.surface_ids, self.origin, quantity)
         return float(np.sqrt(max(grad @ cov @ grad, 0.0)))
 
-    def parameter_covariance(self) -> dict[str, np.ndarray]:
+    def parameter_covariance(self, part: str = "total") -> dict[str, np.ndarray]:
         """Per surface, the covariance of its parameter vector in the part frame (mm, and the
-        vector's own units)."""
-        problem, cov = self.tangent_covariance()
+        vector's own units); ``part`` of the error model as for :meth:`tangent_covariance`."""
+        problem, cov = self.tangent_covariance(part=part)
         out = {}
         for i, sid in enumerate(self.surface_ids):
             kind = self._surfaces[sid].kind
@@ -388,9 +449,21 @@ class Model:
             out[sid] = g @ cov[sl, sl] @ g.T
         return out
 
-    def parameter_std(self) -> dict[str, np.ndarray]:
+    def parameter_std(self, part: str = "total") -> dict[str, np.ndarray]:
         """Per surface, the standard deviation of each entry of its parameter vector."""
-        return {sid: np.sqrt(np.maximum(np.diag(c), 0.0)) for sid, c in self.parameter_covariance().items()}
+        return {sid: np.sqrt(np.maximum(np.diag(c), 0.0))
+                for sid, c in self.parameter_covariance(part).items()}
+
+    def error_model(self) -> dict:
+        """What the standard deviations stand for (model.json's ``error_model``)."""
+        statistical = ("each surface's fit covariance from its residuals' variance, inflated by "
+                       "their correlation from point to point (kappa2), through the relations")
+        if self.systematic.empty:
+            return {"statistical": statistical, "systematic": None, "statistical_only": True,
+                    "note": "no systematic errors given: the error bars are statistical only "
+                            "and understate what a sensor's calibration and distortion add"}
+        return {"statistical": statistical, "systematic": self.systematic.to_dict(),
+                "statistical_only": False}
 
     def location_std(self, covariances: dict[str, np.ndarray] | None = None) -> dict[str, float]:
         """Per surface, how well its position is known where its points are (mm, the worst
@@ -411,18 +484,28 @@ class Model:
         return out
 
     def to_dict(self, seconds: float | None = None) -> dict:
-        """The model as DESIGN.md's model.json structure."""
-        covariances = self.parameter_covariance() if self._surfaces else {}
-        location = self.location_std(covariances) if self._surfaces else {}
+        """The model as model.json: units and frame, the surfaces with their parameters, point
+        counts, RMS and standard deviations (``std``: total; ``std_statistical`` and
+        ``std_systematic``: its two parts; each with ``location_mm``, see
+        :meth:`location_std`), the relations, the fit, and the ``error_model`` behind the stds."""
+        stds = {}
+        for part in COVARIANCE_PARTS if self._surfaces else ():
+            covariances = self.parameter_covariance(part)
+            location = self.location_std(covariances)
+            for sid, s in self._surfaces.items():
+                std = to_fields(s.kind.kind, np.sqrt(np.maximum(np.diag(covariances[sid]), 0.0)))
+                std["location_mm"] = location[sid]
+                stds[sid, part] = std
+        noise = self.surface_noise() if self._surfaces else {}
         surfaces = []
         for sid, s in self._surfaces.items():
             entry = {"id": sid, "type": s.kind.kind}
             entry.update(to_fields(s.kind.kind, self.surface(sid).to_vector()))
             r = self.residuals(sid)[s.inliers]
-            std = to_fields(s.kind.kind, np.sqrt(np.maximum(np.diag(covariances[sid]), 0.0)))
-            std["location_mm"] = location[sid]
             entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
-                         rms=float(np.sqrt(np.mean(r ** 2))), std=std)
+                         rms=float(np.sqrt(np.mean(r ** 2))), kappa2=noise[sid][1],
+                         std=stds[sid, "total"], std_statistical=stds[sid, "statistical"],
+                         std_systematic=stds[sid, "systematic"])
             surfaces.append(entry)
         constraints = []
         for rec in self.records:
@@ -438,8 +521,10 @@ class Model:
                 entry["note"] = rec.note
             if rec.test:
                 entry["test"] = rec.test
+                entry["resolved"] = rec.test["resolved"]
             constraints.append(entry)
         return {"units": "mm", "frame": "part", "surfaces": surfaces, "constraints": constraints,
+                "error_model": self.error_model(),
                 "fit": {"rms": self.rms(), "solver": self.solver,
                         "seconds": self.seconds if seconds is None else seconds,
                         "sigma": float(np.sqrt(self.noise_variance())) if self._surfaces else None}}

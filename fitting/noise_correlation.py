@@ -23,12 +23,14 @@ CELLS_ACROSS = 4      # a patch is cut into about this many cells along each of 
 
 
 def correlation_inflation(points: np.ndarray, residuals: np.ndarray, cell_mm: float) -> float:
-    """κ² (≥ 1) of ``residuals`` (n,) at ``points`` (n, 3, mm) over cubic cells of ``cell_mm``."""
+    """κ² (≥ 1) of ``residuals`` (n,) at ``points`` (n, 3, mm) over cubic cells of ``cell_mm``
+    laid from the points' lowest corner (the same in any frame the points are shifted to)."""
     residuals = np.asarray(residuals, float)
     den = float(residuals @ residuals)
     if den <= 0.0 or len(residuals) < 2:
         return 1.0
-    cells = np.floor(np.asarray(points, float) / cell_mm).astype(np.int64)
+    points = np.asarray(points, float)
+    cells = np.floor((points - points.min(axis=0)) / cell_mm).astype(np.int64)   # from its corner
     _, group = np.unique(cells, axis=0, return_inverse=True)
     sums = np.bincount(group.ravel(), weights=residuals)
     return max(float(sums @ sums) / den, 1.0)

@@ -11,6 +11,7 @@ import numpy as np
 
 from .constraints import Constraint
 from .discovery import Decision, DiscoverySettings, discover
+from .error_model import Systematic
 from .errors import FitError
 from .model import Model
 from .segmentation import Segmentation, SegmentationSettings, segment
@@ -51,14 +52,18 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                 segmentation: SegmentationSettings | None = None,
                 discovery: DiscoverySettings | None = None, solver: str = "slsqp",
                 progress=None,
-                earlier: tuple[np.ndarray, "Reconstruction"] | None = None) -> Reconstruction:
+                earlier: tuple[np.ndarray, "Reconstruction"] | None = None,
+                systematic: Systematic | None = None,
+                views: np.ndarray | None = None) -> Reconstruction:
     """Fit ``points`` (n, 3, mm). ``labels`` (one int per point, −1 unassigned) name surface
     ``S<k>``; without them the cloud is segmented. ``constraints``: dicts with ``type``,
     ``surfaces``, ``value`` (mm or radians), always enforced; discovery adds to them.
     ``progress``: optional callable taking a stage description. ``earlier``: (points,
     reconstruction) of an earlier state of the same cloud (a scan before its last views): a warm
     start, where its surfaces are grown first and keep their ids, and its discovered relations
-    are re-tested and enforced together before discovery looks for new ones."""
+    are re-tested and enforced together before discovery looks for new ones. ``systematic``:
+    the measurement's systematic errors, in every covariance and test (None: statistical only);
+    ``views``: the view index of each point (a scan), for the errors per view."""
     seconds = {}
     start = time.perf_counter()
     seg = None
@@ -86,7 +91,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
             raise FitError(f"the constraint file types surface {sid}, but there is no surface "
                            f"{sid}; surfaces: {', '.join(sorted(named, key=lambda x: int(x[1:])))}")
     start = time.perf_counter()
-    model = Model(solver=solver)
+    model = Model(solver=solver, systematic=systematic)
     for k in ids:
         sid = f"S{k}"
         mask = labels == k
@@ -95,7 +100,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         if progress:
             progress(f"fitting {sid}")
         kind = surface_types.get(sid) or known.get(sid) or select_type(pts, nrm)
-        model.add_surface(sid, kind, pts, nrm)
+        model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask])
     for c in constraints or []:
         if progress:
             progress(f"enforcing {c['type']}({', '.join(c['surfaces'])})")

@@ -108,6 +108,12 @@ class Problem:
                        self.constraints[:k] + self.constraints[k + 1:], self.length_scale,
                        self.objective_scale)
 
+    def reweighted(self, factor: float) -> "Problem":
+        """The same problem at the same point, its objective normalised by ``factor`` times
+        more (the data weigh that much less against the constraints' penalty)."""
+        return Problem(self.kinds, self.theta0, self.data, self.constraints, self.length_scale,
+                       self.objective_scale * factor)
+
     def blocks(self) -> list[tuple[list[int], list[int]]]:
         """The independent parts of the problem: (surface indices, constraint indices) of each
         set of surfaces joined through relations, in surface order."""
@@ -260,11 +266,24 @@ def _violated(problem: Problem) -> list[int]:
             if len(r) and np.abs(r).max() > CONFLICT_TOLERANCE]
 
 
+RELAXED_DATA = 1e-10     # weight of the data, relative, when asking whether relations can hold
+
+
 def _check_conflicts(problem: Problem) -> None:
     """Refuse a set the penalty method could not satisfy, naming the constraints that clash:
-    the violated ones, and each one whose removal lets the violated ones hold."""
+    the violated ones, and each one whose removal lets the violated ones hold. Before that, the
+    relations are tried with the data weighing almost nothing: on very precise data (a micron
+    of noise, or exact samples of a CAD model) the fit's curvature is so large that λ = 1e8
+    does not pull the parameters onto relations that do hold together; then the problem
+    continues from there."""
     violated = _violated(problem)
     if not violated:
+        return
+    relaxed = problem.reweighted(1.0 / RELAXED_DATA)
+    solve_penalty(relaxed, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7)
+    if not _violated(relaxed):
+        problem.set_chart(relaxed.theta0)
+        problem.prepare_constraints()
         return
     touched = {i for k in violated for i in problem.constraints[k][1]}
     culprits = set(violated)

@@ -1,9 +1,13 @@
 """Parameter covariance on the constraint manifold, and the constrained Cramér-Rao bound.
 
 With the data Jacobian J and the constraint Jacobian C, both in tangent coordinates, and a basis Z
-of C's null space, ``Σ = σ² Z (Zᵀ JᵀJ Z)⁻¹ Zᵀ``. At the fitted parameters with σ² from the
-residuals this is the estimate's covariance; at the true parameters with the true noise it is the
-constrained Cramér-Rao bound (no unbiased estimator does better).
+of C's null space, the constrained least-squares solution moves by ``δθ = −P Jᵀ δr`` for a change
+``δr`` of the residuals, with ``P = Z (Zᵀ JᵀJ Z)⁺ Zᵀ``. For independent noise of variance σ² the
+covariance is ``σ² P``: at the fitted parameters with σ² from the residuals this is the estimate's
+covariance; at the true parameters with the true noise it is the constrained Cramér-Rao bound (no
+unbiased estimator does better). Where each surface's noise has its own variance σ_s² and its
+residuals are correlated (κ_s², :mod:`fitting.noise_correlation`), the covariance is the sandwich
+``P (Σ_s κ_s² σ_s² J_sᵀJ_s) P``.
 """
 
 from __future__ import annotations
@@ -13,20 +17,32 @@ import scipy.linalg
 
 from .solver import Problem
 
-__all__ = ["tangent_covariance", "information_matrix"]
+__all__ = ["information_blocks", "projection", "tangent_covariance", "sandwich_covariance"]
 
 
-def information_matrix(problem: Problem) -> np.ndarray:
-    """``JᵀJ`` (dof, dof) in tangent coordinates at the chart point (unnormalised, mm⁻² units)."""
+def information_blocks(problem: Problem) -> list[np.ndarray]:
+    """``J_sᵀJ_s`` per surface (dof_s, dof_s) in tangent coordinates at the chart point
+    (unnormalised, mm⁻² units)."""
     zero = np.zeros(problem.dof)
     _, _, blocks = problem.data_terms(zero, want_hessian=True)
-    return 0.5 * problem.objective_scale * scipy.linalg.block_diag(*blocks)
+    return [0.5 * problem.objective_scale * b for b in blocks]
+
+
+def projection(problem: Problem) -> np.ndarray:
+    """``P = Z (Zᵀ JᵀJ Z)⁺ Zᵀ`` (dof, dof) at the chart point of ``problem``."""
+    info = scipy.linalg.block_diag(*information_blocks(problem))
+    _, cj = problem.constraint_terms(np.zeros(problem.dof))
+    z = scipy.linalg.null_space(cj) if len(cj) else np.eye(problem.dof)
+    return z @ np.linalg.pinv(z.T @ info @ z, hermitian=True) @ z.T
 
 
 def tangent_covariance(problem: Problem, sigma2: float) -> np.ndarray:
-    """``σ² Z (Zᵀ JᵀJ Z)⁻¹ Zᵀ`` (dof, dof) at the chart point of ``problem``."""
-    info = information_matrix(problem)
-    _, cj = problem.constraint_terms(np.zeros(problem.dof))
-    z = scipy.linalg.null_space(cj) if len(cj) else np.eye(problem.dof)
-    reduced = z.T @ info @ z
-    return sigma2 * z @ np.linalg.pinv(reduced, hermitian=True) @ z.T
+    """``σ² P``: independent noise of variance ``sigma2`` (mm²) on every point."""
+    return sigma2 * projection(problem)
+
+
+def sandwich_covariance(problem: Problem, proj: np.ndarray, variances: list[float]) -> np.ndarray:
+    """``P (Σ_s v_s J_sᵀJ_s) P`` with ``v_s`` the noise variance of surface s's points times its
+    correlation inflation κ_s² (mm²), ``proj`` = :func:`projection`."""
+    blocks = [v * b for v, b in zip(variances, information_blocks(problem))]
+    return proj @ scipy.linalg.block_diag(*blocks) @ proj

@@ -180,7 +180,8 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
 def score_session(directory) -> dict:
     """A finished sim scan session against its truth: surfaces found and typed (merged.ply's
     labels against truth labels), relations recalled / correct, and every designed dimension
-    between found surfaces with its error and the model's own standard deviation for it."""
+    between found surfaces with its error and the model's own standard deviation for it; the
+    part and the transform of the session's part frame into its mesh frame."""
     directory = Path(directory)
     truth = json.loads((directory / "sim_truth.json").read_text())
     registration = json.loads((directory / "registration.json").read_text())
@@ -201,7 +202,7 @@ def score_session(directory) -> dict:
     surfaces = {s["id"]: from_fields(transform_surface(s, to_mesh)) for s in model["surfaces"]}
     scores = relation_scores(surfaces, model["constraints"], part, mapping)
     return {"match": match, "mapping": mapping, "relations": scores, "model": model,
-            "true_labels": true_labels}
+            "true_labels": true_labels, "part": part, "part_to_mesh": to_mesh}
 
 
 def worst_dimension_errors(dimensions: list[dict]) -> tuple[float, float]:

@@ -37,8 +37,8 @@ def test_designed_relations_found_and_a_two_degree_miss_rejected_with_its_reason
     decisions = discover(model)
     found = _found(model)
     assert ("parallel", frozenset({"S0", "S1"}), None) in found
-    assert ("orthogonal", frozenset({"S0", "S2"}), None) in found or \
-        ("orthogonal", frozenset({"S1", "S2"}), None) in found
+    # S2 square to the plate: enforced on the pair or through the bore (S2 ⊥ S4 ∥ S0)
+    assert abs(np.dot(model.surface("S0").normal, model.surface("S2").normal)) < 1e-8
     assert ("distance", frozenset({"S0", "S1"}), 20.0) in found
     assert ("radius", frozenset({"S4"}), 6.0) in found
     # S3 is 2° off square to the plate and to S2: never made orthogonal

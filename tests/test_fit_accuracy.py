@@ -104,7 +104,7 @@ def test_relations_added_one_at_a_time_reach_the_all_at_once_solution(part_name)
 def test_independent_parts_are_solved_apart_to_the_same_optimum():
     """Two parts in one model, no relation between them: each is solved as a problem of its
     own (a weak surface of one cannot drift in the other's solve). The result is each part's
-    own optimum, with the same uncertainty per unit noise, and a relation implied by others in the second part
+    own optimum, with the same uncertainty, and a relation implied by others in the second part
     is reported as such on that relation."""
     rng = np.random.default_rng(8)
     parts = {"a": PARTS["stepped_block"](rng, sigma=0.2, pose=random_pose(rng)),
@@ -129,13 +129,12 @@ def test_independent_parts_are_solved_apart_to_the_same_optimum():
     assert max(r.residual for r in both.records) < 1e-9
     assert both.records[-1].note.startswith("redundant"), both.records[-1].note
     assert all(r.note is None for r in both.records[:-1])
-    # the uncertainty per unit noise (σ² is estimated from the residuals of the whole model)
-    std = {sid: v / np.sqrt(both.noise_variance()) for sid, v in both.parameter_std().items()}
+    # the same uncertainty (each surface's noise is measured on its own residuals)
+    std = both.parameter_std()
     for name in parts:
         alone = build([name])
         alone.add_constraints(relations[name])
-        alone_std = {sid: v / np.sqrt(alone.noise_variance())
-                     for sid, v in alone.parameter_std().items()}
+        alone_std = alone.parameter_std()
         for sid in alone.surface_ids:
             np.testing.assert_allclose(both.surface(sid).to_vector(), alone.surface(sid).to_vector(),
                                        atol=1e-7)

@@ -1,0 +1,81 @@
+"""Sensor profiles: the systematic error of a depth sensor, for clouds fitted with ``fit``.
+
+A cloud from elsewhere carries no record of its sensor's calibration, so the systematic part of
+its error model comes from the user: a TOML profile (``--sensor FILE``) and/or the command line
+(``--systematic-mm``, ``--systematic-deg``, which win over the profile)::
+
+    [sensor]
+    name = "RealSense D415, 0.6-1.2 m"      # what the figures are for
+    [systematic]                             # 1σ, independently per surface
+    surface_mm = 1.5                         # a surface's position (mm, per axis)
+    surface_deg = 2.0                        # its direction (degrees, about each axis)
+    depth_scale = 0.002                      # relative scale of all lengths
+
+See :class:`fitting.error_model.Systematic` for what each figure moves. Millimetres, degrees.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from fitting import FitError, Systematic
+
+__all__ = ["read_sensor_profile", "fit_systematic"]
+
+_KEYS = {"surface_mm", "surface_deg", "depth_scale"}
+MAX_PROFILE_BYTES = 64 * 1024
+
+
+def read_sensor_profile(path: str | Path) -> Systematic:
+    """The systematic errors of a sensor profile TOML (see the module docstring)."""
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_PROFILE_BYTES:
+            raise FitError(f"sensor profile {path} is larger than {MAX_PROFILE_BYTES} bytes: "
+                           "not a profile; give the TOML with [sensor] and [systematic]")
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FitError(f"sensor profile {path} does not exist; give an existing TOML file to "
+                       "--sensor, or the figures with --systematic-mm / --systematic-deg")
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise FitError(f"sensor profile {path}: not valid TOML ({exc})")
+    unknown = set(doc) - {"sensor", "systematic"}
+    if unknown or "systematic" not in doc:
+        raise FitError(f"sensor profile {path}: expected sections [sensor] and [systematic]"
+                       + (f", not {', '.join(sorted(unknown))}" if unknown else ""))
+    values = doc["systematic"]
+    extra = set(values) - _KEYS
+    if extra:
+        raise FitError(f"sensor profile {path}: unknown key(s) {', '.join(sorted(extra))} in "
+                       f"[systematic]; keys: {', '.join(sorted(_KEYS))}")
+    name = str(doc.get("sensor", {}).get("name", path.stem))
+    return _systematic(values, f"sensor profile {path.name} ({name})", str(path))
+
+
+def fit_systematic(sensor: str | None, systematic_mm: float | None,
+                   systematic_deg: float | None) -> Systematic | None:
+    """The systematic errors ``fit`` uses: the profile's, with the command line's figures over
+    them; None when neither is given (the error bars are then statistical only)."""
+    if sensor is None and systematic_mm is None and systematic_deg is None:
+        return None
+    base = read_sensor_profile(sensor) if sensor else None
+    values = {"surface_mm": base.surface_mm if base else 0.0,
+              "surface_deg": base.surface_deg if base else 0.0,
+              "depth_scale": base.depth_scale if base else 0.0}
+    given = []
+    if systematic_mm is not None:
+        values["surface_mm"] = systematic_mm
+        given.append(f"--systematic-mm {systematic_mm:g}")
+    if systematic_deg is not None:
+        values["surface_deg"] = systematic_deg
+        given.append(f"--systematic-deg {systematic_deg:g}")
+    source = " and ".join(filter(None, [base.source if base else "", " ".join(given)]))
+    return _systematic(values, source, "the command line")
+
+
+def _systematic(values: dict, source: str, where: str) -> Systematic:
+    try:
+        return Systematic(**{k: float(v) for k, v in values.items()}, source=source)
+    except (TypeError, ValueError) as exc:
+        raise FitError(f"{where}: {exc}")

@@ -1,0 +1,267 @@
+"""Does the error model keep its promise? z-scores of fitted parameters against the sim's truth.
+
+For each library part and seed, a cloud rendered by the sim's depth camera (true poses, truth
+labels, each surface given its true type), fitted and its relations discovered as ``fit`` does,
+with the sim camera's sensor profile (``--sensor``, default the one shipped for the simulated
+OAK-D) or without one. Every surface parameter and every designed dimension gives
+``z = (fitted − true) / reported std``:
+
+- planes: the offset at the surface's centroid and the normal's two tangent components;
+- cylinders and cones: the axis' two tangent components, its position across at the centroid,
+  the radius or half-angle; spheres: the centre and radius;
+- dimensions: each designed relation's quantity (a distance, an angle, a radius) in the model.
+
+Then full simulated scans (``--scans N``, library parts in turn, a new bench seed each: a new
+mount misalignment and part placement), each scanned by the command line, its model rebuilt from
+the session's files (merged cloud with labels, the relations of model.json, the station's
+systematic errors from its calibration, registration and the camera's profile) and scored the
+same way against the truth moved into the part frame.
+
+A dimension enforced exactly (std 0) has z = 0 when it is right and counts as |z| = ∞ when it
+was snapped to a wrong value. Printed per part and pooled: the RMS of z, the largest |z|, with
+the total std and with the statistical part alone (what the systematic part changes). The
+promise: RMS between 0.7 and 1.5, no |z| above 5.
+
+    python bench/error_model.py [--parts flange ...] [--seeds 3] [--views 12] [--sensor FILE]
+                                [--scans 20] [--scan-views 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+import numpy as np
+
+from acquisition.config import DEFAULT_CONFIG, load_config, write_config_variant
+from acquisition.station import station_systematic
+from acquisition.sensor_profile import read_sensor_profile
+from fitting import Constraint, Model
+from fitting.discovery import discover
+from hardware_sim.labelled_clouds import labelled_cloud
+from hardware_sim.parts import PART_LIBRARY
+from hardware_sim.evaluate import score_session
+from hardware_sim.truth import transform_surface, truth_primitive
+
+SIM_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"
+PARTS_OF_STD = ("total", "statistical")
+
+
+def _tangents(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = direction / np.linalg.norm(direction)
+    t1 = np.cross(d, [1.0, 0, 0] if abs(d[0]) < 0.9 else [0, 1.0, 0])
+    t1 /= np.linalg.norm(t1)
+    return t1, np.cross(d, t1)
+
+
+def surface_quantities(sid: str, truth, centroid: np.ndarray) -> dict:
+    """Named scalar functions of the model's surfaces (dict id → Primitive) for surface
+    ``sid``, set up at its true form (``truth``) and its inliers' centroid (mm)."""
+    kind = truth.kind
+    if kind == "sphere":
+        return {**{f"center_{a}": (lambda s, j=j: s[sid].center[j]) for j, a in enumerate("xyz")},
+                "radius": lambda s: s[sid].radius}
+    direction = np.asarray(truth.normal if kind == "plane" else truth.axis_direction, float)
+    t1, t2 = _tangents(direction)
+
+    def aligned(s) -> np.ndarray:
+        v = np.asarray(s[sid].normal if kind == "plane" else s[sid].axis_direction, float)
+        return v * np.sign(v @ direction)
+
+    out = {"direction_t1": lambda s: aligned(s) @ t1, "direction_t2": lambda s: aligned(s) @ t2}
+    if kind == "plane":
+        out["offset"] = lambda s: aligned(s) @ centroid - s[sid].d * np.sign(
+            np.asarray(s[sid].normal) @ direction)
+        return out
+
+    def foot(s) -> np.ndarray:
+        point = np.asarray(s[sid].axis_point if kind == "cylinder" else s[sid].apex, float)
+        axis = aligned(s)
+        return point + ((centroid - point) @ axis) * axis
+
+    out.update(across_t1=lambda s: foot(s) @ t1, across_t2=lambda s: foot(s) @ t2)
+    if kind == "cylinder":
+        out["radius"] = lambda s: s[sid].radius
+    else:
+        out["half_angle"] = lambda s: s[sid].half_angle
+    return out
+
+
+def dimension_quantity(relation: dict, truth: dict):
+    """The quantity a designed relation with a value fixes, as a function of the surfaces, or
+    None (relations without a value: their angle is scored through the directions)."""
+    kind, ids = relation["type"], relation["surfaces"]
+    if kind == "radius":
+        return lambda s: s[ids[0]].radius
+    if kind == "half_angle":
+        return lambda s: s[ids[0]].half_angle
+    if kind == "angle":
+        def angle(s):
+            u, v = (np.asarray(s[i].normal if s[i].kind == "plane" else s[i].axis_direction)
+                    for i in ids)
+            return float(np.arccos(np.clip(abs(u @ v), 0.0, 1.0)))
+        return angle
+    if kind == "distance" and all(truth[i].kind == "plane" for i in ids):
+        n = np.asarray(truth[ids[0]].normal)
+
+        def distance(s):
+            a, b = s[ids[0]], s[ids[1]]
+            sa, sb = np.sign(np.asarray(a.normal) @ n), np.sign(np.asarray(b.normal) @ n)
+            return abs(sa * a.d - sb * b.d)
+        return distance
+    return None
+
+
+def z_scores(model: Model, truth: dict, relations: list[dict],
+             parts_of_std=PARTS_OF_STD) -> dict[str, list[tuple[str, float]]]:
+    """(name, z) of every surface parameter and designed dimension, per std part. ``truth``:
+    the true primitive of each model surface matched to one (model ids, the model's frame);
+    ``relations``: the designed relations, on model ids."""
+    quantities = {}
+    for sid in truth:
+        centroid = model.points(sid)[model.inliers(sid)].mean(axis=0)
+        for name, q in surface_quantities(sid, truth[sid], centroid).items():
+            quantities[f"{sid}.{name}"] = q
+    for r in relations:
+        if all(i in truth for i in r["surfaces"]):
+            q = dimension_quantity(r, truth)
+            if q is not None:
+                quantities[f"{r['type']}({', '.join(r['surfaces'])})"] = q
+    fitted = {sid: model.surface(sid) for sid in model.surface_ids}
+    out = {p: [] for p in parts_of_std}
+    for name, q in quantities.items():
+        error = float(q(fitted) - q(truth))
+        for p in parts_of_std:
+            std = model.quantity_std(q, part=p)
+            z = error / std if std > 1e-9 else (0.0 if abs(error) < 1e-6 else np.inf)
+            out[p].append((name, z))
+    return out
+
+
+def fit_labelled(cloud, systematic) -> Model:
+    """The truth-labelled cloud fitted as ``fit --labels`` would, types from the truth, and its
+    relations discovered."""
+    model = Model(systematic=systematic)
+    for k, s in enumerate(cloud.part.surfaces):
+        points = cloud.points[cloud.labels == k]
+        if len(points) >= 300:
+            model.add_surface(s["id"], s["type"], points)
+    model.solve()
+    discover(model)
+    return model
+
+
+def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
+    """A finished sim scan's model rebuilt from its files, the truth of each matched surface
+    in the part frame (model ids) and the designed relations on model ids."""
+    import open3d as o3d
+
+    model_json = json.loads((directory / "model.json").read_text())
+    manifest = json.loads((directory / "manifest.json").read_text())
+    registration = json.loads((directory / "registration.json").read_text())
+    config = load_config(manifest["config"]["source"])
+    profile = config.sensor_profile_path
+    systematic = station_systematic([v["view"] for v in registration["views"]],
+                                    [v["table_angle_deg"] for v in registration["views"]],
+                                    [v["angle_std_deg"] for v in registration["views"]],
+                                    manifest["calibration"],
+                                    read_sensor_profile(profile) if profile else None)
+    cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
+    points = cloud.point.positions.numpy().astype(float)
+    labels = cloud.point.label.numpy().ravel().astype(int)
+    views = cloud.point.view.numpy().ravel().astype(int)
+    model = Model(systematic=systematic)
+    for k, s in enumerate(model_json["surfaces"]):
+        mask = labels == k
+        model.add_surface(s["id"], s["type"], points[mask], views=views[mask])
+    model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]),
+                                      np.radians(c["value_deg"]) if "value_deg" in c else c.get("value"))
+                           for c in model_json["constraints"]])
+    score = score_session(directory)
+    to_part = np.linalg.inv(score["part_to_mesh"])
+    part_truth = {s["id"]: s for s in score["part"].surfaces}
+    truth = {sid: truth_primitive(transform_surface(part_truth[t], to_part))
+             for t, sid in score["mapping"].items()}
+    relations = [{**r, "surfaces": [score["mapping"][i] for i in r["surfaces"]]}
+                 for r in score["part"].relations if all(i in score["mapping"] for i in r["surfaces"])]
+    return model, truth, relations
+
+
+def run_scans(count: int, parts: list[str], views: int, workdir: Path) -> list[Path]:
+    """``count`` simulated scans by the command line, parts in turn, bench seed 100 + k."""
+    out = []
+    for k in range(count):
+        part = parts[k % len(parts)]
+        config = write_config_variant(workdir / f"scan{k}.toml",
+                                      {"views": views, "max_views": views, "seed": 100 + k})
+        directory = workdir / f"scan{k}-{part}"
+        subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
+                        "--part", part, "--out", str(directory)], check=True,
+                       env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True)
+        out.append(directory)
+    return out
+
+
+def _summary(zs: list[float]) -> str:
+    z = np.asarray(zs, float)
+    finite = z[np.isfinite(z)]
+    rms = float(np.sqrt(np.mean(finite ** 2))) if len(finite) else float("nan")
+    return f"{rms:>6.2f} {np.max(np.abs(z)):>7.2f} {int(np.sum(np.abs(z) > 5)):>4}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", nargs="*", default=list(PART_LIBRARY))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--views", type=int, default=12)
+    parser.add_argument("--sensor", default=str(SIM_PROFILE),
+                        help="sensor profile TOML ('none': statistical only)")
+    parser.add_argument("--worst", type=int, default=3, help="worst z per cloud to list")
+    parser.add_argument("--scans", type=int, default=0, help="full simulated scans to score too")
+    parser.add_argument("--scan-views", type=int, default=12)
+    args = parser.parse_args()
+    systematic = None if args.sensor == "none" else read_sensor_profile(args.sensor)
+    angles = np.arange(args.views) * 360.0 / args.views
+    print(f"sensor profile: {systematic.source if systematic else 'none (statistical only)'}")
+    print(f"{'cloud':<22} {'n':>4} | {'total: rms  max|z| >5':>22} | {'statistical: rms max|z| >5':>27}")
+    pooled = {p: [] for p in PARTS_OF_STD}
+    for name in args.parts:
+        for seed in range(args.seeds):
+            cloud = labelled_cloud(name, angles_deg=angles + 7.0 * seed, seed=seed)
+            truth = {s["id"]: truth_primitive(s) for s in cloud.part.surfaces}
+            model = fit_labelled(cloud, systematic)
+            zs = z_scores(model, {sid: truth[sid] for sid in model.surface_ids},
+                          cloud.part.relations)
+            for p in PARTS_OF_STD:
+                pooled[p] += [z for _, z in zs[p]]
+            print(f"{name + ' seed ' + str(seed):<22} {len(zs['total']):>4} | "
+                  f"{_summary([z for _, z in zs['total']]):>22} | "
+                  f"{_summary([z for _, z in zs['statistical']]):>27}")
+            worst = sorted(zs["total"], key=lambda nz: -abs(nz[1]))[:args.worst]
+            print(f"{'':<22} worst: " + ", ".join(f"{n} {z:+.1f}" for n, z in worst))
+    print(f"{'all labelled clouds':<22} {len(pooled['total']):>4} | {_summary(pooled['total']):>22} | "
+          f"{_summary(pooled['statistical']):>27}")
+    if not args.scans:
+        return
+    scanned = {p: [] for p in PARTS_OF_STD}
+    with tempfile.TemporaryDirectory() as tmp:
+        for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
+            model, truth, relations = session_model(directory)
+            zs = z_scores(model, truth, relations)
+            for p in PARTS_OF_STD:
+                scanned[p] += [z for _, z in zs[p]]
+            print(f"{directory.name:<22} {len(zs['total']):>4} | "
+                  f"{_summary([z for _, z in zs['total']]):>22} | "
+                  f"{_summary([z for _, z in zs['statistical']]):>27}")
+            worst = sorted(zs["total"], key=lambda nz: -abs(nz[1]))[:args.worst]
+            print(f"{'':<22} worst: " + ", ".join(f"{n} {z:+.1f}" for n, z in worst))
+    print(f"{'all scans':<22} {len(scanned['total']):>4} | {_summary(scanned['total']):>22} | "
+          f"{_summary(scanned['statistical']):>27}")
+
+
+if __name__ == "__main__":
+    main()
