@@ -24,7 +24,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
 class TurntableConfig:
     """port: "sim" (the simulated firmware), "auto" (find the board by USB id) or a device path;
     feed_deg_min: table speed asked for (capped at the firmware's $110); home_on_open: run $H
-    when connected (tables with a home switch)."""
+    when connected (tables with a home switch); repeatability_deg: the 1σ error of the angle a
+    view is taken at when registration finds nothing to correct (a stepper table: about its
+    microstep over √12; the default table's 1/35.556° microstep gives 0.008°)."""
 
     port: str = "sim"
     baudrate: int = 115200
@@ -33,6 +35,7 @@ class TurntableConfig:
     boot_timeout_s: float = 5.0
     reply_timeout_s: float = 2.0
     reconnect_s: float = 10.0
+    repeatability_deg: float = 0.01
 
 
 @dataclass(frozen=True)

@@ -77,10 +77,11 @@ class Registration:
 
     def to_json(self) -> dict:
         return {"views": [{"view": v, "table_angle_deg": a, "camera_to_part": p.tolist(),
-                           "correction_deg": c, "correction_mm": m, "angle_std_deg": s}
-                          for v, a, p, c, m, s in zip(self.views, self.angles_deg, self.poses,
-                                                      self.corrections_deg, self.corrections_mm,
-                                                      self.angle_std_deg)],
+                           "correction_deg": c, "correction_mm": m, "angle_std_deg": s,
+                           "offset_deg": o}
+                          for v, a, p, c, m, s, o in zip(self.views, self.angles_deg, self.poses,
+                                                         self.corrections_deg, self.corrections_mm,
+                                                         self.angle_std_deg, self.offsets_deg)],
                 "icp_rmse_mm": self.icp_rmse_mm, "angle_error_inflation": self.angle_error_inflation,
                 "points": int(len(self.points))}
 

@@ -118,6 +118,32 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
+def _error_model(error_model: dict | None) -> str:
+    """A paragraph on what the standard deviations stand for."""
+    if not error_model:
+        return ""
+    text = ("Every standard deviation is the total of two parts: statistical (" +
+            error_model["statistical"] + ") and systematic (what no number of points averages "
+            "away). ")
+    if error_model["statistical_only"]:
+        text += "Here: " + error_model["note"] + "."
+    else:
+        sys = error_model["systematic"]
+        text += "Here the systematic part comes from " + sys["source"] + ": " + "; ".join(
+            f"{k} {_fmt(v)}" for k, v in sys.items() if k != "source" and v) + "."
+    return f"<p>{html.escape(text)}</p>"
+
+
+def _measured(test: dict) -> str:
+    """How far the data put a discovered relation from holding, with its σ's parts."""
+    for unit, key in (("°", "angle_deg"), (" mm", "mm")):
+        std = test.get(f"std_{key}")
+        if std:
+            return (f"{test[f'deviation_{key}']:.3g}{unit} (σ {std['total']:.2g} / "
+                    f"{std['statistical']:.2g} / {std['systematic']:.2g})")
+    return ""
+
+
 def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.ndarray,
                  view_index: np.ndarray | None, angles: dict[int, float], summary: dict) -> Path:
     """Write the report for a model (model.json dict) and its labelled cloud: a scan's merged
@@ -130,9 +156,12 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
         deviation[sel] = from_fields(s).distances(points[sel])
     surface_rows = []
     for s in model["surfaces"]:
-        params = {k: v for k, v in s.items() if k not in ("id", "type", "points", "inliers", "rms", "std")}
+        params = {k: v for k, v in s.items() if k not in ("id", "type", "points", "inliers", "rms",
+                                                          "kappa2") and not k.startswith("std")}
+        parts = [s.get(k, {}).get("location_mm") for k in ("std", "std_statistical", "std_systematic")]
         surface_rows.append([s["id"], s["type"], s["points"], f"{s['rms']:.3f}",
                              "; ".join(f"{k} {_fmt(v)}" for k, v in params.items()),
+                             " / ".join("–" if v is None else f"{v:.4f}" for v in parts),
                              "; ".join(f"{k} {_fmt(v)}" for k, v in s["std"].items())])
     relation_rows = []
     for c in model["constraints"]:
@@ -143,6 +172,8 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
                               "" if value is None else f"{value:g}{unit}", c["source"],
                               f"{c['residual']:.1e}",
                               f"χ² {test['chi2']:.2f} / {test['dof']}" if test else "",
+                              _measured(test), "" if not test else
+                              ("yes" if test.get("resolved", True) else "no: consistent with both"),
                               c.get("note", "")])
     rejected = [d for d in model.get("discovery", []) if not d["accepted"]
                 and not d["reason"].startswith("implied")]
@@ -155,13 +186,17 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
         "<h1>scan2model report</h1>",
         _table(["", ""], summary_rows),
         "<h2>Surfaces</h2>", f'<img alt="surfaces" src="{_surfaces_figure(points, labels, ids)}">',
-        _table(["id", "type", "points", "rms mm", "parameters (part frame, mm / deg)", "standard deviations"],
+        "<h2>Error model</h2>", _error_model(model.get("error_model")),
+        _table(["id", "type", "points", "rms mm", "parameters (part frame, mm / deg)",
+                "position std mm: total / statistical / systematic", "standard deviations (total)"],
                surface_rows),
         "<h2>Deviation from the model</h2>",
         f'<img alt="deviation map" src="{_deviation_figure(points, deviation)}">',
         f'<img alt="residual histograms" src="{_histograms(deviation, labels, ids)}">',
         "<h2>Relations enforced</h2>",
-        _table(["type", "surfaces", "value", "source", "residual", "test", "note"], relation_rows),
+        _table(["type", "surfaces", "value", "source", "residual", "test",
+                "measured off by (σ total / statistical / systematic)", "resolved", "note"],
+               relation_rows),
         f"<h2>Candidates rejected ({len(rejected)}; the closest {len(rejected_rows)} shown)</h2>",
         _table(["type", "surfaces", "value", "why not"], rejected_rows),
     ]

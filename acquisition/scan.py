@@ -124,7 +124,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
         model = rounds.model
         worst_mm, worst_deg, _ = worst_uncertainty(model)
         stop = _stop_reason(config, len(done), worst_mm, worst_deg,
-                            worst_uncertainty(model, "std_systematic")[:2])
+                            worst_uncertainty(model, "std_floor")[:2])
         summary.update(views=len(done), stop_reason=stop, worst_std_mm=worst_mm,
                        worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
                        relations=len(model["constraints"]), model_rounds=rounds.count)
@@ -185,9 +185,8 @@ class _Rounds:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
         start = time.perf_counter()
         merged = Merged(registration.points, registration.normals, registration.view_index)
-        systematic = station_systematic(registration.views, registration.angles_deg,
-                                        registration.angle_std_deg,
-                                        self.session.manifest["calibration"], self.sensor)
+        systematic = station_systematic(registration.to_json(), self.session.manifest["calibration"],
+                                        self.config.turntable.repeatability_deg, self.sensor)
         keep, result = model_cloud(merged, self.config, self.earlier, systematic)
         _add(self.summary, "modelling", time.perf_counter() - start)
         model = result.to_dict()

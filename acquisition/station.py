@@ -43,14 +43,21 @@ class Merged:
     view_index: np.ndarray
 
 
-def station_systematic(views: list[int], angles_deg: list[float], angle_std_deg: list[float],
-                       calibration: dict, sensor: Systematic | None = None) -> Systematic:
-    """The station's systematic errors, as measured: each view's table angle after registration
-    (``angle_std_deg``, per view index in ``views``), the turntable calibration's axis
-    direction, axis position and angle scale (its ``axis_std_deg``, ``point_std_mm``,
-    ``scale_std``), and the camera's own per surface (``sensor``, its profile). The views'
-    points were turned by −angle about the axis into the part frame."""
+def station_systematic(registration: dict, calibration: dict, repeatability_deg: float,
+                       sensor: Systematic | None = None) -> Systematic:
+    """The station's systematic errors, as measured: each view's table angle — known to the
+    std of its registration estimate where registration corrected it, else to the table's
+    ``repeatability_deg`` (the registration found it consistent with the commanded angle) —,
+    the turntable calibration's axis direction, axis position and angle scale (its
+    ``axis_std_deg``, ``point_std_mm``, ``scale_std``), and the camera's own per surface
+    (``sensor``, its profile). ``registration``: registration.json's structure (per view its
+    index, table angle, correction and angle std). The views' points were turned by −angle
+    about the axis into the part frame."""
     sensor = sensor or Systematic()
+    views = [v["view"] for v in registration["views"]]
+    angles_deg = [v["table_angle_deg"] for v in registration["views"]]
+    angle_std_deg = [v["angle_std_deg"] if v["offset_deg"] else repeatability_deg
+                     for v in registration["views"]]
     return Systematic(surface_mm=sensor.surface_mm, surface_deg=sensor.surface_deg,
                       depth_scale=sensor.depth_scale,
                       axis_deg=float(calibration.get("axis_std_deg", 0.0)),
@@ -86,7 +93,7 @@ _ANGLE_KEYS = ("normal", "axis_direction")
 def worst_uncertainty(model: dict, part: str = "std") -> tuple[float, float, str]:
     """The largest standard deviation of any surface's position where its points are, or size
     (mm), and of directions (degrees, from the unit vectors' component deviations), and the
-    surface holding the worst length. ``part``: ``"std"`` (total), ``"std_systematic"`` (what
+    surface holding the worst length. ``part``: ``"std"`` (total), ``"std_floor"`` (what
     no number of views averages away) or ``"std_statistical"``."""
     worst_mm, worst_deg, where = 0.0, 0.0, ""
     for s in model["surfaces"]:
@@ -112,7 +119,7 @@ def next_views(model: dict, points: np.ndarray, normals: np.ndarray, labels: np.
     weights = np.zeros(len(model["surfaces"]))
     for i, s in enumerate(model["surfaces"]):
         mm, deg, _ = worst_uncertainty({"surfaces": [s]})
-        floor_mm, floor_deg, _ = worst_uncertainty({"surfaces": [s]}, "std_systematic")
+        floor_mm, floor_deg, _ = worst_uncertainty({"surfaces": [s]}, "std_floor")
         if floor_mm < scan.target_std_mm and floor_deg < scan.target_std_deg:
             weights[i] = max(mm / scan.target_std_mm, deg / scan.target_std_deg)
     weights = np.where(weights > 1.0, weights, 0.0)

@@ -147,9 +147,9 @@ def fit_labelled(cloud, systematic) -> Model:
     relations discovered."""
     model = Model(systematic=systematic)
     for k, s in enumerate(cloud.part.surfaces):
-        points = cloud.points[cloud.labels == k]
-        if len(points) >= 300:
-            model.add_surface(s["id"], s["type"], points)
+        mask = cloud.labels == k
+        if mask.sum() >= 300:
+            model.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
     model.solve()
     discover(model)
     return model
@@ -165,10 +165,8 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     registration = json.loads((directory / "registration.json").read_text())
     config = load_config(manifest["config"]["source"])
     profile = config.sensor_profile_path
-    systematic = station_systematic([v["view"] for v in registration["views"]],
-                                    [v["table_angle_deg"] for v in registration["views"]],
-                                    [v["angle_std_deg"] for v in registration["views"]],
-                                    manifest["calibration"],
+    systematic = station_systematic(registration, manifest["calibration"],
+                                    config.turntable.repeatability_deg,
                                     read_sensor_profile(profile) if profile else None)
     cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
     points = cloud.point.positions.numpy().astype(float)
@@ -191,9 +189,9 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     return model, truth, relations
 
 
-def run_scans(count: int, parts: list[str], views: int, workdir: Path) -> list[Path]:
-    """``count`` simulated scans by the command line, parts in turn, bench seed 100 + k."""
-    out = []
+def run_scans(count: int, parts: list[str], views: int, workdir: Path):
+    """``count`` simulated scans by the command line, parts in turn, bench seed 100 + k; yields
+    each session directory as it is done."""
     for k in range(count):
         part = parts[k % len(parts)]
         config = write_config_variant(workdir / f"scan{k}.toml",
@@ -202,8 +200,7 @@ def run_scans(count: int, parts: list[str], views: int, workdir: Path) -> list[P
         subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                         "--part", part, "--out", str(directory)], check=True,
                        env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True)
-        out.append(directory)
-    return out
+        yield directory
 
 
 def _summary(zs: list[float]) -> str:

@@ -9,7 +9,9 @@ deviation each:
   ``surface_mm`` (per axis), rotated by ``surface_deg`` (per axis, about the surface's
   centroid) and, on a curved surface, moved along their normals by ``surface_mm`` and by a
   gradient of ``surface_deg`` (a slope, per axis) across it (its size and its taper: a radius,
-  a cone's half-angle), independently per surface;
+  a cone's half-angle), independently per surface — and, where the points' views are known,
+  per surface and view (each view's error field is its own: a surface seen by many views
+  averages them);
 - per view (a turntable scan): each view's table angle, known to ``view_std_deg[k]`` after
   registration, rotates the view's points about the axis (z of the part frame);
 - the turntable calibration, shared by all views: the axis direction (``axis_deg``, a tilt
@@ -101,14 +103,17 @@ def _skew_rows(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
 
 
 def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
-                          systematic: Systematic) -> np.ndarray:
-    """The tangent covariance (dof, dof) of the parameters from ``systematic``, through the
-    constrained solution's ``projection`` P (see the module docstring)."""
+                          systematic: Systematic) -> tuple[np.ndarray, np.ndarray]:
+    """The tangent covariances (dof, dof) of the parameters from ``systematic``, through the
+    constrained solution's ``projection`` P (see the module docstring): all of it, and its
+    floor, the part that more views would not average away (the calibration's, the depth
+    scale, and the sensor's where the points' views are not known)."""
     dof = projection.shape[0]
     columns: list[np.ndarray] = []          # each error parameter's B column times its std
+    fixed: list[bool] = []                  # ... and whether more views leave it as it is
     views = sorted({int(v) for s in samples if s.views is not None for v in np.unique(s.views)})
 
-    def column(effect) -> None:
+    def column(effect, floor: bool = True) -> None:
         """One error parameter: ``effect(sample)`` is each point's residual change (m,) per unit
         of the error (already times its std), or None where it does not touch the sample."""
         b = np.zeros(dof)
@@ -118,6 +123,7 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
                 b[s.columns] += s.weight * (s.jacobian.T @ da)
         if np.any(b):
             columns.append(b)
+            fixed.append(floor)
 
     slope = np.radians(systematic.surface_deg)
     for s in samples:                        # the sensor's own error, surface by surface
@@ -130,10 +136,14 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
         if systematic.surface_mm:
             effects += [s.normals[:, j] * systematic.surface_mm for j in range(3)]
             effects += [np.full(len(s.points), systematic.surface_mm)] if s.curved else []
-        for effect in effects:
-            b = np.zeros(dof)
-            b[s.columns] = s.weight * (s.jacobian.T @ effect)
-            columns.append(b)
+        groups = [np.ones(len(s.points), bool)] if s.views is None else \
+            [s.views == v for v in np.unique(s.views)]
+        for group in groups:
+            for effect in effects:
+                b = np.zeros(dof)
+                b[s.columns] = s.weight * (s.jacobian[group].T @ effect[group])
+                columns.append(b)
+                fixed.append(s.views is None)
     if systematic.depth_scale:
         column(lambda t: np.einsum("ij,ij->i", t.points, t.normals) * systematic.depth_scale)
     z = np.array([0.0, 0.0, 1.0])
@@ -141,7 +151,8 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
         std = np.radians(systematic.view_std_deg.get(v, 0.0))
         if std:
             column(lambda t, v=v, std=std: None if t.views is None else
-                   np.where(t.views == v, _skew_rows(t.points, t.normals) @ z, 0.0) * std)
+                   np.where(t.views == v, _skew_rows(t.points, t.normals) @ z, 0.0) * std,
+                   floor=False)
     angles = {v: np.radians(systematic.view_angle_deg.get(v, 0.0)) for v in views}
 
     def per_view(t, motion) -> np.ndarray | None:
@@ -166,10 +177,10 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
         column(lambda t: per_view(t, lambda a, x: systematic.angle_scale * a[:, None] *
                                   np.cross(z, x)))
     if not columns:
-        return np.zeros((dof, dof))
-    b = np.column_stack(columns)
-    moved = projection @ b
-    return moved @ moved.T
+        return np.zeros((dof, dof)), np.zeros((dof, dof))
+    moved = projection @ np.column_stack(columns)
+    floor = moved[:, np.asarray(fixed)]
+    return moved @ moved.T, floor @ floor.T
 
 
 def _rz(angles: np.ndarray, vector: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from .uncertainty import projection, sandwich_covariance, tangent_covariance
 
 __all__ = ["Model", "ConstraintRecord", "COVARIANCE_PARTS"]
 
-COVARIANCE_PARTS = ("total", "statistical", "systematic")
+COVARIANCE_PARTS = ("total", "statistical", "systematic", "floor")
 
 SOLVERS = {"slsqp": solve_exact, "penalty": solve_penalty}
 
@@ -339,7 +339,8 @@ class Model:
         """The solution's chart and its tangent covariance: ``part`` of the error model
         (``"total"``, ``"statistical"`` or ``"systematic"``, kept until the next solve), or, with
         ``sigma2``, that of independent noise of that variance on every point (the Cramér-Rao
-        bound at true parameters)."""
+        bound at true parameters). ``"floor"``: the part of the systematic one that more views
+        would not average away."""
         problem = self._solution_problem()
         if sigma2 is not None:
             return problem, tangent_covariance(problem, sigma2)
@@ -348,9 +349,10 @@ class Model:
             noise = self.surface_noise()
             stat = sandwich_covariance(problem, proj,
                                        [noise[sid][0] * noise[sid][1] for sid in self.surface_ids])
-            sys = (np.zeros_like(stat) if self.systematic.empty else
-                   systematic_covariance(self._samples(problem), proj, self.systematic))
-            self._covariance = {"statistical": stat, "systematic": sys, "total": stat + sys}
+            sys, floor = ((np.zeros_like(stat),) * 2 if self.systematic.empty else
+                          systematic_covariance(self._samples(problem), proj, self.systematic))
+            self._covariance = {"statistical": stat, "systematic": sys, "total": stat + sys,
+                                "floor": floor}
         if part not in COVARIANCE_PARTS:
             raise FitError(f"unknown covariance part {part!r}; choose one of "
                            f"{', '.join(COVARIANCE_PARTS)}")
@@ -486,8 +488,9 @@ class Model:
     def to_dict(self, seconds: float | None = None) -> dict:
         """The model as model.json: units and frame, the surfaces with their parameters, point
         counts, RMS and standard deviations (``std``: total; ``std_statistical`` and
-        ``std_systematic``: its two parts; each with ``location_mm``, see
-        :meth:`location_std`), the relations, the fit, and the ``error_model`` behind the stds."""
+        ``std_systematic``: its two parts; ``std_floor``: what of the systematic part more views
+        would not average away; each with ``location_mm``, see :meth:`location_std`), the
+        relations, the fit, and the ``error_model`` behind the stds."""
         stds = {}
         for part in COVARIANCE_PARTS if self._surfaces else ():
             covariances = self.parameter_covariance(part)
@@ -505,7 +508,7 @@ class Model:
             entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
                          rms=float(np.sqrt(np.mean(r ** 2))), kappa2=noise[sid][1],
                          std=stds[sid, "total"], std_statistical=stds[sid, "statistical"],
-                         std_systematic=stds[sid, "systematic"])
+                         std_systematic=stds[sid, "systematic"], std_floor=stds[sid, "floor"])
             surfaces.append(entry)
         constraints = []
         for rec in self.records:

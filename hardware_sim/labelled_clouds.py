@@ -28,11 +28,13 @@ __all__ = ["LabelledCloud", "truth_labels", "labelled_cloud"]
 @dataclass
 class LabelledCloud:
     """Points (n, 3, mesh frame, mm), their truth surface index (−1: not on the part), the
-    part, and the indices' surface ids (``part.surfaces[k]["id"]``)."""
+    part, the index of the view each point came from (−1: an added outlier), and the indices'
+    surface ids (``part.surfaces[k]["id"]``)."""
 
     points: np.ndarray
     labels: np.ndarray
     part: Part
+    views: np.ndarray
 
     @property
     def surface_ids(self) -> list[str]:
@@ -92,8 +94,8 @@ def labelled_cloud(part: str | Part, angles_deg=(0, 60, 120, 180, 240, 300), see
     k = _intrinsics(physics, oak_d_calibration(physics))
     rng = np.random.default_rng(seed)
     to_mesh = np.linalg.inv(world.part_to_platter)
-    chunks = []
-    for angle in angles_deg:
+    chunks, views = [], []
+    for view, angle in enumerate(angles_deg):
         stack = np.stack([render_depth(world, angle, physics, k, rng) for _ in range(frames)])
         depth = np.where((stack > 0).all(axis=0), stack.mean(axis=0), 0.0)
         v, u = np.nonzero(depth > 0)
@@ -102,12 +104,14 @@ def labelled_cloud(part: str | Part, angles_deg=(0, 60, 120, 180, 240, 300), see
         pose = to_mesh @ world.camera_to_part(angle)
         pts = cam @ pose[:3, :3].T + pose[:3, 3]
         chunks.append(pts[pts[:, 2] > platter_clearance_mm])
-    points = np.vstack(chunks)
+        views.append(np.full(len(chunks[-1]), view))
+    points, views = np.vstack(chunks), np.concatenate(views)
     lo, hi = part.vertices.min(axis=0), part.vertices.max(axis=0)
-    points = points[np.all((points > lo - 5) & (points < hi + 5), axis=1)]
+    inside = np.all((points > lo - 5) & (points < hi + 5), axis=1)
+    points, views = points[inside], views[inside]
     labels = truth_labels(points, part)
     if outlier_fraction > 0:
         n_out = int(outlier_fraction * len(points))
         points = np.vstack([points, rng.uniform(lo, hi, (n_out, 3))])
-        labels = np.r_[labels, np.full(n_out, -1)]
-    return LabelledCloud(points, labels, part)
+        labels, views = np.r_[labels, np.full(n_out, -1)], np.r_[views, np.full(n_out, -1)]
+    return LabelledCloud(points, labels, part, views)

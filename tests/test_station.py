@@ -18,8 +18,10 @@ def session(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("station")
     out = tmp / "scan"
     env = {**os.environ, "DEPTHAI_LEVEL": "error"}
-        # a first sweep of 8 views, 2 per re-scan, at most 12, and a target no scan can meet
-    config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.0001)
+    # a first sweep of 8 views, 2 per re-scan, at most 12, and a target that more views bring
+    # some surfaces closer to (their std is mostly the camera's error per view, which views
+    # average) but that the self-calibration's floor keeps out of reach for others
+    config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.02)
     result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                              "--part", "chamfered_block", "--out", str(out),
                              "--view", str(tmp / "live.rrd")], cwd=REPO, env=env,
@@ -29,6 +31,8 @@ def session(tmp_path_factory):
 
 
 def test_rescans_until_the_budget_and_says_why(session):
+    """Re-scans while some surface is above the target and more views can bring it down; at
+    the end the stop reason says that the rest is below the station's systematic floor."""
     out, stdout = session
     manifest = json.loads((out / "manifest.json").read_text())
     plan = manifest["plan"]["angles_deg"]
@@ -41,7 +45,10 @@ def test_rescans_until_the_budget_and_says_why(session):
     assert [r["after_views"] for r in manifest["rescans"]] == [8, 10]
     model = json.loads((out / "model.json").read_text())
     assert model["scan"]["views"] == 12
-    assert model["scan"]["stop_reason"].startswith("view budget of 12 spent")
+    assert model["scan"]["stop_reason"].startswith("targets not reachable: the station's "
+                                                   "systematic error alone")
+    floor = max(s["std_floor"]["location_mm"] for s in model["surfaces"])
+    assert floor >= 0.02 > min(s["std_floor"]["location_mm"] for s in model["surfaces"])
     assert stdout.count("relations, worst std") == model["scan"]["model_rounds"] >= 3  # a line per round
     seconds = model["scan"]["seconds"]
     assert {"capture", "motion", "camera", "registration", "modelling", "waited",
@@ -51,7 +58,7 @@ def test_rescans_until_the_budget_and_says_why(session):
     assert all(f"view {i} at {a:.3f}°" in log for i, a in enumerate(plan))
     assert "self-calibration from 8 views" in log
     assert log.count("relations, worst std") == stdout.count("relations, worst std") >= 3
-    assert log.count("re-scan after") == 2 and "run ended: complete (12 views; view budget" in log
+    assert log.count("re-scan after") == 2 and "run ended: complete (12 views; targets not reachable" in log
 
 
 def test_model_finds_the_block_and_its_designed_relations(session):
