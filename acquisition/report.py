@@ -114,7 +114,7 @@ def _table(headers, rows) -> str:
 
 def _fmt(v) -> str:
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 

@@ -7,7 +7,11 @@ designed relations recalled and discovered ones correct, the worst designed-dime
 discovered model (mm, degrees; zero where the dimension was discovered at its designed value), its
 RMS, and beside them two baselines of the same run: open3d's ``segment_plane`` loop (planes
 only) and the ceiling, the RMS of the constrained fit given the true labels and true relations.
-Last, the segmentation time per 10⁶ points.
+For parts designed with near-misses (``drafted_block``: a draft, a turned face, a bore 0.2 mm
+off a round radius, a counterbore 0.4 mm off coaxial), each near-miss between found surfaces:
+its size on the truth, the model's total σ for it, whether that resolves it (≥ 5 σ) and whether
+the model enforced it (a resolvable one must never be). Last, the segmentation time per 10⁶
+points.
 
 The fits carry the simulated camera's sensor profile (its systematic error per surface), as the
 station's do; ``--sensor none`` leaves it out (statistical error bars only).
@@ -28,7 +32,8 @@ from acquisition.sensor_profile import read_sensor_profile
 from fitting import Model
 from fitting.reconstruction import reconstruct
 from fitting.segmentation import segment
-from hardware_sim.evaluate import match_segments, relation_scores, worst_dimension_errors
+from hardware_sim.evaluate import (RESOLVED_SIGMAS, match_segments, near_miss_scores,
+                                   relation_scores, worst_dimension_errors)
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
 from hardware_sim.truth import truth_constraints
@@ -75,7 +80,8 @@ def main() -> None:
     systematic = None if args.sensor == "none" else read_sensor_profile(args.sensor)
     angles = np.arange(args.views) * 360.0 / args.views
     totals = dict(found=0, scored=0, wrong=0, spurious=0, recalled=0, designed=0, correct=0, discovered=0,
-                  o3d_found=0, o3d_spurious=0)
+                  o3d_found=0, o3d_spurious=0, near_resolvable=0, near_snapped=0,
+                  near_unresolved=0, near_unresolved_enforced=0)
     print(f"{'part':<18} {'points':>7} {'found':>6} {'wrong':>5} {'spur':>4} | {'recall':>7} "
           f"{'precis':>7} | {'dim mm':>7} {'dim °':>6} | {'rms':>6} {'ceil':>6} | "
           f"{'o3d found':>9} {'o3d spur':>8} | {'seg s':>5} {'disc s':>6}")
@@ -110,6 +116,19 @@ def main() -> None:
             print(f"{'':<18} not recalled: {text}")
         for text in scores["wrong"]:
             print(f"{'':<18} wrong relation: {text}")
+        free = Model(systematic=systematic)
+        for sid in rec.model.surface_ids:
+            free.add_surface(sid, rec.model.kind(sid), rec.model.points(sid))
+        for miss in near_miss_scores(rec.model, free, cloud.part, mapping):
+            verdict = ("resolvable" if miss["resolvable"] else "unresolved") + \
+                (", ENFORCED" if miss["enforced"] else ", not enforced")
+            sizes = ", ".join(f"miss {miss[f'miss_{u}']:.3g} {u} (σ {miss[f'sigma_{u}']:.2g})"
+                              for u in ("deg", "mm") if f"miss_{u}" in miss)
+            print(f"{'':<18} near-miss {miss['relation']}: {sizes}: {verdict}")
+            totals["near_resolvable"] += miss["resolvable"]
+            totals["near_snapped"] += miss["resolvable"] and miss["enforced"]
+            totals["near_unresolved"] += not miss["resolvable"]
+            totals["near_unresolved_enforced"] += (not miss["resolvable"]) and miss["enforced"]
         totals["found"] += len(match["found"]) - len(match["wrong_type"])
         totals["scored"] += scored
         totals["wrong"] += len(match["wrong_type"])
@@ -126,6 +145,9 @@ def main() -> None:
           f"({t['recalled']}/{t['designed']}), precision {t['correct'] / max(t['discovered'], 1):.3f} "
           f"({t['correct']}/{t['discovered']}); open3d segment_plane found {t['o3d_found']}/"
           f"{t['scored']} (planes only), spurious {t['o3d_spurious']}")
+    print(f"near-misses: {t['near_resolvable']} resolvable (miss ≥ {RESOLVED_SIGMAS:g} total σ), "
+          f"{t['near_snapped']} of them enforced (must be 0); {t['near_unresolved']} unresolved, "
+          f"{t['near_unresolved_enforced']} of them enforced (and recorded as unresolved)")
     # time per 10⁶ points: the largest cloud resampled to a million points, each drawn point
     # moved by 0.1 mm noise (about the scan's own), as a denser scan of the same part would be
     rng = np.random.default_rng(0)

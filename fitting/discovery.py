@@ -19,11 +19,12 @@ likelihood-ratio statistic, the fit's rise ``Σ_s ΔRSS_s / (κ_s² σ_s²)`` (i
 samples), counted against the total error model (scaled by ``χ²_total / χ²_statistical``, the
 share of the deviation the systematic errors can explain), within the same quantile. The
 practical tolerances (``angle_tolerance_deg``, ``length_tolerance_mm``) only ever refuse: where
-the data resolve them (``z σ_total`` within the tolerance) a larger deviation is refused. A
-relation the data do not reject but cannot resolve either (a miss as large as the tolerance
-would pass the test too) is enforced only where the data rule out the next round value (a step
-away), and is recorded as unresolved: consistent with both the exact relation and a near-miss,
-so that a reader knows the data did not decide. A candidate that already holds to 1e-8 (implied by the
+the data resolve them (``z σ_total`` within the tolerance) a larger deviation is refused. Where
+the data cannot resolve the tolerance, a relation they do not reject is enforced only where they
+rule out the next round value (a step away). Any accepted relation whose data cannot rule out a
+designed near-miss (``near_miss_deg``, ``near_miss_mm``: a 0.5° draft, a bore 0.1 mm off) is
+recorded as unresolved — consistent with both the exact relation and the near-miss — so that a
+reader knows the data did not decide. A candidate that already holds to 1e-8 (implied by the
 relations before it) is not added. Accepted candidates are added one at a
 time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
 two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
@@ -65,6 +66,9 @@ class DiscoverySettings:
         resolve it (they only refuse: the error model decides what is accepted within them; a
         relation the data cannot resolve to the tolerance is decided by the error model and
         recorded as unresolved).
+    near_miss_deg, near_miss_mm : the smallest miss a designer means (a draft, a bore off a
+        round radius): an accepted relation whose data cannot rule out a miss this large is
+        recorded as unresolved, "consistent with both".
     confidence : of the χ² tests.
     min_points : surfaces with fewer inliers take part in no candidate.
     """
@@ -76,6 +80,8 @@ class DiscoverySettings:
     values_mm: tuple[float, ...] = ()
     angle_tolerance_deg: float = 2.0
     length_tolerance_mm: float = 0.1
+    near_miss_deg: float = 0.5
+    near_miss_mm: float = 0.1
     confidence: float = 0.999
     min_points: int = 300
 
@@ -240,22 +246,23 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
     unresolved = []
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
     z = _z(s.confidence)
-    for deviation, sigma, tolerance, step, unit in (
+    for deviation, sigma, tolerance, near_miss, step, unit in (
             (test.deviation_angle_deg, test.sigma_angle_deg["total"], s.angle_tolerance_deg,
-             s.angle_step_deg, "°"),
-            (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, step_mm, " mm")):
+             s.near_miss_deg, s.angle_step_deg, "°"),
+            (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, s.near_miss_mm,
+             step_mm, " mm")):
         if z * sigma <= tolerance:          # the data resolve the tolerance: it decides
             if deviation > tolerance:
                 return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
                                f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
-            continue
-        # unresolved: the data cannot tell the relation from a miss as large as the tolerance
-        if (step - deviation) < z * sigma:
+        elif (step - deviation) < z * sigma:    # nor can they tell the next round value
             return False, (f"off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}: the data "
                            f"cannot tell it from the next round value, {step:g}{unit} away")
-        unresolved.append(f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, "
-                          f"consistent with both the exact relation and a miss of "
-                          f"{z * sigma:.2g}{unit}, beyond the tolerance {tolerance:g}{unit}")
+        if sigma > 0 and z * sigma > near_miss:
+            unresolved.append(f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, "
+                              f"consistent with both the exact relation and a miss of up to "
+                              f"{z * sigma:.2g}{unit} (a designed near-miss is {near_miss:g}{unit} "
+                              "or more)")
     return True, "; ".join(["consistent with the data"] + unresolved)
 
 

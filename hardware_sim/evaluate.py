@@ -20,7 +20,9 @@ from .truth import transform_surface, truth_primitive
 from .world import rz
 
 __all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores",
-           "score_session", "worst_dimension_errors"]
+           "near_miss_scores", "score_session", "worst_dimension_errors", "RESOLVED_SIGMAS"]
+
+RESOLVED_SIGMAS = 5.0     # a near-miss this many total σ away is one the station resolves
 
 
 def _true_pose(truth: dict, angle_deg: float) -> np.ndarray:
@@ -175,6 +177,46 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
         (correct if ok else wrong).append(text)
     return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong,
             "dimensions": dimensions}
+
+
+def near_miss_scores(model, free, part: Part, mapping: dict[str, str],
+                     tolerance: float = 1e-6) -> list[dict]:
+    """Each of the part's near-misses between found surfaces (``mapping``: truth id → model id):
+    how far the truth is from it (``miss_deg``, ``miss_mm``), the total σ of the relation's
+    residual (largest over its rows, per unit) in ``free`` (the same surfaces fitted with no
+    discovered relation: what the data alone resolve), whether that resolves it (a miss of at
+    least RESOLVED_SIGMAS σ in one unit) and whether the fitted ``model``
+    (:class:`fitting.Model`) makes it hold — enforced or implied — to ``tolerance``."""
+    truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
+    fitted = {sid: model.surface(sid) for sid in model.surface_ids}
+    out = []
+    for r in part.near_misses:
+        if not all(sid in mapping for sid in r["surfaces"]):
+            continue
+        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        ids = [mapping[sid] for sid in r["surfaces"]]
+        kinds = {sid: p.kind for sid, p in truth.items()}
+        c = make_constraint(r["type"], r["surfaces"], kinds, value)
+        thetas = [truth[sid].to_vector() for sid in c.surfaces]
+        c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
+        rows, _, units = c.evaluate(thetas)
+        angle = np.array([u == "angle" for u in units])
+        _, _, stat, sys = free.constraint_test(make_constraint(r["type"], ids, {
+            sid: free.kind(sid) for sid in ids}, value))
+        cov = stat + sys
+        entry = {"relation": f"{r['type']}({', '.join(r['surfaces'])})",
+                 "enforced": relation_residual(r["type"], ids, value, fitted) < tolerance}
+        resolved = False
+        for unit, mask, scale in (("deg", angle, np.degrees(1.0)), ("mm", ~angle, 1.0)):
+            if not mask.any():
+                continue
+            miss = float(np.abs(np.asarray(rows)[mask]).max()) * scale
+            sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov[np.ix_(mask, mask)]).max(), 0.0))) * scale
+            entry[f"miss_{unit}"], entry[f"sigma_{unit}"] = miss, sigma
+            resolved |= miss >= RESOLVED_SIGMAS * sigma
+        entry["resolvable"] = bool(resolved)
+        out.append(entry)
+    return out
 
 
 def score_session(directory) -> dict:

@@ -1,6 +1,9 @@
 """The simulated bench's test parts: parametric solids built by CSG with manifold3d, each with its
 ground truth — every designed surface (type and parameters, part mesh frame, mm) and every
-designed relation (parallel, orthogonal, coaxial, equal radius, distances, angles).
+designed relation (parallel, orthogonal, coaxial, equal radius, distances, angles), and for
+parts designed with near-misses (a draft, a bore a little off a round radius) the relations the
+designer did *not* intend although the part comes close (``near_misses``: a fitter that enforces
+one it can resolve has snapped a design feature away).
 
 Mesh frame: millimetres, z up, the part's underside at z = 0 (it stands on the platter there).
 Truth surfaces use model.json's field names (``normal``/``d``, ``axis_point``/``axis_direction``/
@@ -35,10 +38,11 @@ class Part:
     triangles: np.ndarray                     # (m, 3) int32
     surfaces: list[dict] = field(default_factory=list)
     relations: list[dict] = field(default_factory=list)
+    near_misses: list[dict] = field(default_factory=list)
 
     def truth(self) -> dict:
-        return {"part": self.name, "units": "mm", "frame": "mesh",
-                "surfaces": self.surfaces, "relations": self.relations}
+        return {"part": self.name, "units": "mm", "frame": "mesh", "surfaces": self.surfaces,
+                "relations": self.relations, "near_misses": self.near_misses}
 
     def save(self, directory: str | Path) -> dict[str, Path]:
         """Write ``<name>.stl`` and ``<name>_truth.json`` into ``directory``."""
@@ -223,6 +227,41 @@ def chamfered_block() -> Part:
     return Part("chamfered_block", *_mesh_of(solid), surfaces, relations)
 
 
+def drafted_block() -> Part:
+    """A 60×40×25.3 block designed with near-misses: its right face drafted 1.5° (narrower at the
+    top), its front face turned 0.7° about the vertical, a through bore of radius 6.2 (not 6)
+    and a counterbore of radius 9, 6 deep, whose axis is 0.4 mm off the bore's; the height is
+    25.3 (not 25), the bore's axis 20.12 mm from the front face (not 20)."""
+    height, draft, turn = 25.3, np.radians(1.5), np.radians(0.7)
+    right_n = np.array([np.cos(draft), 0.0, np.sin(draft)])
+    front_n = np.array([np.sin(turn), -np.cos(turn), 0.0])
+    bore, cbore = (20.0, 20.0), (20.4, 20.0)
+    floor = height - 6.0
+    solid = (m3.Manifold.cube([62, 42, height]).translate([0, -2, 0])
+             - _halfspace(right_n, [60, 0, 0]) - _halfspace(front_n, [30, 0, 0])
+             - _hole(*bore, -1, height + 1, 6.2) - _hole(*cbore, floor, height + 1, 9.0))
+    surfaces = _box_faces("", [0, 0, 0], [60, 40, height], skip=("right", "front")) + [
+        _plane("right", right_n, [60, 0, 0]), _plane("front", front_n, [30, 0, 0]),
+        _plane("cbore_floor", [0, 0, 1], [20, 20, floor]),
+        _cyl("bore", [*bore, 0], [0, 0, 1], 6.2), _cyl("cbore", [*cbore, 0], [0, 0, 1], 9.0)]
+    relations = [
+        _rel("parallel", "top", "bottom"), _rel("parallel", "top", "cbore_floor"),
+        _rel("distance", "top", "cbore_floor", value=6),
+        _rel("orthogonal", "top", "left"), _rel("orthogonal", "top", "front"),
+        _rel("orthogonal", "top", "back"), _rel("orthogonal", "left", "back"),
+        _rel("orthogonal", "right", "back"),
+        _rel("parallel", "top", "bore"), _rel("parallel", "bore", "cbore"),
+        _rel("radius", "cbore", value=9), _rel("distance", "left", "bore", value=20),
+        _rel("distance", "back", "bore", value=20), _rel("distance", "back", "cbore", value=20)]
+    near_misses = [
+        _rel("orthogonal", "top", "right"), _rel("parallel", "left", "right"),
+        _rel("parallel", "front", "back"), _rel("orthogonal", "left", "front"),
+        _rel("orthogonal", "front", "right"), _rel("coaxial", "bore", "cbore"),
+        _rel("radius", "bore", value=6), _rel("distance", "top", "bottom", value=25),
+        _rel("distance", "left", "cbore", value=20), _rel("distance", "front", "bore", value=20)]
+    return Part("drafted_block", *_mesh_of(solid), surfaces, relations, near_misses)
+
+
 def _halfspace(normal, point, size=500.0) -> m3.Manifold:
     """A large box filling the side of the plane (normal, point) that the normal points into."""
     n = np.asarray(normal, float)
@@ -241,7 +280,7 @@ def _halfspace(normal, point, size=500.0) -> m3.Manifold:
 PART_LIBRARY: dict[str, Callable[[], Part]] = {
     "stepped_block": stepped_block, "countersunk_block": countersunk_block,
     "l_bracket": l_bracket, "flange": flange, "ball_end_shaft": ball_end_shaft,
-    "chamfered_block": chamfered_block,
+    "chamfered_block": chamfered_block, "drafted_block": drafted_block,
 }
 
 

@@ -89,3 +89,35 @@ def test_relations_are_sought_within_one_object_only():
     found = {(d.type, d.surfaces) for d in decisions if d.accepted}
     assert {("parallel", ("S0", "S1")), ("parallel", ("S0", "S2"))} <= \
         {(t, tuple(sorted(s))) for t, s in found}
+
+
+def test_a_precise_sensor_keeps_the_drafted_blocks_near_misses_and_finds_its_design():
+    """The drafted block (a 1.5° draft, a face turned 0.7°, a bore 0.2 mm off radius 6, a
+    counterbore 0.4 mm off coaxial ...) seen by a sensor without the static stereo error and a
+    profile to match: every near-miss the data resolve (≥ 5 σ) stays a near-miss, every one
+    enforced is one the data could not resolve, and the designed relations are found."""
+    from fitting import Systematic
+    from hardware_sim.depth_camera import DepthPhysics
+    from hardware_sim.evaluate import near_miss_scores, relation_scores
+    from hardware_sim.labelled_clouds import labelled_cloud
+
+    physics = DepthPhysics(static_share=0.0, long_range_share=0.0)
+    cloud = labelled_cloud("drafted_block", angles_deg=np.arange(12) * 30.0, physics=physics)
+    profile = Systematic(surface_mm=0.02, surface_deg=0.06)
+    model, free = Model(systematic=profile), Model(systematic=profile)
+    for k, s in enumerate(cloud.part.surfaces):
+        mask = cloud.labels == k
+        if mask.sum() >= 300:
+            for m in (model, free):
+                m.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
+    model.solve()
+    discover(model)
+    mapping = {sid: sid for sid in model.surface_ids}
+    misses = near_miss_scores(model, free, cloud.part, mapping)
+    resolvable = [m for m in misses if m["resolvable"]]
+    assert len(resolvable) >= 4, misses
+    assert not any(m["enforced"] for m in resolvable), misses
+    scores = relation_scores({sid: model.surface(sid) for sid in model.surface_ids},
+                             model.to_dict()["constraints"], cloud.part, mapping)
+    recalled = len(scores["recalled"]) / (len(scores["recalled"]) + len(scores["missed"]))
+    assert recalled >= 0.95, scores["missed"]

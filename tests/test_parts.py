@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fitting import PRIMITIVES, Model
+from fitting import PRIMITIVES, Model, make_constraint
 from hardware_sim.parts import PART_LIBRARY, load_mesh, load_part, make_part
 from hardware_sim.truth import truth_constraints, truth_primitive
 
@@ -82,3 +82,26 @@ def test_any_mesh_file_stands_in(tmp_path):
         load_mesh(tmp_path / "missing.stl")
     with pytest.raises(ValueError, match="unknown part 'teapot'.*library parts"):
         load_part("teapot")
+
+
+def test_near_misses_miss_on_the_truth_by_their_design():
+    """The drafted block's near-misses do not hold on its truth: the draft by 1.5°, the turned
+    face by 0.7°, the bore 0.2 mm off radius 6, the counterbore 0.4 mm off coaxial ..."""
+    part = make_part("drafted_block")
+    surfaces = {s["id"]: truth_primitive(s) for s in part.surfaces}
+    kinds = {sid: p.kind for sid, p in surfaces.items()}
+    misses = {}
+    for r in part.near_misses:
+        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        c = make_constraint(r["type"], r["surfaces"], kinds, value)
+        thetas = [surfaces[sid].to_vector() for sid in c.surfaces]
+        c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
+        rows, _, units = c.evaluate(thetas)
+        misses[f"{r['type']}({', '.join(r['surfaces'])})"] = max(
+            np.degrees(np.arcsin(abs(x))) if u == "angle" else abs(x) for x, u in zip(rows, units))
+    assert misses["orthogonal(top, right)"] == pytest.approx(1.5, abs=1e-6)
+    assert misses["parallel(front, back)"] == pytest.approx(0.7, abs=1e-6)
+    assert misses["radius(bore)"] == pytest.approx(0.2, abs=1e-9)
+    assert misses["coaxial(bore, cbore)"] == pytest.approx(0.4, abs=1e-9)
+    assert misses["distance(top, bottom)"] == pytest.approx(0.3, abs=1e-6)
+    assert min(misses.values()) >= 0.1

@@ -21,7 +21,8 @@ def session(tmp_path_factory):
     # a first sweep of 8 views, 2 per re-scan, at most 12, and a target that more views bring
     # some surfaces closer to (their std is mostly the camera's error per view, which views
     # average) but that the self-calibration's floor keeps out of reach for others
-    config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.02)
+    config = station_config(tmp, views=8, max_views=12, rescan_batch=2, target_std_mm=0.02,
+                            target_std_deg=1.0)
     result = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                              "--part", "chamfered_block", "--out", str(out),
                              "--view", str(tmp / "live.rrd")], cwd=REPO, env=env,
@@ -68,7 +69,19 @@ def test_model_finds_the_block_and_its_designed_relations(session):
     score = score_session(out)
     match, relations = score["match"], score["relations"]
     assert len(match["found"]) == 6 and not match["wrong_type"] and not match["spurious"]
-    assert relations["recalled"] and not relations["missed"] and not relations["wrong"]
+    assert len(relations["recalled"]) >= 7 and not relations["wrong"]
+    # a designed relation left out is one the error model cannot tell from the next round
+    # value (a self-calibration from 8 views knows the axis position to ~0.2 mm, which moves
+    # opposite faces by twice that), never one the data rejected
+    model = json.loads((out / "model.json").read_text())
+    back = {f"S{k}": t for t, k in score["match"]["mapping"].items()}
+    for text in relations["missed"]:
+        name, ids = text.rstrip(")").split("(")
+        truth_ids = {i.strip() for i in ids.split(",")}
+        decisions = [d for d in model["discovery"] if d["type"] == name
+                     and {back.get(sid) for sid in d["surfaces"]} == truth_ids]
+        assert decisions and all("cannot tell it from the next round value" in d["reason"]
+                                 for d in decisions), (text, decisions)
     for dim in relations["dimensions"]:        # every designed dimension, mm or degrees
         assert dim["error"] < 0.05, dim
 
