@@ -65,8 +65,8 @@ class ScanConfig:
     sweep_deg: float = 360.0
     max_views: int = 0
     rescan_batch: int = 4
-    target_std_mm: float = 0.01
-    target_std_deg: float = 0.02
+    target_std_mm: float = 0.1
+    target_std_deg: float = 0.1
 
     def angles(self) -> list[float]:
         step = self.sweep_deg / self.views

@@ -225,40 +225,32 @@ def main() -> None:
     angles = np.arange(args.views) * 360.0 / args.views
     print(f"sensor profile: {systematic.source if systematic else 'none (statistical only)'}")
     print(f"{'cloud':<22} {'n':>4} | {'total: rms  max|z| >5':>22} | {'statistical: rms max|z| >5':>27}")
-    pooled = {p: [] for p in PARTS_OF_STD}
+    pooled = {"labelled clouds": {p: [] for p in PARTS_OF_STD}, "scans": {p: [] for p in PARTS_OF_STD}}
+
+    def show(label: str, zs: dict, kind: str) -> None:
+        for p in PARTS_OF_STD:
+            pooled[kind][p] += [z for _, z in zs[p]]
+        print(f"{label:<22} {len(zs['total']):>4} | {_summary([z for _, z in zs['total']]):>22} | "
+              f"{_summary([z for _, z in zs['statistical']]):>27}")
+        worst = sorted(zs["total"], key=lambda nz: -abs(nz[1]))[:args.worst]
+        print(f"{'':<22} worst: " + ", ".join(f"{n} {z:+.1f}" for n, z in worst))
+
     for name in args.parts:
         for seed in range(args.seeds):
             cloud = labelled_cloud(name, angles_deg=angles + 7.0 * seed, seed=seed)
             truth = {s["id"]: truth_primitive(s) for s in cloud.part.surfaces}
             model = fit_labelled(cloud, systematic)
-            zs = z_scores(model, {sid: truth[sid] for sid in model.surface_ids},
-                          cloud.part.relations)
-            for p in PARTS_OF_STD:
-                pooled[p] += [z for _, z in zs[p]]
-            print(f"{name + ' seed ' + str(seed):<22} {len(zs['total']):>4} | "
-                  f"{_summary([z for _, z in zs['total']]):>22} | "
-                  f"{_summary([z for _, z in zs['statistical']]):>27}")
-            worst = sorted(zs["total"], key=lambda nz: -abs(nz[1]))[:args.worst]
-            print(f"{'':<22} worst: " + ", ".join(f"{n} {z:+.1f}" for n, z in worst))
-    print(f"{'all labelled clouds':<22} {len(pooled['total']):>4} | {_summary(pooled['total']):>22} | "
-          f"{_summary(pooled['statistical']):>27}")
-    if not args.scans:
-        return
-    scanned = {p: [] for p in PARTS_OF_STD}
-    with tempfile.TemporaryDirectory() as tmp:
-        for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
-            model, truth, relations = session_model(directory)
-            zs = z_scores(model, truth, relations)
-            for p in PARTS_OF_STD:
-                scanned[p] += [z for _, z in zs[p]]
-            print(f"{directory.name:<22} {len(zs['total']):>4} | "
-                  f"{_summary([z for _, z in zs['total']]):>22} | "
-                  f"{_summary([z for _, z in zs['statistical']]):>27}")
-            worst = sorted(zs["total"], key=lambda nz: -abs(nz[1]))[:args.worst]
-            print(f"{'':<22} worst: " + ", ".join(f"{n} {z:+.1f}" for n, z in worst))
-    print(f"{'all scans':<22} {len(scanned['total']):>4} | {_summary(scanned['total']):>22} | "
-          f"{_summary(scanned['statistical']):>27}")
-
+            show(f"{name} seed {seed}", z_scores(model, {sid: truth[sid] for sid in model.surface_ids},
+                                                 cloud.part.relations), "labelled clouds")
+    if args.scans:
+        with tempfile.TemporaryDirectory() as tmp:
+            for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
+                show(directory.name, z_scores(*session_model(directory)), "scans")
+    everything = {p: pooled["labelled clouds"][p] + pooled["scans"][p] for p in PARTS_OF_STD}
+    for label, zs in (*pooled.items(), ("all", everything)):
+        if zs["total"]:
+            print(f"{label:<22} {len(zs['total']):>4} | {_summary(zs['total']):>22} | "
+                  f"{_summary(zs['statistical']):>27}")
 
 if __name__ == "__main__":
     main()

@@ -1,6 +1,7 @@
 """End-to-end scans on the simulated station, per library part: the station loop (default config:
 a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
-against a fixed 36-view sweep and against the loop with a target it re-scans for (0.001 mm), with
+against a fixed 36-view sweep and against the loop with a target it re-scans for (0.04 mm: below
+what the first sweep gives the faces, above the station's systematic floor for most), with
 the time per view split into motion, capture, registration and modelling, and the model scored
 against the sim's truth.
 
@@ -50,9 +51,10 @@ def main() -> None:
     base.mkdir(parents=True, exist_ok=True)
     runs = (("loop", None),
             ("fixed36", write_config_variant(base / "fixed36.toml", {"views": 36, "max_views": 0})),
-            # a target the first sweep does not meet: every part is re-scanned to the budget,
-            # and the model is grown beside the capture, view by view
-            ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.001})))
+            # a target the first sweep does not meet but more views can: the parts are
+            # re-scanned while views help, the model grown beside the capture, view by view
+            ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.04,
+                                                                   "target_std_deg": 1.0})))
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
           f"{'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | {'worst std':>9} {'found':>6} {'recall':>7} "
           f"{'dim mm':>7} {'dim °':>6}  stop")

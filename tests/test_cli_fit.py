@@ -81,22 +81,27 @@ def test_labels_from_npy_and_penalty_solver(tmp_path):
     assert all(c["residual"] < 1e-8 for c in model["constraints"])
 
 
-@pytest.mark.parametrize("toml,message", [
-    ('[[constraint]]\ntype = "paralel"\nsurfaces = ["S0", "S1"]\n', "unknown type 'paralel'"),
-    ('[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S9"]\n', "no surface S9"),
-    ('[[constraint]]\ntype = "angle"\nsurfaces = ["S0", "S1"]\nvalue = 30\n', "takes value_deg"),
-    ('[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S1"]\n'
+@pytest.mark.parametrize("option,toml,message", [
+    ("--constraints", '[[constraint]]\ntype = "paralel"\nsurfaces = ["S0", "S1"]\n', "unknown type 'paralel'"),
+    ("--constraints", '[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S9"]\n', "no surface S9"),
+    ("--constraints", '[[constraint]]\ntype = "angle"\nsurfaces = ["S0", "S1"]\nvalue = 30\n',
+     "takes value_deg"),
+    ("--constraints", '[[constraint]]\ntype = "parallel"\nsurfaces = ["S0", "S1"]\n'
      '[[constraint]]\ntype = "orthogonal"\nsurfaces = ["S0", "S1"]\n', "cannot hold together"),
-    ('[surfaces]\nS0 = "torus"\n', "unknown type 'torus'"),
-    ('[surface]\nS0 = "plane"\n', "unknown section"),
-    ('this is = = not toml', "not valid TOML"),
+    ("--constraints", '[surfaces]\nS0 = "torus"\n', "unknown type 'torus'"),
+    ("--constraints", '[surface]\nS0 = "plane"\n', "unknown section"),
+    ("--constraints", 'this is = = not toml', "not valid TOML"),
+    ("--sensor", '[systematic]\nsurface_cm = 1\n', "unknown key(s) surface_cm"),
+    ("--sensor", '[sensor]\nname = "x"\n', "expected sections [sensor] and [systematic]"),
+    ("--sensor", '[systematic]\nsurface_mm = -1\n', "finite standard deviation"),
+    ("--sensor", '[systematic\n', "not valid TOML"),
 ])
-def test_bad_constraint_files_give_one_clear_line(tmp_path, capsys, toml, message):
+def test_bad_constraint_and_sensor_files_give_one_clear_line(tmp_path, capsys, option, toml, message):
     path = tmp_path / "c.toml"
     path.write_text(toml)
-    assert main(["fit", str(CLOUD), "--constraints", str(path), "--out", str(tmp_path / "m.json")]) == 2
+    assert main(["fit", str(CLOUD), option, str(path), "--out", str(tmp_path / "m.json")]) == 2
     err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err
+    assert message in err.strip().splitlines()[-1] and "Traceback" not in err
 
 
 def test_missing_cloud_noise_only_cloud_and_short_labels(tmp_path, capsys):

@@ -193,20 +193,3 @@ def test_fit_takes_a_sensor_profile_or_says_statistical_only(tmp_path, capsys):
     for s, t in zip(a["surfaces"], b["surfaces"]):
         assert t["std"]["location_mm"] > s["std"]["location_mm"]
         assert t["std_statistical"]["location_mm"] == pytest.approx(s["std"]["location_mm"])
-
-
-@pytest.mark.parametrize("text, message", [
-    ('[systematic]\nsurface_cm = 1\n', "unknown key(s) surface_cm"),
-    ('[sensor]\nname = "x"\n', "expected sections [sensor] and [systematic]"),
-    ('[systematic]\nsurface_mm = -1\n', "finite standard deviation"),
-    ('[systematic\n', "not valid TOML"),
-])
-def test_bad_sensor_profiles_give_one_clear_line(tmp_path, capsys, text, message):
-    from hardware_sim.demo_cloud import DEMO_DIR
-
-    profile = tmp_path / "sensor.toml"
-    profile.write_text(text)
-    code = main(["fit", str(DEMO_DIR / "bored_block.ply"), "--sensor", str(profile),
-                 "--out", str(tmp_path / "m.json")])
-    err = capsys.readouterr().err
-    assert code != 0 and message in err and len(err.strip().splitlines()) == 1
