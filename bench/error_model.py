@@ -17,8 +17,8 @@ the session's files (merged cloud with labels, the relations of model.json, the 
 systematic errors from its calibration, registration and the camera's profile) and scored the
 same way against the truth moved into the part frame.
 
-A dimension enforced exactly (std 0) has z = 0 when it is right and counts as |z| = ∞ when it
-was snapped to a wrong value. Printed per part and pooled: the RMS of z, the largest |z|, with
+A quantity a relation holds exactly (std 0) is left out when it is right (its z says nothing
+about the error bars) and counts as |z| = ∞ when it was snapped to a wrong value. Printed per part and pooled: the RMS of z, the largest |z|, with
 the total std and with the statistical part alone (what the systematic part changes). The
 promise: RMS between 0.7 and 1.5, no |z| above 5.
 
@@ -137,8 +137,10 @@ def z_scores(model: Model, truth: dict, relations: list[dict],
         error = float(q(fitted) - q(truth))
         for p in parts_of_std:
             std = model.quantity_std(q, part=p)
-            z = error / std if std > 1e-9 else (0.0 if abs(error) < 1e-6 else np.inf)
-            out[p].append((name, z))
+            if std > 1e-9:
+                out[p].append((name, error / std))
+            elif abs(error) >= 1e-6:          # held exactly by a relation, at a wrong value
+                out[p].append((name, np.inf))
     return out
 
 
@@ -156,8 +158,8 @@ def fit_labelled(cloud, systematic) -> Model:
 
 
 def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
-    """A finished sim scan's model rebuilt from its files, the truth of each matched surface
-    in the part frame (model ids) and the designed relations on model ids."""
+    """A finished sim scan's model rebuilt from its files, the truth of each surface matched
+    with its own type, in the part frame (model ids), and the designed relations on those."""
     import open3d as o3d
 
     model_json = json.loads((directory / "model.json").read_text())
@@ -183,9 +185,10 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     to_part = np.linalg.inv(score["part_to_mesh"])
     part_truth = {s["id"]: s for s in score["part"].surfaces}
     truth = {sid: truth_primitive(transform_surface(part_truth[t], to_part))
-             for t, sid in score["mapping"].items()}
+             for t, sid in score["mapping"].items() if part_truth[t]["type"] == model.kind(sid)}
     relations = [{**r, "surfaces": [score["mapping"][i] for i in r["surfaces"]]}
-                 for r in score["part"].relations if all(i in score["mapping"] for i in r["surfaces"])]
+                 for r in score["part"].relations
+                 if all(score["mapping"].get(i) in truth for i in r["surfaces"])]
     return model, truth, relations
 
 
@@ -207,7 +210,7 @@ def _summary(zs: list[float]) -> str:
     z = np.asarray(zs, float)
     finite = z[np.isfinite(z)]
     rms = float(np.sqrt(np.mean(finite ** 2))) if len(finite) else float("nan")
-    return f"{rms:>6.2f} {np.max(np.abs(z)):>7.2f} {int(np.sum(np.abs(z) > 5)):>4}"
+    return f"{rms:>6.2f} {np.max(np.abs(z), initial=0.0):>7.2f} {int(np.sum(np.abs(z) > 5)):>4}"
 
 
 def main() -> None:
