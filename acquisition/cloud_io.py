@@ -56,9 +56,11 @@ def read_cloud(path: str | Path, units: str = "mm") -> Cloud:
 
 
 def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
-                    labels: np.ndarray | None = None, views: np.ndarray | None = None) -> None:
+                    labels: np.ndarray | None = None, views: np.ndarray | None = None,
+                    view_counts: np.ndarray | None = None) -> None:
     """Binary PLY, written atomically: positions (mm), and where given normals, ``label``
-    (−1 unassigned) and ``view`` per point."""
+    (−1 unassigned), ``view`` and ``views_seen`` (how many views a merged point averages) per
+    point."""
     import tempfile
 
     import open3d as o3d
@@ -68,7 +70,7 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
     if normals is not None:
         cloud.point.normals = o3d.core.Tensor(np.asarray(normals, np.float32))
-    for name, values in (("label", labels), ("view", views)):
+    for name, values in (("label", labels), ("view", views), ("views_seen", view_counts)):
         if values is not None:
             setattr(cloud.point, name, o3d.core.Tensor(np.asarray(values, np.int32)[:, None]))
     with tempfile.TemporaryDirectory() as tmp:

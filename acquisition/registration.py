@@ -45,7 +45,8 @@ LOOSE_ANGLE_STD_DEG = 0.75
 class Registration:
     """Per view: final camera → part pose, correction from the turntable model (deg, mm), the
     standard deviation of the view's angle as its own data measure it (deg); the merged cloud
-    (points, normals, view index), the mean adjustment residual (mm) and the factor by which
+    (points, normals, view index, how many views each point averages), the mean adjustment
+    residual (mm) and the factor by which
     the views' angle errors exceed the adjustment's covariance
     (:func:`acquisition.turntable_adjustment.angle_error_inflation`)."""
 
@@ -57,6 +58,7 @@ class Registration:
     points: np.ndarray
     normals: np.ndarray
     view_index: np.ndarray
+    view_count: np.ndarray
     icp_rmse_mm: float
     angle_std_deg: list[float]
     angle_error_inflation: float
@@ -127,13 +129,14 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     voxels = _Voxels.empty() if earlier is None else earlier.voxels
     voxels = voxels.add([records[k] for k in new], [clean[k] for k in new], [poses[k] for k in new],
                         settings.voxel_mm, platter_radius_mm)
-    points, normals, view_index = voxels.cloud(settings.voxel_mm)
+    points, normals, view_index, view_count = voxels.cloud(settings.voxel_mm)
     return Registration(
         views=[r.index for r in records], angles_deg=angles, poses=poses,
         corrections_deg=[float(np.degrees(np.linalg.norm(Rotation.from_matrix(c[:3, :3]).as_rotvec())))
                          for c in corrections],
         corrections_mm=[float(np.linalg.norm(c[:3, 3])) for c in corrections],
-        points=points, normals=normals, view_index=view_index, icp_rmse_mm=fit.rms_mm,
+        points=points, normals=normals, view_index=view_index, view_count=view_count,
+        icp_rmse_mm=fit.rms_mm,
         angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation,
         offsets_deg=offsets.tolist(), voxels=voxels)
 
@@ -141,29 +144,35 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
 @dataclass
 class _Voxels:
     """The merged cloud as voxel accumulators (part frame, mm): integer keys, point sums and
-    counts, and per voxel the view that saw it first and that view's camera centre."""
+    counts, per voxel the view that saw it first and that view's camera centre, and how many
+    views put points in it."""
 
     keys: np.ndarray
     sums: np.ndarray
     counts: np.ndarray
     owner: np.ndarray
     eye: np.ndarray
+    seen: np.ndarray
 
     @classmethod
     def empty(cls) -> "_Voxels":
         return cls(np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64),
-                   np.zeros(0, np.int32), np.zeros((0, 3)))
+                   np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0, np.int64))
 
     def add(self, records, clean, poses, voxel_mm: float, platter_radius_mm: float) -> "_Voxels":
         """These views' points (part and platter top) added; a new accumulator."""
         chunks, owners, eyes = [self.sums], [self.owner], [self.eye]
-        counts = [self.counts]
+        counts, seen = [self.counts], [self.seen]
         for record, camera_points, pose in zip(records, clean, poses):
             pts = transform(pose, camera_points)
             radius = np.linalg.norm(pts[:, :2], axis=1)
             keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
             chunks.append(pts[keep])
             counts.append(np.ones(keep.sum(), np.int64))
+            first = np.zeros(keep.sum(), np.int64)        # one per voxel this view reaches
+            first[np.unique(np.floor(pts[keep] / voxel_mm).astype(np.int64), axis=0,
+                            return_index=True)[1]] = 1
+            seen.append(first)
             owners.append(np.full(keep.sum(), record.index, np.int32))
             eyes.append(np.repeat(pose[:3, 3][None], keep.sum(), axis=0))
         new_points = np.vstack(chunks[1:]) if len(chunks) > 1 else np.zeros((0, 3))
@@ -175,10 +184,13 @@ class _Voxels:
         total = np.zeros((len(unique), 3))
         np.add.at(total, inverse, sums)
         return _Voxels(unique, total, np.bincount(inverse, weights=count, minlength=len(unique)).astype(np.int64),
-                       owner[first], eye[first])
+                       owner[first], eye[first],
+                       np.bincount(inverse, weights=np.concatenate(seen),
+                                   minlength=len(unique)).astype(np.int64))
 
-    def cloud(self, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Points (voxel means), normals oriented towards the cameras, view index. A voxel that
+    def cloud(self, voxel_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points (voxel means), normals oriented towards the cameras, view index, and how many
+        views each point averages. A voxel that
         only one point fell into is dropped: surfaces collect several points from several views,
         stray points (a flying pixel that survived cleaning) stay alone."""
         supported = self.counts >= 2
@@ -186,11 +198,12 @@ class _Voxels:
         normals = np.asarray(to_o3d(merged, normal_radius_mm=3 * voxel_mm).normals)
         flip = np.einsum("ij,ij->i", normals, self.eye[supported] - merged) < 0
         normals[flip] *= -1
-        return merged, normals, self.owner[supported]
+        return merged, normals, self.owner[supported], self.seen[supported]
 
 
 def write_merged_ply(path, points: np.ndarray, normals: np.ndarray, view_index: np.ndarray,
-                     labels: np.ndarray | None = None) -> None:
-    """Binary PLY with positions, normals, ``label`` (−1 unassigned) and ``view`` per point."""
+                     labels: np.ndarray | None = None, view_count: np.ndarray | None = None) -> None:
+    """Binary PLY with positions, normals, ``label`` (−1 unassigned), ``view`` and
+    ``views_seen`` per point."""
     write_cloud_ply(path, points, normals,
-                    np.full(len(points), -1) if labels is None else labels, view_index)
+                    np.full(len(points), -1) if labels is None else labels, view_index, view_count)

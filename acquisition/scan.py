@@ -184,7 +184,8 @@ class _Rounds:
                 if index not in shown:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
         start = time.perf_counter()
-        merged = Merged(registration.points, registration.normals, registration.view_index)
+        merged = Merged(registration.points, registration.normals, registration.view_index,
+                        registration.view_count)
         systematic = station_systematic(registration.to_json(), self.session.manifest["calibration"],
                                         self.config.turntable.repeatability_deg, self.sensor)
         keep, result = model_cloud(merged, self.config, self.earlier, systematic)
@@ -386,7 +387,8 @@ def register_session(session: ScanSession, config: StationConfig,
     result = register_views(records, calibration, config.registration,
                             config.sim.world.platter_radius_mm + 10.0, clean, earlier)
     session.write_json("registration.json", result.to_json())
-    write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index)
+    write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index,
+                     view_count=result.view_count)
     moved = [(v, c) for v, c in zip(result.views, result.corrections_deg) if c > 1e-9]
     log.info("registered %d views (%d merged points); angle errors ×%.1f the covariance; %s",
              len(records), len(result.points), result.angle_error_inflation,

@@ -36,11 +36,13 @@ __all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "
 
 @dataclass
 class Merged:
-    """The merged cloud of a session: points, normals, index of the view that gave each point."""
+    """The merged cloud of a session: points, normals, index of the view that gave each point
+    (the first of those that did), and how many views each point averages (None: one)."""
 
     points: np.ndarray
     normals: np.ndarray
     view_index: np.ndarray
+    view_count: np.ndarray | None = None
 
 
 def station_systematic(registration: dict, calibration: dict, repeatability_deg: float,
@@ -82,7 +84,9 @@ def model_cloud(merged: Merged, config: StationConfig,
                          discover_relations=config.model.discover,
                          segmentation=SegmentationSettings(min_points=min_points),
                          discovery=DiscoverySettings(min_points=min_points), earlier=earlier,
-                         systematic=systematic, views=merged.view_index[keep])
+                         systematic=systematic, views=merged.view_index[keep],
+                         view_weights=None if merged.view_count is None else
+                         1.0 / np.sqrt(np.maximum(merged.view_count[keep], 1)))
     return keep, result
 
 
@@ -152,7 +156,8 @@ def deliver(session: ScanSession, merged: Merged, keep: np.ndarray, result: Reco
     model["scan"] = summary
     labels = np.full(len(merged.points), -1)
     labels[keep] = result.labels
-    write_merged_ply(session.path / "merged.ply", merged.points, merged.normals, merged.view_index, labels)
+    write_merged_ply(session.path / "merged.ply", merged.points, merged.normals, merged.view_index,
+                     labels, merged.view_count)
     ids = [s["id"] for s in model["surfaces"]]
     members = {sid: merged.points[labels == i] for i, sid in enumerate(ids)}
     charts = [chart_for(s["id"], s, members[s["id"]]) for s in model["surfaces"]]

@@ -174,10 +174,12 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     points = cloud.point.positions.numpy().astype(float)
     labels = cloud.point.label.numpy().ravel().astype(int)
     views = cloud.point.view.numpy().ravel().astype(int)
+    seen = cloud.point.views_seen.numpy().ravel() if "views_seen" in cloud.point else None
     model = Model(systematic=systematic)
     for k, s in enumerate(model_json["surfaces"]):
         mask = labels == k
-        model.add_surface(s["id"], s["type"], points[mask], views=views[mask])
+        model.add_surface(s["id"], s["type"], points[mask], views=views[mask],
+                          view_weights=None if seen is None else 1.0 / np.sqrt(np.maximum(seen[mask], 1)))
     model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]),
                                       np.radians(c["value_deg"]) if "value_deg" in c else c.get("value"))
                            for c in model_json["constraints"]])

@@ -11,7 +11,7 @@ deviation each:
   gradient of ``surface_deg`` (a slope, per axis) across it (its size and its taper: a radius,
   a cone's half-angle), independently per surface — and, where the points' views are known,
   per surface and view (each view's error field is its own: a surface seen by many views
-  averages them);
+  averages them; a merged point that averages n views carries 1/√n of its first view's);
 - per view (a turntable scan): each view's table angle, known to ``view_std_deg[k]`` after
   registration, rotates the view's points about the axis (z of the part frame);
 - the turntable calibration, shared by all views: the axis direction (``axis_deg``, a tilt
@@ -85,13 +85,16 @@ class Systematic:
 class SurfaceSample:
     """What the propagation needs of one surface, on a sample of its inliers: points (m, 3, part
     frame, mm), surface normals there, tangent Jacobian of the distance (m, dof), view index
-    per point (or None), the weight of each sampled point (inliers / sampled), the slice of
-    the surface's tangent coordinates in the problem, and whether it is curved (has a size)."""
+    per point (or None) and the share of that view's sensor error each point carries (None:
+    all; a merged point averaging n views: 1/√n), the weight of each sampled point (inliers /
+    sampled), the slice of the surface's tangent coordinates in the problem, and whether it is
+    curved (has a size)."""
 
     points: np.ndarray
     normals: np.ndarray
     jacobian: np.ndarray
     views: np.ndarray | None
+    view_weights: np.ndarray | None
     weight: float
     columns: slice
     curved: bool
@@ -138,6 +141,8 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
             effects += [np.full(len(s.points), systematic.surface_mm)] if s.curved else []
         groups = [np.ones(len(s.points), bool)] if s.views is None else \
             [s.views == v for v in np.unique(s.views)]
+        if s.view_weights is not None:
+            effects = [effect * s.view_weights for effect in effects]
         for group in groups:
             for effect in effects:
                 b = np.zeros(dof)

@@ -63,6 +63,7 @@ class _Surface:
     voxels: np.ndarray | None = None  # coreset voxel of each point (curved surfaces, many points)
     sq_norm: float = 0.0              # Σ‖x‖² of the points, for the problem's length scale
     views: np.ndarray | None = None   # the view each point came from (a scan), or None
+    view_weights: np.ndarray | None = None    # share of its view's error each point carries
     kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
 
     def data(self) -> SurfaceData:
@@ -137,10 +138,12 @@ class Model:
         return self._surfaces[sid].kind.kind
 
     def add_surface(self, sid: str, kind: str, points: np.ndarray,
-                    normals: np.ndarray | None = None, views: np.ndarray | None = None) -> Primitive:
+                    normals: np.ndarray | None = None, views: np.ndarray | None = None,
+                    view_weights: np.ndarray | None = None) -> Primitive:
         """Add surface ``sid`` of type ``kind`` through ``points`` (n, 3, mm); fit it alone.
         ``views``: the index of the view each point came from, for the systematic errors per
-        view.
+        view; ``view_weights``: how much of that view's error each point carries (a merged
+        point that averages n views: 1/√n).
 
         Raises :class:`DegenerateSurfaceError` naming the surface when the points cannot
         determine it.
@@ -159,12 +162,17 @@ class Model:
             normals = np.asarray(normals, dtype=float)
         theta = primitive.canonical(initial_theta(kind, local, normals))
         voxels = None if primitive.kind == "plane" else voxel_index(local, self.coreset_budget)
-        if views is not None:
-            views = np.asarray(views).astype(np.int64).reshape(-1)
-            if len(views) != len(local):
-                raise FitError(f"surface {sid}: {len(views)} view indices for {len(local)} points")
+        per_point = []
+        for name, values in (("view indices", views), ("view weights", view_weights)):
+            if values is not None:
+                values = np.asarray(values).reshape(-1)
+                if len(values) != len(local):
+                    raise FitError(f"surface {sid}: {len(values)} {name} for {len(local)} points")
+            per_point.append(values)
+        views = None if per_point[0] is None else per_point[0].astype(np.int64)
+        weights = None if per_point[1] is None else per_point[1].astype(float)
         surface = _Surface(primitive, local, normals, theta, np.ones(len(local), bool), voxels,
-                           float(np.sum(local ** 2)), views)
+                           float(np.sum(local ** 2)), views, weights)
         self._surfaces[sid] = surface
         self._solved, self._before = None, None
         try:
@@ -370,6 +378,7 @@ class Model:
             out.append(SurfaceSample(local + self.origin, s.kind.normals(theta, local),
                                      s.kind.jacobian(theta, local) @ charts[i],
                                      None if s.views is None else s.views[take],
+                                     None if s.view_weights is None else s.view_weights[take],
                                      len(index) / len(take),
                                      slice(problem.offsets[i], problem.offsets[i + 1]),
                                      s.kind.kind != "plane"))

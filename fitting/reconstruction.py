@@ -54,7 +54,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                 progress=None,
                 earlier: tuple[np.ndarray, "Reconstruction"] | None = None,
                 systematic: Systematic | None = None,
-                views: np.ndarray | None = None) -> Reconstruction:
+                views: np.ndarray | None = None,
+                view_weights: np.ndarray | None = None) -> Reconstruction:
     """Fit ``points`` (n, 3, mm). ``labels`` (one int per point, −1 unassigned) name surface
     ``S<k>``; without them the cloud is segmented. ``constraints``: dicts with ``type``,
     ``surfaces``, ``value`` (mm or radians), always enforced; discovery adds to them.
@@ -63,7 +64,9 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
     start, where its surfaces are grown first and keep their ids, and its discovered relations
     are re-tested and enforced together before discovery looks for new ones. ``systematic``:
     the measurement's systematic errors, in every covariance and test (None: statistical only);
-    ``views``: the view index of each point (a scan), for the errors per view."""
+    ``views``: the view index of each point (a scan), for the errors per view;
+    ``view_weights``: how much of its view's error each point carries (1/√n for a point that
+    averages n views; None: all of it)."""
     seconds = {}
     start = time.perf_counter()
     seg = None
@@ -100,7 +103,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         if progress:
             progress(f"fitting {sid}")
         kind = surface_types.get(sid) or known.get(sid) or select_type(pts, nrm)
-        model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask])
+        model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask],
+                          None if view_weights is None else view_weights[mask])
     for c in constraints or []:
         if progress:
             progress(f"enforcing {c['type']}({', '.join(c['surfaces'])})")
