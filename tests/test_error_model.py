@@ -193,3 +193,17 @@ def test_fit_takes_a_sensor_profile_or_says_statistical_only(tmp_path, capsys):
     for s, t in zip(a["surfaces"], b["surfaces"]):
         assert t["std"]["location_mm"] > s["std"]["location_mm"]
         assert t["std_statistical"]["location_mm"] == pytest.approx(s["std"]["location_mm"])
+
+
+def test_a_merged_point_carries_its_share_of_the_views_sensor_error():
+    """Points that each average four views carry half of one view's sensor error (1/√4): the
+    sensor's systematic std of a surface made of them is half that of single-view points."""
+    rng = np.random.default_rng(7)
+    _, points = _block(rng)["top"]
+    views = np.arange(len(points)) % 3
+    stds = []
+    for weights in (None, np.full(len(points), 0.5)):
+        model = Model(systematic=Systematic(surface_mm=0.05, surface_deg=0.2))
+        model.add_surface("top", "plane", points, views=views, view_weights=weights)
+        stds.append(model.quantity_std(lambda s: s["top"].d, part="systematic"))
+    assert stds[1] == pytest.approx(0.5 * stds[0], rel=1e-9)
