@@ -243,14 +243,9 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
                        f"{limit:.3g} ({test.dof} rows)")
     if not tolerances:
         return True, "still consistent with the data"
-    unresolved = []
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
     z = _z(s.confidence)
-    for deviation, sigma, tolerance, near_miss, step, unit in (
-            (test.deviation_angle_deg, test.sigma_angle_deg["total"], s.angle_tolerance_deg,
-             s.near_miss_deg, s.angle_step_deg, "°"),
-            (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, s.near_miss_mm,
-             step_mm, " mm")):
+    for deviation, sigma, tolerance, step, unit in _by_unit(test, s, step_mm):
         if z * sigma <= tolerance:          # the data resolve the tolerance: it decides
             if deviation > tolerance:
                 return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
@@ -258,30 +253,42 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
         elif (step - deviation) < z * sigma:    # nor can they tell the next round value
             return False, (f"off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}: the data "
                            f"cannot tell it from the next round value, {step:g}{unit} away")
-        if sigma > 0 and z * sigma > near_miss:
-            unresolved.append(f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, "
-                              f"consistent with both the exact relation and a miss of up to "
-                              f"{z * sigma:.2g}{unit} (a designed near-miss is {near_miss:g}{unit} "
-                              "or more)")
-    return True, "; ".join(["consistent with the data"] + unresolved)
+    return True, "consistent with the data"
 
 
-def _resolved(reason: str) -> bool:
-    return "unresolved" not in reason
+def _by_unit(test: "_Test", s: "_Settings", step_mm: float = 0.0):
+    """Per unit of the candidate's rows (angles, lengths): its largest deviation, the total σ
+    of it, the tolerance, the round step and the unit's name."""
+    return ((test.deviation_angle_deg, test.sigma_angle_deg["total"], s.angle_tolerance_deg,
+             s.angle_step_deg, "°"),
+            (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, step_mm, " mm"))
 
 
-def _record_test(record, test: "_Test", rise: float, lr: float, reason: str, stage: str) -> None:
+def _unresolved(test: "_Test", s: "_Settings") -> list[str]:
+    """Why an accepted relation is unresolved, per unit where its data cannot rule out a
+    designed near-miss (``near_miss_deg``, ``near_miss_mm``); empty when they can."""
+    z = _z(s.confidence)
+    return [f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, consistent "
+            f"with both the exact relation and a miss of up to {z * sigma:.2g}{unit} (a designed "
+            f"near-miss is {near_miss:g}{unit} or more)"
+            for (deviation, sigma, _, _, unit), near_miss in zip(_by_unit(test, s),
+                                                                  (s.near_miss_deg, s.near_miss_mm))
+            if sigma > 0 and z * sigma > near_miss]
+
+
+def _record_test(record, test: "_Test", rise: float, lr: float, unresolved: list[str],
+                 stage: str) -> None:
     record.test = {"chi2": test.chi2, "chi2_statistical": test.chi2_statistical, "dof": test.dof,
                    "p_value": float(chi2.sf(test.chi2, test.dof)),
                    "fit_increase_sigma2": float(rise), "likelihood_ratio": float(lr),
-                   "resolved": _resolved(reason), "stage": stage}
+                   "resolved": not unresolved, "stage": stage}
     for name, sigma, deviation in (("angle_deg", test.sigma_angle_deg, test.deviation_angle_deg),
                                    ("mm", test.sigma_mm, test.deviation_mm)):
         if sigma["total"] > 0:
             record.test[f"deviation_{name}"] = deviation
             record.test[f"std_{name}"] = dict(sigma)
-    if not _resolved(reason):
-        record.test["unresolved"] = reason.split("; ", 1)[1]
+    if unresolved:
+        record.test["unresolved"] = "; ".join(unresolved)
 
 
 def _likelihood_ratio(rise: float, tests: list["_Test"]) -> float:
@@ -308,8 +315,9 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
         return _decision(constraint, False, f"the re-solved fit rejects it: likelihood ratio "
                                             f"{lr:.3g} above the quantile {limit:.3g} (fit rise "
                                             f"{rise:.3g} σ²)", test, stage)
-    _record_test(record, test, rise, lr, reason, stage)
-    return _decision(constraint, True, reason, test, stage)
+    unresolved = _unresolved(test, s)
+    _record_test(record, test, rise, lr, unresolved, stage)
+    return _decision(constraint, True, "; ".join([reason] + unresolved), test, stage)
 
 
 def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Decision]:
@@ -338,9 +346,11 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
         model.undo()
         return decisions
     for record, (constraint, test, reason) in zip(records, admitted):
-        _record_test(record, test, rise / len(records), lr / len(records), reason, "carried")
-        decisions.append(_decision(constraint, True, reason + " (carried over from the model "
-                                   "before the last views)", test, "carried"))
+        unresolved = _unresolved(test, s)
+        _record_test(record, test, rise / len(records), lr / len(records), unresolved, "carried")
+        decisions.append(_decision(constraint, True, "; ".join(
+            [reason + " (carried over from the model before the last views)"] + unresolved),
+            test, "carried"))
     return decisions
 
 
