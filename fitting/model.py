@@ -29,7 +29,7 @@ from .primitives import PRIMITIVES, Primitive, to_fields
 from .solver import (MIN_SCALE_MM, Problem, SolveReport, objective_scale, solve_exact,
                      solve_penalty)
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
-from .uncertainty import projection, sandwich_covariance, tangent_covariance
+from .uncertainty import information_blocks, projection, sandwich_covariance, tangent_covariance
 
 __all__ = ["Model", "ConstraintRecord", "COVARIANCE_PARTS"]
 
@@ -353,9 +353,10 @@ class Model:
         if sigma2 is not None:
             return problem, tangent_covariance(problem, sigma2)
         if self._covariance is None:
-            proj = projection(problem)
+            blocks = information_blocks(problem)
+            proj = projection(problem, blocks)
             noise = self.surface_noise()
-            stat = sandwich_covariance(problem, proj,
+            stat = sandwich_covariance(proj, blocks,
                                        [noise[sid][0] * noise[sid][1] for sid in self.surface_ids])
             sys, floor = ((np.zeros_like(stat),) * 2 if self.systematic.empty else
                           systematic_covariance(self._samples(problem), proj, self.systematic))

@@ -28,9 +28,10 @@ def information_blocks(problem: Problem) -> list[np.ndarray]:
     return [0.5 * problem.objective_scale * b for b in blocks]
 
 
-def projection(problem: Problem) -> np.ndarray:
-    """``P = Z (Zᵀ JᵀJ Z)⁺ Zᵀ`` (dof, dof) at the chart point of ``problem``."""
-    info = scipy.linalg.block_diag(*information_blocks(problem))
+def projection(problem: Problem, blocks: list[np.ndarray]) -> np.ndarray:
+    """``P = Z (Zᵀ JᵀJ Z)⁺ Zᵀ`` (dof, dof) at the chart point of ``problem``, ``blocks`` its
+    :func:`information_blocks`."""
+    info = scipy.linalg.block_diag(*blocks)
     _, cj = problem.constraint_terms(np.zeros(problem.dof))
     z = scipy.linalg.null_space(cj) if len(cj) else np.eye(problem.dof)
     return z @ np.linalg.pinv(z.T @ info @ z, hermitian=True) @ z.T
@@ -38,11 +39,12 @@ def projection(problem: Problem) -> np.ndarray:
 
 def tangent_covariance(problem: Problem, sigma2: float) -> np.ndarray:
     """``σ² P``: independent noise of variance ``sigma2`` (mm²) on every point."""
-    return sigma2 * projection(problem)
+    return sigma2 * projection(problem, information_blocks(problem))
 
 
-def sandwich_covariance(problem: Problem, proj: np.ndarray, variances: list[float]) -> np.ndarray:
+def sandwich_covariance(proj: np.ndarray, blocks: list[np.ndarray],
+                        variances: list[float]) -> np.ndarray:
     """``P (Σ_s v_s J_sᵀJ_s) P`` with ``v_s`` the noise variance of surface s's points times its
-    correlation inflation κ_s² (mm²), ``proj`` = :func:`projection`."""
-    blocks = [v * b for v, b in zip(variances, information_blocks(problem))]
-    return proj @ scipy.linalg.block_diag(*blocks) @ proj
+    correlation inflation κ_s² (mm²), ``proj`` = :func:`projection` and ``blocks`` the
+    :func:`information_blocks` it was made from."""
+    return proj @ scipy.linalg.block_diag(*[v * b for v, b in zip(variances, blocks)]) @ proj
