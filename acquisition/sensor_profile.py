@@ -60,9 +60,7 @@ def fit_systematic(sensor: str | None, systematic_mm: float | None,
     if sensor is None and systematic_mm is None and systematic_deg is None:
         return None
     base = read_sensor_profile(sensor) if sensor else None
-    values = {"surface_mm": base.surface_mm if base else 0.0,
-              "surface_deg": base.surface_deg if base else 0.0,
-              "depth_scale": base.depth_scale if base else 0.0}
+    values = {key: getattr(base, key) if base else 0.0 for key in _KEYS}
     given = []
     if systematic_mm is not None:
         values["surface_mm"] = systematic_mm

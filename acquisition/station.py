@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -53,22 +53,20 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
     the turntable calibration's axis direction, axis position and angle scale (its
     ``axis_std_deg``, ``point_std_mm``, ``scale_std``), and the camera's own per surface
     (``sensor``, its profile). ``registration``: registration.json's structure (per view its
-    index, table angle, correction and angle std). The views' points were turned by −angle
-    about the axis into the part frame."""
+    index, table angle, angle offset applied and angle std). The views' points were turned by
+    −angle about the axis into the part frame."""
     sensor = sensor or Systematic()
     views = [v["view"] for v in registration["views"]]
     angles_deg = [v["table_angle_deg"] for v in registration["views"]]
     angle_std_deg = [v["angle_std_deg"] if v["offset_deg"] else repeatability_deg
                      for v in registration["views"]]
-    return Systematic(surface_mm=sensor.surface_mm, surface_deg=sensor.surface_deg,
-                      depth_scale=sensor.depth_scale,
-                      axis_deg=float(calibration.get("axis_std_deg", 0.0)),
-                      axis_point_mm=float(calibration.get("point_std_mm", 0.0)),
-                      angle_scale=float(calibration.get("scale_std", 0.0)),
-                      view_angle_deg={int(v): -float(a) for v, a in zip(views, angles_deg)},
-                      view_std_deg={int(v): float(e) for v, e in zip(views, angle_std_deg)},
-                      source="the station: turntable calibration and per-view registration"
-                             + (f"; the camera's {sensor.source}" if sensor.source else ""))
+    return replace(sensor, axis_deg=float(calibration.get("axis_std_deg", 0.0)),
+                   axis_point_mm=float(calibration.get("point_std_mm", 0.0)),
+                   angle_scale=float(calibration.get("scale_std", 0.0)),
+                   view_angle_deg={int(v): -float(a) for v, a in zip(views, angles_deg)},
+                   view_std_deg={int(v): float(e) for v, e in zip(views, angle_std_deg)},
+                   source="the station: turntable calibration and per-view registration"
+                          + (f"; the camera's {sensor.source}" if sensor.source else ""))
 
 
 def model_cloud(merged: Merged, config: StationConfig,

@@ -45,7 +45,7 @@ from fitting.discovery import discover
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
 from hardware_sim.evaluate import score_session
-from hardware_sim.truth import transform_surface, truth_primitive
+from hardware_sim.truth import relation_value, transform_surface, truth_primitive
 
 SIM_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"
 PARTS_OF_STD = ("total", "statistical")
@@ -180,8 +180,7 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
         mask = labels == k
         model.add_surface(s["id"], s["type"], points[mask], views=views[mask],
                           view_weights=None if seen is None else 1.0 / np.sqrt(np.maximum(seen[mask], 1)))
-    model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]),
-                                      np.radians(c["value_deg"]) if "value_deg" in c else c.get("value"))
+    model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]), relation_value(c))
                            for c in model_json["constraints"]])
     score = score_session(directory)
     to_part = np.linalg.inv(score["part_to_mesh"])

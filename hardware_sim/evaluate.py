@@ -16,11 +16,11 @@ from fitting.primitives import from_fields
 
 from .labelled_clouds import truth_labels
 from .parts import Part, load_part
-from .truth import transform_surface, truth_primitive
+from .truth import relation_value, transform_surface, truth_primitive
 from .world import rz
 
 __all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores",
-           "near_miss_scores", "score_session", "worst_dimension_errors", "RESOLVED_SIGMAS"]
+           "relation_rows", "near_miss_scores", "score_session", "worst_dimension_errors", "RESOLVED_SIGMAS"]
 
 RESOLVED_SIGMAS = 5.0     # a near-miss this many total σ away is one the station resolves
 
@@ -120,13 +120,20 @@ def _belongs_to_small_truth(patch: np.ndarray, truth: np.ndarray, ids, min_point
     return int((truth == top).sum()) < min_points
 
 
-def relation_residual(rtype: str, surfaces, value, primitives: dict) -> float:
-    """Largest residual row of a relation on the given primitives (id → fitting primitive)."""
+def relation_rows(rtype: str, surfaces, value, primitives: dict) -> tuple[np.ndarray, list[str]]:
+    """A relation's residual rows on the given primitives (id → fitting primitive), in natural
+    units (mm, or sines/cosines), and each row's unit (``"angle"`` or a length)."""
     kinds = {sid: p.kind for sid, p in primitives.items()}
     c = make_constraint(rtype, surfaces, kinds, value)
     thetas = [primitives[sid].to_vector() for sid in c.surfaces]
     c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
-    return float(np.abs(c.residual(thetas)).max())
+    rows, _, units = c.evaluate(thetas)
+    return np.asarray(rows, float), list(units)
+
+
+def relation_residual(rtype: str, surfaces, value, primitives: dict) -> float:
+    """Largest residual row of a relation on the given primitives (id → fitting primitive)."""
+    return float(np.abs(relation_rows(rtype, surfaces, value, primitives)[0]).max())
 
 
 def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Part,
@@ -148,7 +155,7 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
     for r in part.relations:
         if not all(sid in mapping for sid in r["surfaces"]):
             continue
-        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        value = relation_value(r)
         ids = [mapping[sid] for sid in r["surfaces"]]
         text = f"{r['type']}({', '.join(r['surfaces'])})"
         try:
@@ -164,7 +171,7 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
     for r in model_relations:
         if r.get("source") != "discovered":
             continue
-        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        value = relation_value(r)
         text = f"{r['type']}({', '.join(r['surfaces'])})"
         if not all(sid in back for sid in r["surfaces"]):
             wrong.append(text + " [surface not on the part]")
@@ -193,13 +200,9 @@ def near_miss_scores(model, free, part: Part, mapping: dict[str, str],
     for r in part.near_misses:
         if not all(sid in mapping for sid in r["surfaces"]):
             continue
-        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
+        value = relation_value(r)
         ids = [mapping[sid] for sid in r["surfaces"]]
-        kinds = {sid: p.kind for sid, p in truth.items()}
-        c = make_constraint(r["type"], r["surfaces"], kinds, value)
-        thetas = [truth[sid].to_vector() for sid in c.surfaces]
-        c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
-        rows, _, units = c.evaluate(thetas)
+        rows, units = relation_rows(r["type"], r["surfaces"], value, truth)
         angle = np.array([u == "angle" for u in units])
         _, _, stat, sys = free.constraint_test(make_constraint(r["type"], ids, {
             sid: free.kind(sid) for sid in ids}, value))
@@ -210,7 +213,7 @@ def near_miss_scores(model, free, part: Part, mapping: dict[str, str],
         for unit, mask, scale in (("deg", angle, np.degrees(1.0)), ("mm", ~angle, 1.0)):
             if not mask.any():
                 continue
-            miss = float(np.abs(np.asarray(rows)[mask]).max()) * scale
+            miss = float(np.abs(rows[mask]).max()) * scale
             sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov[np.ix_(mask, mask)]).max(), 0.0))) * scale
             entry[f"miss_{unit}"], entry[f"sigma_{unit}"] = miss, sigma
             resolved |= miss >= RESOLVED_SIGMAS * sigma

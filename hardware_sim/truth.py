@@ -8,20 +8,25 @@ import numpy as np
 from fitting import Constraint, Primitive
 from fitting.primitives import from_fields
 
-__all__ = ["truth_primitive", "truth_constraints", "transform_surface"]
+__all__ = ["truth_primitive", "truth_constraints", "relation_value", "transform_surface"]
 
 def truth_primitive(surface: dict) -> Primitive:
     """A truth surface dict as a fitting primitive."""
     return from_fields(surface)
 
 
+def relation_value(relation: dict) -> float | None:
+    """A relation dict's value as the fitter takes it: mm from ``value``, radians from
+    ``value_deg`` (truth relations and model.json constraints alike), None without one."""
+    if "value_deg" in relation:
+        return float(np.radians(relation["value_deg"]))
+    return relation.get("value")
+
+
 def truth_constraints(relations: list[dict]) -> list[Constraint]:
     """Truth relation dicts as constraints (values in mm, or radians from ``value_deg``)."""
-    out = []
-    for r in relations:
-        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
-        out.append(Constraint(r["type"], tuple(r["surfaces"]), value, source="truth"))
-    return out
+    return [Constraint(r["type"], tuple(r["surfaces"]), relation_value(r), source="truth")
+            for r in relations]
 
 
 def transform_surface(surface: dict, pose: np.ndarray) -> dict:

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from fitting import PRIMITIVES, Model, make_constraint
+from fitting import PRIMITIVES, Model
+from hardware_sim.evaluate import relation_rows
 from hardware_sim.parts import PART_LIBRARY, load_mesh, load_part, make_part
-from hardware_sim.truth import truth_constraints, truth_primitive
+from hardware_sim.truth import relation_value, truth_constraints, truth_primitive
 
 RNG = np.random.default_rng(0)
 
@@ -89,14 +90,9 @@ def test_near_misses_miss_on_the_truth_by_their_design():
     face by 0.7°, the bore 0.2 mm off radius 6, the counterbore 0.4 mm off coaxial ..."""
     part = make_part("drafted_block")
     surfaces = {s["id"]: truth_primitive(s) for s in part.surfaces}
-    kinds = {sid: p.kind for sid, p in surfaces.items()}
     misses = {}
     for r in part.near_misses:
-        value = float(np.radians(r["value_deg"])) if "value_deg" in r else r.get("value")
-        c = make_constraint(r["type"], r["surfaces"], kinds, value)
-        thetas = [surfaces[sid].to_vector() for sid in c.surfaces]
-        c.prepare([PRIMITIVES[kinds[sid]] for sid in c.surfaces], thetas)
-        rows, _, units = c.evaluate(thetas)
+        rows, units = relation_rows(r["type"], r["surfaces"], relation_value(r), surfaces)
         misses[f"{r['type']}({', '.join(r['surfaces'])})"] = max(
             np.degrees(np.arcsin(abs(x))) if u == "angle" else abs(x) for x, u in zip(rows, units))
     assert misses["orthogonal(top, right)"] == pytest.approx(1.5, abs=1e-6)
