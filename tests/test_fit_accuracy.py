@@ -139,3 +139,25 @@ def test_independent_parts_are_solved_apart_to_the_same_optimum():
             np.testing.assert_allclose(both.surface(sid).to_vector(), alone.surface(sid).to_vector(),
                                        atol=1e-7)
             np.testing.assert_allclose(std[sid], alone_std[sid], rtol=1e-5)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1e-3])
+def test_relations_hold_on_micron_precise_data(sigma):
+    """Exact (or 1 µm) samples of two plates 0.17° off parallel: "parallel" is enforced, not
+    refused as conflicting, and the common tilt is the least-squares one, the plates' tilts
+    weighted by their points' spread along the tilt (Σ (x − x̄)²), to within 5 σ/√Σ and the
+    small-angle approximation's relative error (tilt²)."""
+    rng = np.random.default_rng(11)
+    x, y = (g.ravel() for g in np.meshgrid(np.linspace(0, 60, 40), np.linspace(0, 40, 30)))
+    tilt = 0.003
+    top = np.column_stack([x, y, 20.0 + tilt * x + rng.normal(0, sigma, len(x))])
+    bottom = np.column_stack([x[::2], y[::2], rng.normal(0, sigma, len(x[::2]))])
+    model = Model()
+    model.add_surface("top", "plane", top)
+    model.add_surface("bottom", "plane", bottom)
+    record = model.add_constraint("parallel", ["top", "bottom"])
+    assert record.residual < 1e-9
+    spread = [float(np.sum((p[:, 0] - p[:, 0].mean()) ** 2)) for p in (top, bottom)]
+    expected = tilt * spread[0] / sum(spread)
+    normal = np.asarray(model.surface("top").normal)
+    assert abs(-normal[0] / normal[2] - expected) <= 5 * sigma / np.sqrt(sum(spread)) + tilt ** 2 * expected
