@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from fitting import Systematic
+from fitting import Systematic, view_share
 from fitting.discovery import DiscoverySettings
 from fitting.reconstruction import Reconstruction, reconstruct
 from fitting.segmentation import SegmentationSettings
@@ -84,7 +84,7 @@ def model_cloud(merged: Merged, config: StationConfig,
                          discovery=DiscoverySettings(min_points=min_points), earlier=earlier,
                          systematic=systematic, views=merged.view_index[keep],
                          view_weights=None if merged.view_count is None else
-                         1.0 / np.sqrt(np.maximum(merged.view_count[keep], 1)))
+                         view_share(merged.view_count[keep]))
     return keep, result
 
 

@@ -40,7 +40,8 @@ import numpy as np
 from acquisition.config import DEFAULT_CONFIG, load_config, write_config_variant
 from acquisition.station import station_systematic
 from acquisition.sensor_profile import read_sensor_profile
-from fitting import Constraint, Model
+from fitting import Constraint, Model, view_share
+from fitting.unit_vectors import tangent_basis
 from fitting.discovery import discover
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
@@ -51,13 +52,6 @@ SIM_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"
 PARTS_OF_STD = ("total", "statistical")
 
 
-def _tangents(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    d = direction / np.linalg.norm(direction)
-    t1 = np.cross(d, [1.0, 0, 0] if abs(d[0]) < 0.9 else [0, 1.0, 0])
-    t1 /= np.linalg.norm(t1)
-    return t1, np.cross(d, t1)
-
-
 def surface_quantities(sid: str, truth, centroid: np.ndarray) -> dict:
     """Named scalar functions of the model's surfaces (dict id → Primitive) for surface
     ``sid``, set up at its true form (``truth``) and its inliers' centroid (mm)."""
@@ -66,7 +60,7 @@ def surface_quantities(sid: str, truth, centroid: np.ndarray) -> dict:
         return {**{f"center_{a}": (lambda s, j=j: s[sid].center[j]) for j, a in enumerate("xyz")},
                 "radius": lambda s: s[sid].radius}
     direction = np.asarray(truth.normal if kind == "plane" else truth.axis_direction, float)
-    t1, t2 = _tangents(direction)
+    t1, t2 = tangent_basis(direction / np.linalg.norm(direction)).T
 
     def aligned(s) -> np.ndarray:
         v = np.asarray(s[sid].normal if kind == "plane" else s[sid].axis_direction, float)
@@ -179,7 +173,7 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     for k, s in enumerate(model_json["surfaces"]):
         mask = labels == k
         model.add_surface(s["id"], s["type"], points[mask], views=views[mask],
-                          view_weights=None if seen is None else 1.0 / np.sqrt(np.maximum(seen[mask], 1)))
+                          view_weights=None if seen is None else view_share(seen[mask]))
     model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]), relation_value(c))
                            for c in model_json["constraints"]])
     score = score_session(directory)

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-__all__ = ["Systematic", "SurfaceSample", "systematic_covariance", "SAMPLE_POINTS"]
+__all__ = ["Systematic", "SurfaceSample", "systematic_covariance", "view_share", "SAMPLE_POINTS"]
 
 SAMPLE_POINTS = 3000      # points per surface over which the sums B are taken (weighted up)
 
@@ -98,6 +98,12 @@ class SurfaceSample:
     weight: float
     columns: slice
     curved: bool
+
+
+def view_share(views_averaged: np.ndarray) -> np.ndarray:
+    """The share of one view's sensor error that a merged point averaging that many views'
+    points carries (1/√n: independent per view), for ``view_weights``."""
+    return 1.0 / np.sqrt(np.maximum(np.asarray(views_averaged, float), 1.0))
 
 
 def _skew_rows(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
