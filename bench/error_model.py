@@ -15,7 +15,8 @@ Then full simulated scans (``--scans N``, library parts in turn, a new bench see
 mount misalignment and part placement), each scanned by the command line, its model rebuilt from
 the session's files (merged cloud with labels, the relations of model.json, the station's
 systematic errors from its calibration, registration and the camera's profile) and scored the
-same way against the truth moved into the part frame.
+same way against the truth moved into the part frame; on parts designed with near-misses, each
+near-miss between found surfaces with its miss, σ and whether the model enforced it.
 
 A quantity a relation holds exactly (std 0) is left out when it is right (its z says nothing
 about the error bars) and counts as |z| = ∞ when it was snapped to a wrong value. Printed per part and pooled: the RMS of z, the largest |z|, with
@@ -29,6 +30,7 @@ promise: RMS between 0.7 and 1.5, no |z| above 5.
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 import json
 import os
 import subprocess
@@ -45,7 +47,7 @@ from fitting.unit_vectors import tangent_basis
 from fitting.discovery import discover
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
-from hardware_sim.evaluate import score_session
+from hardware_sim.evaluate import near_miss_line, near_miss_scores, score_session
 from hardware_sim.truth import relation_value, transform_surface, truth_primitive
 
 SIM_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"
@@ -151,9 +153,10 @@ def fit_labelled(cloud, systematic) -> Model:
     return model
 
 
-def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
+def session_model(directory: Path) -> tuple[Model, dict, list[dict], dict]:
     """A finished sim scan's model rebuilt from its files, the truth of each surface matched
-    with its own type, in the part frame (model ids), and the designed relations on those."""
+    with its own type, in the part frame (model ids), the designed relations on those, and the
+    session's :func:`hardware_sim.evaluate.score_session`."""
     import open3d as o3d
 
     model_json = json.loads((directory / "model.json").read_text())
@@ -184,7 +187,7 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict]]:
     relations = [{**r, "surfaces": [score["mapping"][i] for i in r["surfaces"]]}
                  for r in score["part"].relations
                  if all(score["mapping"].get(i) in truth for i in r["surfaces"])]
-    return model, truth, relations
+    return model, truth, relations, score
 
 
 def run_scans(count: int, parts: list[str], views: int, workdir: Path):
@@ -223,6 +226,7 @@ def main() -> None:
     angles = np.arange(args.views) * 360.0 / args.views
     print(f"sensor profile: {systematic.source if systematic else 'none (statistical only)'}")
     print(f"{'cloud':<22} {'n':>4} | {'total: rms  max|z| >5':>22} | {'statistical: rms max|z| >5':>27}")
+    near = Counter()
     pooled = {"labelled clouds": {p: [] for p in PARTS_OF_STD}, "scans": {p: [] for p in PARTS_OF_STD}}
 
     def show(label: str, zs: dict, kind: str) -> None:
@@ -243,7 +247,14 @@ def main() -> None:
     if args.scans:
         with tempfile.TemporaryDirectory() as tmp:
             for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
-                show(directory.name, z_scores(*session_model(directory)), "scans")
+                model, truth, relations, score = session_model(directory)
+                show(directory.name, z_scores(model, truth, relations), "scans")
+                for miss in near_miss_scores(model, score["part"], score["mapping"]):
+                    print(f"{'':<22} {near_miss_line(miss)}")
+                    near[("resolvable" if miss["resolvable"] else "unresolved")
+                         + (", enforced" if miss["enforced"] else "")] += 1
+    if near:
+        print("near-misses in the scans: " + ", ".join(f"{n} {k}" for k, n in sorted(near.items())))
     everything = {p: pooled["labelled clouds"][p] + pooled["scans"][p] for p in PARTS_OF_STD}
     for label, zs in (*pooled.items(), ("all", everything)):
         if zs["total"]:

@@ -32,7 +32,7 @@ from acquisition.sensor_profile import read_sensor_profile
 from fitting import Model
 from fitting.reconstruction import reconstruct
 from fitting.segmentation import segment
-from hardware_sim.evaluate import (RESOLVED_SIGMAS, match_segments, near_miss_scores,
+from hardware_sim.evaluate import (RESOLVED_SIGMAS, match_segments, near_miss_line, near_miss_scores,
                                    relation_scores, worst_dimension_errors)
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.parts import PART_LIBRARY
@@ -116,15 +116,8 @@ def main() -> None:
             print(f"{'':<18} not recalled: {text}")
         for text in scores["wrong"]:
             print(f"{'':<18} wrong relation: {text}")
-        free = Model(systematic=systematic)
-        for sid in rec.model.surface_ids:
-            free.add_surface(sid, rec.model.kind(sid), rec.model.points(sid))
-        for miss in near_miss_scores(rec.model, free, cloud.part, mapping):
-            verdict = ("resolvable" if miss["resolvable"] else "unresolved") + \
-                (", ENFORCED" if miss["enforced"] else ", not enforced")
-            sizes = ", ".join(f"miss {miss[f'miss_{u}']:.3g} {u} (σ {miss[f'sigma_{u}']:.2g})"
-                              for u in ("deg", "mm") if f"miss_{u}" in miss)
-            print(f"{'':<18} near-miss {miss['relation']}: {sizes}: {verdict}")
+        for miss in near_miss_scores(rec.model, cloud.part, mapping):
+            print(f"{'':<18} {near_miss_line(miss)}")
             totals["near_resolvable"] += miss["resolvable"]
             totals["near_snapped"] += miss["resolvable"] and miss["enforced"]
             totals["near_unresolved"] += not miss["resolvable"]

@@ -183,6 +183,17 @@ class Model:
         self.seconds += time.perf_counter() - start
         return self.surface(sid)
 
+    def unconstrained(self) -> "Model":
+        """A new model of the same surfaces (points, views, settings), each fitted alone, with no
+        relation: what the data alone say, to test a relation against."""
+        free = Model(self.solver, self.trim_sigma, self.coreset_budget, self.systematic,
+                     self.correlation_cell_mm)
+        for sid, s in self._surfaces.items():
+            free.add_surface(sid, self.kind(sid), s.points + self.origin, s.normals, s.views,
+                             s.view_weights)
+        free.solve()
+        return free
+
     def _fit_alone(self, sid: str) -> None:
         surface = self._surfaces[sid]
         for _ in range(6):

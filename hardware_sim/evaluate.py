@@ -181,20 +181,23 @@ def relation_scores(model_surfaces: dict, model_relations: list[dict], part: Par
         except ValueError:       # the model typed a surface otherwise than the design
             wrong.append(text + " [a surface of another type in the design]")
             continue
+        if not ok and r.get("resolved") is False:   # enforced, and recorded as not resolved
+            text += " [recorded unresolved]"
         (correct if ok else wrong).append(text)
     return {"recalled": recalled, "missed": missed, "correct": correct, "wrong": wrong,
             "dimensions": dimensions}
 
 
-def near_miss_scores(model, free, part: Part, mapping: dict[str, str],
+def near_miss_scores(model, part: Part, mapping: dict[str, str],
                      tolerance: float = 1e-6) -> list[dict]:
     """Each of the part's near-misses between found surfaces (``mapping``: truth id → model id):
     how far the truth is from it (``miss_deg``, ``miss_mm``), the total σ of the relation's
-    residual (largest over its rows, per unit) in ``free`` (the same surfaces fitted with no
-    discovered relation: what the data alone resolve), whether that resolves it (a miss of at
-    least RESOLVED_SIGMAS σ in one unit) and whether the fitted ``model``
+    residual (largest over its rows, per unit) with the same surfaces fitted with no relation
+    (:meth:`fitting.Model.unconstrained`: what the data alone resolve), whether that resolves
+    it (a miss of at least RESOLVED_SIGMAS σ in one unit) and whether the fitted ``model``
     (:class:`fitting.Model`) makes it hold — enforced or implied — to ``tolerance``."""
     truth = {s["id"]: truth_primitive(s) for s in part.surfaces}
+    free = model.unconstrained()
     fitted = {sid: model.surface(sid) for sid in model.surface_ids}
     out = []
     for r in part.near_misses:
@@ -220,6 +223,15 @@ def near_miss_scores(model, free, part: Part, mapping: dict[str, str],
         entry["resolvable"] = bool(resolved)
         out.append(entry)
     return out
+
+
+def near_miss_line(miss: dict) -> str:
+    """One line of a :func:`near_miss_scores` entry: the miss, its σ, the verdict."""
+    verdict = ("resolvable" if miss["resolvable"] else "unresolved") + \
+        (", ENFORCED" if miss["enforced"] else ", not enforced")
+    sizes = ", ".join(f"miss {miss[f'miss_{u}']:.3g} {u} (σ {miss[f'sigma_{u}']:.2g})"
+                      for u in ("deg", "mm") if f"miss_{u}" in miss)
+    return f"near-miss {miss['relation']}: {sizes}: {verdict}"
 
 
 def score_session(directory) -> dict:

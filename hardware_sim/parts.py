@@ -231,7 +231,8 @@ def drafted_block() -> Part:
     """A 60×40×25.3 block designed with near-misses: its right face drafted 1.5° (narrower at the
     top), its front face turned 0.7° about the vertical, a through bore of radius 6.2 (not 6)
     and a counterbore of radius 9, 6 deep, whose axis is 0.4 mm off the bore's; the height is
-    25.3 (not 25), the bore's axis 20.12 mm from the front face (not 20)."""
+    25.3 (not 25), the bore's axis 20.12 mm from the front face (not 20), the counterbore's
+    20.12 too."""
     height, draft, turn = 25.3, np.radians(1.5), np.radians(0.7)
     right_n = np.array([np.cos(draft), 0.0, np.sin(draft)])
     front_n = np.array([np.sin(turn), -np.cos(turn), 0.0])
@@ -258,7 +259,8 @@ def drafted_block() -> Part:
         _rel("parallel", "front", "back"), _rel("orthogonal", "left", "front"),
         _rel("orthogonal", "front", "right"), _rel("coaxial", "bore", "cbore"),
         _rel("radius", "bore", value=6), _rel("distance", "top", "bottom", value=25),
-        _rel("distance", "left", "cbore", value=20), _rel("distance", "front", "bore", value=20)]
+        _rel("distance", "left", "cbore", value=20), _rel("distance", "front", "bore", value=20),
+        _rel("distance", "front", "cbore", value=20)]
     return Part("drafted_block", *_mesh_of(solid), surfaces, relations, near_misses)
 
 

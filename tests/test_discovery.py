@@ -104,16 +104,15 @@ def test_a_precise_sensor_keeps_the_drafted_blocks_near_misses_and_finds_its_des
     physics = DepthPhysics(static_share=0.0, long_range_share=0.0)
     cloud = labelled_cloud("drafted_block", angles_deg=np.arange(12) * 30.0, physics=physics)
     profile = Systematic(surface_mm=0.02, surface_deg=0.06)
-    model, free = Model(systematic=profile), Model(systematic=profile)
+    model = Model(systematic=profile)
     for k, s in enumerate(cloud.part.surfaces):
         mask = cloud.labels == k
         if mask.sum() >= 300:
-            for m in (model, free):
-                m.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
+            model.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
     model.solve()
     discover(model)
     mapping = {sid: sid for sid in model.surface_ids}
-    misses = near_miss_scores(model, free, cloud.part, mapping)
+    misses = near_miss_scores(model, cloud.part, mapping)
     resolvable = [m for m in misses if m["resolvable"]]
     assert len(resolvable) >= 4, misses
     assert not any(m["enforced"] for m in resolvable), misses
