@@ -65,10 +65,15 @@ class _Surface:
     views: np.ndarray | None = None   # the view each point came from (a scan), or None
     view_weights: np.ndarray | None = None    # share of its view's error each point carries
     kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
+    reduced: tuple[np.ndarray, SurfaceData] | None = None   # (inlier array, its reduction)
 
     def data(self) -> SurfaceData:
-        voxels = None if self.voxels is None else self.voxels[self.inliers]
-        return reduce_points(self.kind, self.points[self.inliers], voxels)
+        """The inliers reduced for the solver, computed once per inlier set (a new set is a new
+        array: ``inliers`` is replaced, never changed in place)."""
+        if self.reduced is None or self.reduced[0] is not self.inliers:
+            voxels = None if self.voxels is None else self.voxels[self.inliers]
+            self.reduced = (self.inliers, reduce_points(self.kind, self.points[self.inliers], voxels))
+        return self.reduced[1]
 
 
 class Model:

@@ -358,6 +358,24 @@ def _slsqp(problem: Problem, report: SolveReport, max_eval: int = 400) -> None:
         problem.recenter(x)
 
 
+def _kkt_step(h: np.ndarray, g: np.ndarray, cj: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The step of [H Cᵀ; C 0] [δ; ν] = [−g; −c], by the null-space method: the relations'
+    rows are met by the minimum-norm step of C alone, the fit is minimised in C's null space.
+    The fit's curvature H (the points' count over their variance) and the relations' rows
+    (order one) differ by many orders of magnitude; solved as one system, the relations would
+    be met only to its conditioning."""
+    if not len(c):
+        return np.linalg.lstsq(h, -g, rcond=None)[0]
+    u, sv, vt = np.linalg.svd(cj)
+    rank = int(np.sum(sv > sv[0] * 1e-12))
+    met = -vt[:rank].T @ ((u[:, :rank].T @ c) / sv[:rank])
+    null = vt[rank:].T
+    if not null.shape[1]:
+        return met
+    y = np.linalg.lstsq(null.T @ h @ null, -null.T @ (g + h @ met), rcond=None)[0]
+    return met + null @ y
+
+
 def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bool:
     """Constrained Gauss-Newton: [H Cᵀ; C 0] [δ; ν] = [−g; −c] until the relations hold.
 
@@ -371,9 +389,7 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         zero = np.zeros(problem.dof)
         f, g, blocks = problem.data_terms(zero, want_hessian=True)
         c, cj = problem.constraint_terms(zero)
-        m = len(c)
-        kkt = np.block([[scipy.linalg.block_diag(*blocks), cj.T], [cj, np.zeros((m, m))]])
-        step = np.linalg.lstsq(kkt, -np.r_[g, c], rcond=None)[0][:problem.dof]
+        step = _kkt_step(scipy.linalg.block_diag(*blocks), g, cj, c)
         f1 = problem.data_terms(step)[0]
         before = np.abs(problem.constraint_terms(zero, active_only=False)[0]).max(initial=0)
         after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
@@ -417,7 +433,7 @@ def solve_exact(problem: Problem) -> SolveReport:
 
 
 def _solve_connected(problem: Problem) -> SolveReport:
-    """KKT steps alone for a few new relations; else penalty warm-up, redundancy analysis,
+    """KKT steps alone first; if they do not converge, penalty warm-up, redundancy analysis,
     nlopt SLSQP, KKT polish (see module docstring)."""
     report = SolveReport("slsqp")
     if not problem.constraints:
@@ -425,25 +441,23 @@ def _solve_connected(problem: Problem) -> SolveReport:
         report.solver = "slsqp"
         return report
     unmet = sum(np.abs(r).max(initial=0.0) > 1e-6 for r in problem.scaled_residuals())
-    if unmet <= WARM_NEW:
-        # A solved model, or a few relations added to one (discovery adds them one at a time):
-        # constrained Gauss-Newton steps alone usually converge in a few steps. If they do not,
-        # back to the start and the long way.
-        start = [t.copy() for t in problem.theta0]
+    # Constrained Gauss-Newton steps alone first: from a solved model a relation joins, or from
+    # surfaces fitted alone near relations that nearly hold, they converge in a few steps. If
+    # they do not, back to the start and the long way.
+    start = [t.copy() for t in problem.theta0]
+    _select_independent_rows(problem, report)
+    converged = _kkt_polish(problem, report, WARM_STEPS) and _max_violation(problem) <= TOLERANCE
+    report.dropped_rows = {}
+    if converged:
+        # the rows that add rank where the solution is (the covariance uses them), not where
+        # the steps started
         _select_independent_rows(problem, report)
-        converged = (_kkt_polish(problem, report, WARM_STEPS)
-                     and _max_violation(problem) <= TOLERANCE)
-        report.dropped_rows = {}
-        if converged:
-            # the rows that add rank where the solution is (the covariance uses them), not
-            # where the steps started
-            _select_independent_rows(problem, report)
-            report.warm = True
-            return report
-        problem.set_chart(start)
-        problem.prepare_constraints()
-        problem.row_mask = {}
-        report.polish_steps = 0
+        report.warm = True
+        return report
+    problem.set_chart(start)
+    problem.prepare_constraints()
+    problem.row_mask = {}
+    report.polish_steps = 0
     if unmet:
         # Not yet near the relations: penalty steps to get close.
         solve_penalty(problem, lam0=1e2, factor=1e3, lam_max=1e8, until=1e-7, report=report)
