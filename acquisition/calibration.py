@@ -24,7 +24,8 @@ from scipy.spatial.transform import Rotation
 
 from .clouds import back_project, clean_points, plane_fit, to_o3d
 from .errors import StationError
-from .session import ViewRecord, atomic_write
+from .durable import atomic_write
+from .session import ViewRecord
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
                                    correction_threshold, view_cloud)
 

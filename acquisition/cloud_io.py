@@ -65,7 +65,7 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
 
     import open3d as o3d
 
-    from .session import atomic_write
+    from .durable import atomic_write
 
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
     if normals is not None:

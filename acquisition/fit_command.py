@@ -4,6 +4,7 @@ out. Unlabelled clouds are segmented; relations are discovered unless ``--no-dis
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from tqdm import tqdm
@@ -12,7 +13,7 @@ from fitting import Systematic
 from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
-from .session import atomic_write
+from .durable import atomic_write
 
 __all__ = ["run_fit"]
 
@@ -29,7 +30,9 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     ``report``: an HTML report of the fit (surfaces, deviation map, residuals, relations);
     ``systematic``: the sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for
     statistical error bars only."""
+    start = time.perf_counter()
     data = read_cloud(cloud, units)
+    read_seconds = time.perf_counter() - start
     if labels is not None:
         point_labels = read_labels(labels, len(data.points))
     elif data.labels is not None and (data.labels >= 0).any():
@@ -46,7 +49,7 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
                              systematic=systematic)
     finally:
         bar.close()
-    model = write_model(result, out)
+    model = write_model(result, out, read_seconds)
     if labels_out:
         write_labels(labels_out, data, result.labels)
     if report:
@@ -58,9 +61,12 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     return model
 
 
-def write_model(result: Reconstruction, out: str | Path) -> dict:
-    """Write model.json atomically (temp file + rename); returns the dict."""
+def write_model(result: Reconstruction, out: str | Path, read_seconds: float | None = None) -> dict:
+    """Write model.json atomically (temp file + rename); returns the dict. ``read_seconds``:
+    how long reading the cloud took, recorded beside the reconstruction's stages."""
     model = result.to_dict()
+    if read_seconds is not None:
+        model["fit"]["stage_seconds"] = {"read": read_seconds, **model["fit"]["stage_seconds"]}
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(Path(out), json.dumps(model, indent=2).encode())
     return model

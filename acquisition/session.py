@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import time
 import zipfile
 from dataclasses import dataclass
@@ -26,30 +25,15 @@ from pathlib import Path
 import numpy as np
 
 from .camera import View
+from .durable import atomic_write
 from .errors import SessionError
 
-__all__ = ["ScanSession", "ViewRecord", "atomic_write", "SOFTWARE_VERSION"]
+__all__ = ["ScanSession", "ViewRecord", "SOFTWARE_VERSION"]
 
 FORMAT = 1
 SOFTWARE_VERSION = "0.1.0"
 _VIEW_KEYS = {"depth_mm", "valid_count", "intrinsics", "commanded_deg", "reported_deg",
               "sequences", "timestamps_s", "rejected_frames", "captured_at"}
-
-
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
 
 
 @dataclass

@@ -28,7 +28,8 @@ from .config import StationConfig, load_config
 from .exports import chart_for, write_stl, write_step
 from .registration import write_merged_ply
 from .report import write_report
-from .session import ScanSession, atomic_write
+from .durable import atomic_write
+from .session import ScanSession
 
 __all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "next_views",
            "deliver", "rewrite_report"]

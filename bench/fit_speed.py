@@ -34,7 +34,7 @@ def _surfaces_only(part) -> Model:
     return model
 
 
-def _scipy_unconstrained(model: Model) -> float:
+def scipy_unconstrained(model: Model) -> float:
     """least_squares over every point (no reduction) from the same start, analytic Jacobian."""
     start = [s.theta.copy() for s in model._surfaces.values()]
     for s, theta in zip(model._surfaces.values(), start):
@@ -101,7 +101,7 @@ def main() -> None:
     for n in sizes:
         part = plate_array(rng, 1, n=n, pose=random_pose(rng))
         model = _surfaces_only(part)
-        t_scipy = _scipy_unconstrained(model)
+        t_scipy = scipy_unconstrained(model)
         t_ours = _ours_unconstrained(model)
         for solver in ("slsqp", "penalty"):
             r = _constrained(part, solver)

@@ -39,7 +39,7 @@ import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtrc, chdtri
 
 from .constraints import ANGLE_VALUED, CONSTRAINT_TYPES, Constraint
 from .errors import FitError
@@ -110,7 +110,7 @@ class Decision:
                 out["value"] = float(self.value)
         if self.chi2 is not None:
             out.update(chi2=float(self.chi2), dof=self.dof,
-                       p_value=float(chi2.sf(self.chi2, self.dof)))
+                       p_value=float(chdtrc(self.dof, self.chi2)))
         if self.deviation is not None:
             out["deviation"] = float(self.deviation)
         return out
@@ -237,7 +237,7 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
     without ``tolerances`` only whether the data reject it (a relation admitted before)."""
     if test.implied:
         return False, "implied by the relations already enforced"
-    limit = chi2.ppf(s.confidence, test.dof)
+    limit = _chi2_quantile(s.confidence, test.dof)
     if test.chi2 > limit:
         return False, (f"χ² = {test.chi2:.3g} above the {100 * s.confidence:g} % quantile "
                        f"{limit:.3g} ({test.dof} rows)")
@@ -279,7 +279,7 @@ def _unresolved(test: "_Test", s: "_Settings") -> list[str]:
 def _record_test(record, test: "_Test", rise: float, lr: float, unresolved: list[str],
                  stage: str) -> None:
     record.test = {"chi2": test.chi2, "chi2_statistical": test.chi2_statistical, "dof": test.dof,
-                   "p_value": float(chi2.sf(test.chi2, test.dof)),
+                   "p_value": float(chdtrc(test.dof, test.chi2)),
                    "fit_increase_sigma2": float(rise), "likelihood_ratio": float(lr),
                    "resolved": not unresolved, "stage": stage}
     for name, sigma, deviation in (("angle_deg", test.sigma_angle_deg, test.deviation_angle_deg),
@@ -309,7 +309,7 @@ def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) ->
     except FitError as error:
         return _decision(constraint, False, f"not enforceable with the relations before it: {error}",
                          test, stage)
-    lr, limit = _likelihood_ratio(rise, [test]), chi2.ppf(s.confidence, test.dof)
+    lr, limit = _likelihood_ratio(rise, [test]), _chi2_quantile(s.confidence, test.dof)
     if lr > limit:
         model.undo()
         return _decision(constraint, False, f"the re-solved fit rejects it: likelihood ratio "
@@ -342,7 +342,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
         return decisions
     tests = [t for _, t, _ in admitted]
     lr = _likelihood_ratio(rise, tests)
-    if lr > chi2.ppf(s.confidence, sum(t.dof for t in tests)):
+    if lr > _chi2_quantile(s.confidence, sum(t.dof for t in tests)):
         model.undo()
         return decisions
     for record, (constraint, test, reason) in zip(records, admitted):
@@ -356,7 +356,13 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
 
 def _z(confidence: float) -> float:
     """Two-sided normal quantile of ``confidence``."""
-    return float(np.sqrt(chi2.ppf(confidence, 1)))
+    return float(np.sqrt(_chi2_quantile(confidence, 1)))
+
+
+def _chi2_quantile(confidence: float, dof: int) -> float:
+    """The χ² quantile of ``confidence`` with ``dof`` degrees of freedom (scipy.special's, which
+    scipy.stats' chi2.ppf calls, without importing all of scipy.stats)."""
+    return float(chdtri(dof, 1.0 - confidence))
 
 
 def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:

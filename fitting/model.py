@@ -66,6 +66,7 @@ class _Surface:
     view_weights: np.ndarray | None = None    # share of its view's error each point carries
     kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
     reduced: tuple[np.ndarray, SurfaceData] | None = None   # (inlier array, its reduction)
+    square_sum: tuple[np.ndarray, np.ndarray, float] | None = None   # (theta, inliers, Σ r²)
 
     def data(self) -> SurfaceData:
         """The inliers reduced for the solver, computed once per inlier set (a new set is a new
@@ -74,6 +75,14 @@ class _Surface:
             voxels = None if self.voxels is None else self.voxels[self.inliers]
             self.reduced = (self.inliers, reduce_points(self.kind, self.points[self.inliers], voxels))
         return self.reduced[1]
+
+    def inlier_square_sum(self) -> float:
+        """Σ r² (mm²) of the inliers at the current parameters, computed once per state."""
+        cached = self.square_sum
+        if cached is None or cached[1] is not self.inliers or not np.array_equal(cached[0], self.theta):
+            r = self.kind.distance(self.theta, self.points[self.inliers])
+            cached = self.square_sum = (self.theta.copy(), self.inliers, float(r @ r))
+        return cached[2]
 
 
 class Model:
@@ -325,8 +334,9 @@ class Model:
         """RMS distance (mm) of every inlier point to its surface."""
         if not self._surfaces:
             return 0.0
-        r = np.concatenate([self.residuals(sid)[s.inliers] for sid, s in self._surfaces.items()])
-        return float(np.sqrt(np.mean(r ** 2)))
+        surfaces = self._surfaces.values()
+        return float(np.sqrt(sum(s.inlier_square_sum() for s in surfaces) /
+                             sum(int(s.inliers.sum()) for s in surfaces)))
 
     def _solution_problem(self) -> Problem:
         """The chart of the last solve (solved anew if a surface came in since)."""

@@ -31,8 +31,13 @@ def correlation_inflation(points: np.ndarray, residuals: np.ndarray, cell_mm: fl
         return 1.0
     points = np.asarray(points, float)
     cells = np.floor((points - points.min(axis=0)) / cell_mm).astype(np.int64)   # from its corner
-    _, group = np.unique(cells, axis=0, return_inverse=True)
-    sums = np.bincount(group.ravel(), weights=residuals)
+    dims = cells.max(axis=0) + 1
+    if float(np.prod(dims.astype(float))) <= 8.0 * len(cells):
+        # few cells in the box: each cell's number is its index (one pass, no sort)
+        group = np.ravel_multi_index(cells.T, dims)
+    else:
+        group = np.unique(cells, axis=0, return_inverse=True)[1].ravel()
+    sums = np.bincount(group, weights=residuals)
     return max(float(sums @ sums) / den, 1.0)
 
 

@@ -105,11 +105,9 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         kind = surface_types.get(sid) or known.get(sid) or select_type(pts, nrm)
         model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask],
                           None if view_weights is None else view_weights[mask])
-    for c in constraints or []:
-        if progress:
-            progress(f"enforcing {c['type']}({', '.join(c['surfaces'])})")
-        model.add_constraint(c["type"], c["surfaces"], c.get("value"))
-    if not constraints:
+    if constraints:
+        _enforce_given(model, constraints, progress)
+    else:
         model.solve()
     seconds["fit"] = time.perf_counter() - start
     decisions = []
@@ -127,3 +125,21 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                              carried=carried)
         seconds["discovery"] = time.perf_counter() - start
     return Reconstruction(model, labels, seg, decisions, seconds)
+
+
+def _enforce_given(model: Model, constraints: list[dict], progress=None) -> None:
+    """The relations of a constraint file, in its order: all in one solve (the optimum is the
+    one the relations reach together, whatever the order); if that solve fails, one at a time,
+    so that the error names the relation that could not be added."""
+    given = [Constraint(c["type"], tuple(c["surfaces"]), c.get("value")) for c in constraints]
+    if progress:
+        progress(f"enforcing {len(given)} relations")
+    try:
+        model.add_constraints(given)
+        return
+    except FitError:
+        pass
+    for c in given:
+        if progress:
+            progress(f"enforcing {c.type}({', '.join(c.surfaces)})")
+        model.add_constraint(c)
