@@ -1,4 +1,6 @@
-"""The ``scan2model`` command line (DESIGN.md §6)."""
+"""scan2model: scan a part on a turntable with a depth camera and model it as surfaces (planes,
+cylinders, spheres, cones) with the geometric relations between them; or model a point cloud
+from elsewhere (``fit``)."""
 
 from __future__ import annotations
 
@@ -17,9 +19,12 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scan2model", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     fit = sub.add_parser("fit", help="fit surfaces with geometric relations to a labelled cloud")
-    fit.add_argument("cloud", help="point cloud open3d reads: PLY, PCD, XYZ, PTS")
-    fit.add_argument("--labels", help=".npy with one integer label per point (-1: unassigned); "
-                     "default: the PLY's own 'label' property")
+    fit.add_argument("cloud", help="point cloud: PLY, PCD, XYZ, XYZN (with normals), PTS, E57, "
+                     "LAS or LAZ")
+    fit.add_argument("--labels", metavar="FILE.npy|none",
+                     help=".npy with one integer label per point of the file (-1: unassigned), "
+                          "or 'none' to segment the cloud; default: the file's own 'label' field "
+                          "(PLY, PCD) when it has one, else the cloud is segmented")
     fit.add_argument("--constraints", help="constraint TOML (surface types and relations)")
     fit.add_argument("--no-discover", action="store_true",
                      help="do not add relations found in the data (only the given ones)")
@@ -29,7 +34,11 @@ def _parser() -> argparse.ArgumentParser:
                           "the file, -1 unassigned) or .ply (the points with a 'label' property)")
     fit.add_argument("--report", metavar="FILE.html",
                      help="write a report: surfaces coloured, deviation map, residuals, relations")
-    fit.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the cloud file")
+    fit.add_argument("--units", choices=["mm", "cm", "m"],
+                     help="unit of the cloud file, over what the file says; default: the file's "
+                          "own (E57 and LAS: metres; a PLY 'comment units ...'), else millimetres "
+                          "if the cloud is plausible in millimetres")
+    fit.add_argument("--quiet", action="store_true", help="no progress output")
     fit.add_argument("--solver", choices=["slsqp", "penalty"], default="slsqp",
                      help="exact constrained solve (default) or the paper's penalty method")
     fit.add_argument("--sensor", metavar="FILE.toml",
@@ -88,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
 
             result = run_fit(args.cloud, args.labels, args.constraints, args.out, args.units,
                              args.solver, discover=not args.no_discover,
+                             progress="quiet" if args.quiet else None,
                              labels_out=args.labels_out, report=args.report,
                              systematic=fit_systematic(args.sensor, args.systematic_mm,
                                                        args.systematic_deg))

@@ -1,7 +1,16 @@
-"""Reading point clouds, labels and constraint files for ``scan2model fit`` (DESIGN.md §6)."""
+"""Reading point clouds, labels and constraint files for ``scan2model fit``.
+
+Clouds: PLY, PCD (organized ones with NaN points too), XYZ, XYZN (with normals), PTS through
+open3d; E57 (a registered scan from a commercial scanner, every scan in the file in the file's
+frame) through pye57; LAS and LAZ through laspy. The unit of the file is taken from where the
+format says it (E57 and LAS are in metres; a PLY comment such as ``comment units mm``), else
+from ``--units``, else millimetres — and a cloud whose size or point spacing is implausible for
+millimetres is refused with a message naming ``--units m``.
+"""
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,47 +21,140 @@ from fitting import CONSTRAINT_TYPES, PRIMITIVES, FitError
 from fitting.constraints import ANGLE_VALUED
 
 __all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile",
-           "write_cloud_ply", "write_labels"]
+           "write_cloud_ply", "write_labels", "CLOUD_FORMATS"]
 
-UNIT_SCALE = {"mm": 1.0, "m": 1000.0}
+UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm",
+              "millimetres": "mm", "cm": "cm", "m": "m", "meter": "m", "meters": "m",
+              "metre": "m", "metres": "m"}
+CLOUD_FORMATS = "PLY, PCD, XYZ, XYZN, PTS, E57, LAS, LAZ"
+MIN_EXTENT_MM = 5.0        # a cloud smaller than this across is not a part in millimetres ...
+MIN_SPACING_MM = 0.005     # ... nor one whose points are closer than 5 µm (median neighbour)
 
 
 @dataclass
 class Cloud:
     """Points (n, 3, mm), optional normals (n, 3) and optional per-point labels (n,);
     ``kept`` (m,) marks which of the file's m points these are (the others had NaN
-    coordinates)."""
+    coordinates); ``units``: the file's unit and where it came from."""
 
     points: np.ndarray
     normals: np.ndarray | None = None
     labels: np.ndarray | None = None
     kept: np.ndarray | None = None
+    units: str = "mm (assumed)"
 
 
-def read_cloud(path: str | Path, units: str = "mm") -> Cloud:
-    """Read any cloud open3d reads (PLY, PCD, XYZ, PTS), keeping a PLY's ``label`` property.
+def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
+    """Read a cloud of any of :data:`CLOUD_FORMATS`, keeping a ``label`` field (PLY, PCD).
 
-    Points with NaN or infinite coordinates (invalid depth) are dropped. ``units`` is the unit of
-    the file; points come back in millimetres.
+    Points with NaN or infinite coordinates (invalid depth) are dropped. ``units``: the unit
+    of the file ("mm", "cm", "m"), over what the file says; None: the file's own, else
+    millimetres after a check that the cloud is plausible in millimetres. Points come back in
+    millimetres.
     """
-    import open3d as o3d
-
     path = Path(path)
     if not path.is_file():
         raise FitError(f"cloud file {path} does not exist")
-    if units not in UNIT_SCALE:
+    if units is not None and units not in UNIT_SCALE:
         raise FitError(f"unknown units {units!r}; use one of {', '.join(UNIT_SCALE)}")
-    pcd = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
-        raise FitError(f"{path}: no points could be read (is it a PLY, PCD, XYZ or PTS cloud?)")
-    points = pcd.point.positions.numpy().astype(float) * UNIT_SCALE[units]
-    normals = pcd.point.normals.numpy().astype(float) if "normals" in pcd.point else None
-    labels = pcd.point.label.numpy().ravel().astype(int) if "label" in pcd.point else None
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".e57":
+            points, normals, labels, declared = _read_e57(path), None, None, "m"
+        elif suffix in (".las", ".laz"):
+            points, normals, labels, declared = _read_las(path), None, None, "m"
+        else:
+            points, normals, labels = _read_open3d(path)
+            declared = _ply_units(path) if suffix == ".ply" else None
+    except FitError:
+        raise
+    except Exception as exc:         # each reader's own error: the file is not what it says
+        raise FitError(f"{path}: cannot be read as a {suffix.lstrip('.').upper() or 'point'} "
+                       f"cloud ({type(exc).__name__}: {exc})") from exc
     keep = np.isfinite(points).all(axis=1)
     if not keep.any():
         raise FitError(f"{path}: every point has NaN or infinite coordinates")
-    return Cloud(points[keep], None if normals is None else normals[keep],
-                 None if labels is None else labels[keep], keep)
+    unit = units or declared or "mm"
+    points = points[keep] * UNIT_SCALE[unit]
+    if units is None and declared is None:
+        _check_millimetres(path, points)
+    source = "given" if units else ("from the file" if declared else "assumed")
+    return Cloud(points, None if normals is None else normals[keep],
+                 None if labels is None else labels[keep], keep, f"{unit} ({source})")
+
+
+def _read_open3d(path: Path):
+    import open3d as o3d
+
+    pcd = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pcd.point or len(pcd.point.positions) == 0:
+        raise FitError(f"{path}: no points could be read (formats: {CLOUD_FORMATS})")
+    points = pcd.point.positions.numpy().astype(float)
+    normals = pcd.point.normals.numpy().astype(float) if "normals" in pcd.point else None
+    labels = pcd.point.label.numpy().ravel().astype(int) if "label" in pcd.point else None
+    return points, normals, labels
+
+
+def _read_e57(path: Path) -> np.ndarray:
+    """Every scan of an E57 file, each moved by its pose into the file's frame (metres)."""
+    import pye57
+
+    e57 = pye57.E57(str(path))
+    clouds = []
+    for k in range(e57.scan_count):
+        data = e57.read_scan(k, ignore_missing_fields=True)
+        if "cartesianX" not in data:
+            raise FitError(f"{path}: scan {k} has no cartesian coordinates")
+        xyz = np.column_stack([data["cartesianX"], data["cartesianY"], data["cartesianZ"]])
+        if "cartesianInvalidState" in data:
+            xyz = xyz[np.asarray(data["cartesianInvalidState"]) == 0]
+        clouds.append(xyz.astype(float))
+    if not clouds or not sum(len(c) for c in clouds):
+        raise FitError(f"{path}: the E57 file holds no points")
+    return np.vstack(clouds)
+
+
+def _read_las(path: Path) -> np.ndarray:
+    """A LAS or LAZ file's points (its scaled coordinates, metres)."""
+    import laspy
+
+    las = laspy.read(str(path))
+    if not len(las.points):
+        raise FitError(f"{path}: the file holds no points")
+    return np.column_stack([las.x, las.y, las.z]).astype(float)
+
+
+def _ply_units(path: Path) -> str | None:
+    """The unit a PLY header's comments declare (``comment units mm``, ``comment unit: m``,
+    ``comment Units = meters``), or None."""
+    with open(path, "rb") as fh:
+        header = fh.read(4096).split(b"end_header")[0].decode("ascii", "replace")
+    for line in header.splitlines():
+        match = re.match(r"\s*(comment|obj_info)\s+units?\s*[:=]?\s*([A-Za-z]+)", line, re.I)
+        if match and match.group(2).lower() in UNIT_WORDS:
+            return UNIT_WORDS[match.group(2).lower()]
+    return None
+
+
+def _check_millimetres(path: Path, points: np.ndarray) -> None:
+    """Refuse a cloud taken as millimetres that cannot be: under MIN_EXTENT_MM across, or its
+    points closer than MIN_SPACING_MM (a cloud in metres read as millimetres)."""
+    from scipy.spatial import cKDTree
+
+    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    spacing = 0.0
+    if extent >= MIN_EXTENT_MM and len(points) > 1:
+        # the points around one of them, at the cloud's full density: their median spacing
+        near = np.sum((points - points[len(points) // 2]) ** 2, axis=1)
+        local = points[np.argpartition(near, min(2000, len(points) - 1))[:2000]]
+        distances = cKDTree(local).query(local, k=2)[0][:, 1]
+        spacing = float(np.median(distances[distances > 0])) if (distances > 0).any() else 0.0
+    if extent < MIN_EXTENT_MM or 0.0 < spacing < MIN_SPACING_MM:
+        size = f"{extent:.3g} mm across" if extent < MIN_EXTENT_MM else \
+            f"its points {spacing * 1000:.3g} µm apart"
+        raise FitError(f"{path}: read as millimetres the cloud is {size}; if the file is in "
+                       "metres give --units m (--units mm if it really is this small)")
 
 
 def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
@@ -115,7 +217,8 @@ class ConstraintFile:
 
 
 def read_constraint_file(path: str | Path) -> ConstraintFile:
-    """Parse and check a constraint TOML (DESIGN.md §6); angles given as ``value_deg``."""
+    """Parse and check a constraint TOML: ``[surfaces]`` (id = "plane" | "cylinder" | ...) and
+    ``[[constraint]]`` tables (``type``, ``surfaces``, ``value`` in mm or ``value_deg``)."""
     try:
         with open(path, "rb") as fh:
             doc = tomllib.load(fh)

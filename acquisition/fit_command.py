@@ -7,66 +7,85 @@ import json
 import time
 from pathlib import Path
 
-from tqdm import tqdm
+import numpy as np
 
 from fitting import Systematic
 from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
+from .progress import StageProgress
 from .durable import atomic_write
 
 __all__ = ["run_fit"]
 
 
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
-            units: str = "mm", solver: str = "slsqp", discover: bool = True,
-            progress: bool = True, labels_out: str | None = None,
+            units: str | None = None, solver: str = "slsqp", discover: bool = True,
+            progress: str | None = None, labels_out: str | None = None,
             report: str | None = None, systematic: Systematic | None = None) -> dict:
     """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
-    Labels come from ``labels`` (.npy), else from the PLY's ``label`` property when any point
-    carries one (≥ 0), else the cloud is segmented. ``labels_out``: where to write the label of
-    every point (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply);
-    ``report``: an HTML report of the fit (surfaces, deviation map, residuals, relations);
-    ``systematic``: the sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for
-    statistical error bars only."""
-    start = time.perf_counter()
-    data = read_cloud(cloud, units)
-    read_seconds = time.perf_counter() - start
-    if labels is not None:
-        point_labels = read_labels(labels, len(data.points))
-    elif data.labels is not None and (data.labels >= 0).any():
-        point_labels = data.labels
-    else:
-        point_labels = None
-    spec = read_constraint_file(constraints) if constraints else None
-    bar = tqdm(desc="fit", bar_format="{desc}: {postfix}", disable=not progress)
-    try:
+    ``labels``: a .npy with one integer per point of the file (−1: unassigned); "none": segment
+    the cloud even if the file has a ``label`` field; None: the file's ``label`` field (PLY,
+    PCD) when any point carries one (≥ 0), else segment. ``units``: the file's unit, over what
+    the file says (:func:`acquisition.cloud_io.read_cloud`). ``progress``: "bar", "lines" or
+    "quiet" (:class:`acquisition.progress.StageProgress`; None: by whether stderr is a
+    terminal). ``labels_out``: where to write the label of every point
+    (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply); ``report``: an HTML
+    report of the fit (surfaces, deviation map, residuals, relations); ``systematic``: the
+    sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for statistical error
+    bars only."""
+    with StageProgress("fit", progress) as stages:
+        stages.stage(f"reading {Path(cloud).name}")
+        start = time.perf_counter()
+        data = read_cloud(cloud, units)
+        read_seconds = time.perf_counter() - start
+        point_labels = _labels(labels, data, stages)
+        spec = read_constraint_file(constraints) if constraints else None
         result = reconstruct(data.points, data.normals, point_labels,
                              spec.surface_types if spec else None,
                              spec.constraints if spec else None, discover_relations=discover,
-                             solver=solver, progress=lambda stage: bar.set_postfix_str(stage),
-                             systematic=systematic)
-    finally:
-        bar.close()
-    model = write_model(result, out, read_seconds)
-    if labels_out:
-        write_labels(labels_out, data, result.labels)
-    if report:
-        from .report import write_report
+                             solver=solver, progress=stages.stage, systematic=systematic)
+        stages.stage(f"writing {Path(out).name}")
+        model = write_model(result, out, read_seconds,
+                            {"file": str(cloud), "points": len(data.points), "units": data.units})
+        if labels_out:
+            stages.stage(f"writing {Path(labels_out).name}")
+            write_labels(labels_out, data, result.labels)
+        if report:
+            from .report import write_report
 
-        write_report(report, model, data.points, result.labels, None, {},
-                     {"cloud": str(cloud), "points": len(data.points),
-                      "seconds": result.seconds})
+            stages.stage(f"writing {Path(report).name}")
+            write_report(report, model, data.points, result.labels, None, {},
+                         {"cloud": str(cloud), "points": len(data.points),
+                          "units": data.units, "seconds": result.seconds})
     return model
 
 
-def write_model(result: Reconstruction, out: str | Path, read_seconds: float | None = None) -> dict:
+def _labels(labels: str | None, data, stages: StageProgress):
+    """The per-point labels (of the points kept) from ``labels`` (see :func:`run_fit`)."""
+    if labels == "none":
+        return None
+    if labels is not None:
+        return read_labels(labels, len(data.kept))[data.kept]
+    if data.labels is not None and (data.labels >= 0).any():
+        count = len(np.unique(data.labels[data.labels >= 0]))
+        stages.note(f"using the file's own 'label' field: {count} surfaces "
+                    "(--labels none segments the cloud instead)")
+        return data.labels
+    return None
+
+
+def write_model(result: Reconstruction, out: str | Path, read_seconds: float | None = None,
+                cloud: dict | None = None) -> dict:
     """Write model.json atomically (temp file + rename); returns the dict. ``read_seconds``:
-    how long reading the cloud took, recorded beside the reconstruction's stages."""
+    how long reading the cloud took, recorded beside the reconstruction's stages; ``cloud``:
+    what was read (file, points, units)."""
     model = result.to_dict()
     if read_seconds is not None:
         model["fit"]["stage_seconds"] = {"read": read_seconds, **model["fit"]["stage_seconds"]}
+    if cloud is not None:
+        model["cloud"] = cloud
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(Path(out), json.dumps(model, indent=2).encode())
     return model

@@ -32,8 +32,9 @@ class Reconstruction:
     seconds: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        """model.json: DESIGN.md's structure plus ``discovery`` (every candidate and why) and,
-        after segmentation, ``adjacency`` and ``segmentation`` details."""
+        """model.json's content: the model (:meth:`fitting.Model.to_dict`: surfaces, relations,
+        fit) plus ``discovery`` (every candidate and why) and, after segmentation,
+        ``adjacency`` and ``segmentation`` details."""
         out = self.model.to_dict(seconds=sum(self.seconds.values()))
         out["fit"]["stage_seconds"] = self.seconds
         out["discovery"] = [d.to_dict() for d in self.decisions]

@@ -1,7 +1,7 @@
 """The simulated bench's geometry: platter, part placement, camera mount (with the misalignment the
 software is not told), and the scene a camera sees at a given physical table angle.
 
-Frames (DESIGN.md §2): the turntable frame has its origin on the rotation axis at the platter's
+Frames: the turntable frame has its origin on the rotation axis at the platter's
 top surface, z up; the part frame is the turntable frame at table angle 0; the camera frame is
 OpenCV's (x right, y down, z forward) at the rectified reference (left) camera. A point fixed to
 the platter with part-frame coordinates X is at ``R_z(θ) X`` in the turntable frame at angle θ.
