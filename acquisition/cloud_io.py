@@ -1,7 +1,7 @@
 """Reading point clouds, labels and constraint files for ``scan2model fit``.
 
-Clouds: PLY, PCD (organized ones with NaN points too), XYZ, XYZN (with normals), PTS through
-open3d; E57 (a registered scan from a commercial scanner, every scan in the file in the file's
+Clouds: PLY through plyfile; PCD (organized ones with NaN points too), XYZ, XYZN (with
+normals), PTS through open3d; E57 (a registered scan from a commercial scanner, every scan in the file in the file's
 frame) through pye57; LAS and LAZ through laspy. The unit of the file is taken from where the
 format says it (E57 and LAS are in metres; a PLY comment such as ``comment units mm``), else
 from ``--units``, else millimetres — and a cloud whose size or point spacing is implausible for
@@ -64,9 +64,11 @@ def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
             points, normals, labels, declared = _read_e57(path), None, None, "m"
         elif suffix in (".las", ".laz"):
             points, normals, labels, declared = _read_las(path), None, None, "m"
+        elif suffix == ".ply":
+            points, normals, labels, declared = _read_ply(path)
         else:
             points, normals, labels = _read_open3d(path)
-            declared = _ply_units(path) if suffix == ".ply" else None
+            declared = None
     except FitError:
         raise
     except Exception as exc:         # each reader's own error: the file is not what it says
@@ -125,16 +127,30 @@ def _read_las(path: Path) -> np.ndarray:
     return np.column_stack([las.x, las.y, las.z]).astype(float)
 
 
-def _ply_units(path: Path) -> str | None:
-    """The unit a PLY header's comments declare (``comment units mm``, ``comment unit: m``,
-    ``comment Units = meters``), or None."""
-    with open(path, "rb") as fh:
-        header = fh.read(4096).split(b"end_header")[0].decode("ascii", "replace")
-    for line in header.splitlines():
-        match = re.match(r"\s*(comment|obj_info)\s+units?\s*[:=]?\s*([A-Za-z]+)", line, re.I)
-        if match and match.group(2).lower() in UNIT_WORDS:
-            return UNIT_WORDS[match.group(2).lower()]
-    return None
+def _read_ply(path: Path):
+    """A PLY's vertices: positions, normals and ``label`` where it has them, and the unit its
+    header's comments declare (``comment units mm``, ``comment unit: m``, ``obj_info units =
+    meters``), or None. plyfile reads it in a few milliseconds of start-up (open3d's import
+    alone takes most of a second)."""
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(path))
+    if "vertex" not in ply or not len(ply["vertex"].data):
+        raise FitError(f"{path}: the PLY has no vertices")
+    vertex = ply["vertex"].data
+    names = vertex.dtype.names
+    if not {"x", "y", "z"} <= set(names):
+        raise FitError(f"{path}: the PLY's vertices have no x, y, z")
+    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(float)
+    normals = (np.column_stack([vertex["nx"], vertex["ny"], vertex["nz"]]).astype(float)
+               if {"nx", "ny", "nz"} <= set(names) else None)
+    labels = np.asarray(vertex["label"]).astype(int) if "label" in names else None
+    declared = None
+    for line in [*ply.comments, *ply.obj_info, *(c for e in ply.elements for c in e.comments)]:
+        match = re.match(r"\s*units?\s*[:=]?\s*([A-Za-z]+)", line, re.I)
+        if match and match.group(1).lower() in UNIT_WORDS:
+            declared = UNIT_WORDS[match.group(1).lower()]
+    return points, normals, labels, declared
 
 
 def _check_millimetres(path: Path, points: np.ndarray) -> None:

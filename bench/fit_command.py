@@ -7,8 +7,9 @@ countersink, a boss with a spherical cap: 13 surfaces — planes, two cylinders,
 sampled with 0.1 mm noise, written as a binary PLY with a ``label`` per point, and a constraint
 file of 7 of their designed relations. The command runs as a subprocess with ``--no-discover``.
 
-Prints: wall s; start-up s (the wall time outside the command's stages: interpreter, imports,
-writing model.json); read s; fit s (surfaces alone and the relations); peak RSS of the command (MB); the
+Prints: wall s; start-up s (the same command on 2000 points: its wall time outside its stages —
+interpreter, imports, exit); read s; fit s; model.json s (its covariances and writing: the rest
+of the wall time); fit s (surfaces alone and the relations); peak RSS of the command (MB); the
 scipy baseline s and fit / scipy. Targets: wall ≤ 2 s, start-up ≤ 0.5 s, peak RSS < 1 GB, the
 fit ≥ 10× faster than the baseline.
 
@@ -69,6 +70,20 @@ def constraint_toml(kinds: list[str], relations) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _fit(cloud: Path, options: list[str], out: Path) -> tuple[float, float, dict]:
+    """``scan2model fit CLOUD --no-discover`` as a subprocess: (wall s, wall outside the
+    command's stages, its stage seconds)."""
+    cmd = [sys.executable, "-m", "acquisition.cli", "fit", str(cloud), *options, "--no-discover",
+           "--quiet", "--out", str(out)]
+    start = time.perf_counter()
+    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if run.returncode:
+        sys.exit(f"fit failed ({run.returncode}): {run.stderr.strip()}")
+    stages = json.loads(out.read_text())["fit"]["stage_seconds"]
+    return wall, wall - sum(stages.values()), stages
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=10 ** 6)
@@ -79,29 +94,26 @@ def main() -> None:
     points, labels, kinds, relations = bench_cloud(args.points)
     write_cloud_ply(out / "cloud.ply", points, labels=labels)
     (out / "constraints.toml").write_text(constraint_toml(kinds, relations))
-    cmd = [sys.executable, "-m", "acquisition.cli", "fit", str(out / "cloud.ply"),
-           "--constraints", str(out / "constraints.toml"), "--no-discover",
-           "--out", str(out / "model.json")]
-    start = time.time()
-    run = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-    wall = time.time() - start
-    if run.returncode:
-        sys.exit(f"fit failed ({run.returncode}): {run.stderr.strip()}")
+    # start-up: the same command on 2000 points of one plane, its wall time outside its stages
+    write_cloud_ply(out / "tiny.ply", points[labels == 0][:2000], labels=np.zeros(2000, int))
+    (out / "tiny.toml").write_text('[surfaces]\nS0 = "plane"\n')
+    startup = _fit(out / "tiny.ply", ["--constraints", str(out / "tiny.toml")], out / "tiny.json")[1]
+    wall, outside, stages = _fit(out / "cloud.ply", ["--constraints", str(out / "constraints.toml")],
+                                 out / "model.json")
     peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    model = json.loads((out / "model.json").read_text())
-    stages = model["fit"]["stage_seconds"]
-    other = wall - sum(stages.values())     # interpreter, imports, writing model.json
+    other = wall - sum(stages.values())
     surfaces = Model(trim_sigma=None)
     for k, kind in enumerate(kinds):
         surfaces.add_surface(f"S{k}", kind, points[labels == k])
     baseline = scipy_unconstrained(surfaces)
     print(f"{len(points)} points, {len(kinds)} surfaces, {len(relations)} relations "
           f"(--no-discover)")
-    print(f"{'wall s':>7} {'start-up s':>10} {'read s':>7} {'fit s':>6} {'peak MB':>8} | "
-          f"{'scipy s':>8} {'fit/scipy':>9}")
-    print(f"{wall:>7.2f} {other:>10.2f} {stages['read']:>7.2f} "
-          f"{stages['fit']:>6.2f} {peak_mb:>8.0f} | {baseline:>8.2f} {stages['fit'] / baseline:>9.3f}")
-    verdict = [("wall ≤ 2 s", wall <= 2.0), ("start-up ≤ 0.5 s", other <= 0.5),
+    print(f"{'wall s':>7} {'start-up s':>10} {'read s':>7} {'fit s':>6} {'model.json s':>12} "
+          f"{'peak MB':>8} | {'scipy s':>8} {'fit/scipy':>9}")
+    print(f"{wall:>7.2f} {startup:>10.2f} {stages['read']:>7.2f} {stages['fit']:>6.2f} "
+          f"{max(other - startup, 0.0):>12.2f} {peak_mb:>8.0f} | {baseline:>8.2f} "
+          f"{stages['fit'] / baseline:>9.3f}")
+    verdict = [("wall ≤ 2 s", wall <= 2.0), ("start-up ≤ 0.5 s", startup <= 0.5),
                ("peak < 1 GB", peak_mb < 1024), ("fit ≥ 10× faster than scipy",
                                                  stages["fit"] * 10 <= baseline)]
     print("targets: " + ", ".join(f"{name} {'met' if ok else 'MISSED'}" for name, ok in verdict))

@@ -7,7 +7,6 @@ given, come from a PCA of each point's nearest neighbours. Units: millimetres, r
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .primitives import PRIMITIVES, Cone, Cylinder
 from .unit_vectors import tangent_basis
@@ -20,6 +19,8 @@ _INIT_SAMPLE = 4000  # points used for an initial estimate
 def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     """Unit normals (n, 3) by PCA of the ``k`` nearest neighbours (sign arbitrary)."""
     k = min(k, len(points))
+    from scipy.spatial import cKDTree      # imported here: a labelled fit does not need it
+
     _, idx = cKDTree(points).query(points, k=k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb)

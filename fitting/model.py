@@ -67,6 +67,7 @@ class _Surface:
     kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
     reduced: tuple[np.ndarray, SurfaceData] | None = None   # (inlier array, its reduction)
     square_sum: tuple[np.ndarray, np.ndarray, float] | None = None   # (theta, inliers, Σ r²)
+    centroid: tuple[np.ndarray, np.ndarray] | None = None            # (inliers, their centroid)
 
     def data(self) -> SurfaceData:
         """The inliers reduced for the solver, computed once per inlier set (a new set is a new
@@ -75,6 +76,12 @@ class _Surface:
             voxels = None if self.voxels is None else self.voxels[self.inliers]
             self.reduced = (self.inliers, reduce_points(self.kind, self.points[self.inliers], voxels))
         return self.reduced[1]
+
+    def inlier_centroid(self) -> np.ndarray:
+        """The inliers' centroid (working frame, mm), computed once per inlier set."""
+        if self.centroid is None or self.centroid[0] is not self.inliers:
+            self.centroid = (self.inliers, self.points[self.inliers].mean(axis=0))
+        return self.centroid[1]
 
     def inlier_square_sum(self) -> float:
         """Σ r² (mm²) of the inliers at the current parameters, computed once per state."""
@@ -359,13 +366,12 @@ class Model:
         degrees of freedom) and its correlation inflation κ² (measured once per inlier set)."""
         out = {}
         for sid, s in self._surfaces.items():
-            r = self.residuals(sid)[s.inliers]
             count = int(s.inliers.sum())
             if s.kappa2 is None or s.kappa2[0] != count:
                 pts = s.points[s.inliers]
                 cell = self.correlation_cell_mm or patch_cell_mm(pts)
-                s.kappa2 = (count, correlation_inflation(pts, r, cell))
-            out[sid] = (float(r @ r) / max(count - s.kind.dof, 1), s.kappa2[1])
+                s.kappa2 = (count, correlation_inflation(pts, self.residuals(sid)[s.inliers], cell))
+            out[sid] = (s.inlier_square_sum() / max(count - s.kind.dof, 1), s.kappa2[1])
         return out
 
     def tangent_covariance(self, sigma2: float | None = None, part: str = "total"
@@ -513,7 +519,7 @@ class Model:
         for sid, cov in covariances.items():
             kind = self._surfaces[sid].kind
             theta = self.surface(sid).to_vector()
-            centroid = self.points(sid)[self._surfaces[sid].inliers].mean(axis=0)
+            centroid = self._surfaces[sid].inlier_centroid() + self.origin
             h = 1e-6
             jac = np.column_stack([(_anchor(kind.kind, theta + e, centroid) -
                                     _anchor(kind.kind, theta - e, centroid)) / (2 * h)
@@ -540,9 +546,9 @@ class Model:
         for sid, s in self._surfaces.items():
             entry = {"id": sid, "type": s.kind.kind}
             entry.update(to_fields(s.kind.kind, self.surface(sid).to_vector()))
-            r = self.residuals(sid)[s.inliers]
-            entry.update(points=int(len(s.points)), inliers=int(s.inliers.sum()),
-                         rms=float(np.sqrt(np.mean(r ** 2))), kappa2=noise[sid][1],
+            count = int(s.inliers.sum())
+            entry.update(points=int(len(s.points)), inliers=count,
+                         rms=float(np.sqrt(s.inlier_square_sum() / count)), kappa2=noise[sid][1],
                          std=stds[sid, "total"], std_statistical=stds[sid, "statistical"],
                          std_systematic=stds[sid, "systematic"], std_floor=stds[sid, "floor"])
             surfaces.append(entry)

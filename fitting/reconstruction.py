@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,8 +15,10 @@ from .discovery import Decision, DiscoverySettings, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
-from .segmentation import Segmentation, SegmentationSettings, segment
 from .type_selection import select_type
+
+if TYPE_CHECKING:
+    from .segmentation import Segmentation, SegmentationSettings
 
 __all__ = ["Reconstruction", "reconstruct"]
 
@@ -73,6 +76,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
     seg = None
     warm = earlier is not None and earlier[1].segmentation is not None and labels is None
     if labels is None:
+        from .segmentation import SegmentationSettings, segment   # a labelled cloud needs neither
+
         if progress:
             progress("segmenting")
         seg = segment(points, normals, segmentation,

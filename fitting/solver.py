@@ -23,8 +23,6 @@ from dataclasses import dataclass, field
 import nlopt
 import numpy as np
 import scipy.linalg
-import scipy.sparse
-import scipy.sparse.csgraph
 
 from .constraints import Constraint
 from .errors import ConflictingConstraintsError, FitError
@@ -117,6 +115,8 @@ class Problem:
     def blocks(self) -> list[tuple[list[int], list[int]]]:
         """The independent parts of the problem: (surface indices, constraint indices) of each
         set of surfaces joined through relations, in surface order."""
+        import scipy.sparse.csgraph   # imported here: commands that never solve relations skip it
+
         n = len(self.kinds)
         rows = [i for _, idx in self.constraints for i in idx[1:]]
         cols = [idx[0] for _, idx in self.constraints for _ in idx[1:]]
