@@ -60,6 +60,23 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--view", nargs="?", const="spawn", metavar="spawn|serve|FILE.rrd",
                       help="show the growing cloud and surfaces live in Rerun (optional extra "
                            "scan2model[view]): spawn a viewer (default), serve to one, or record")
+    refit = sub.add_parser("refit", help="re-model stored sessions with the current code and "
+                           "settings (Dask: this machine's cores or a cluster)")
+    refit.add_argument("sessions", nargs="+", metavar="SESSION_OR_GLOB",
+                       help="session directories, or globs of them (quote them: 'scans/*')")
+    refit.add_argument("--out", required=True,
+                       help="where each session's results go (OUT/<session name>/), with "
+                            "refit.json and refit.csv; a refit run again skips what is done")
+    refit.add_argument("--config", help="settings to model with (default: each session's own "
+                       "config); a calibration file it names replaces the sessions' calibration")
+    refit.add_argument("--registration", choices=["keep", "redo"], default="keep",
+                       help="keep each session's registration (default) or register its views "
+                            "again")
+    refit.add_argument("--scheduler", metavar="ADDRESS",
+                       help="a Dask scheduler (tcp://host:8786) whose workers have the package "
+                            "and the sessions' storage; default: a local cluster")
+    refit.add_argument("--workers", type=int, help="local worker processes (default: one per "
+                       "core; 0: in this process, no Dask)")
     report = sub.add_parser("report", help="write a session's report.html again from its files")
     report.add_argument("session", help="session directory (with model.json and merged.ply)")
     cal = sub.add_parser("calibrate", help="find the turntable axis from a scan of any rigid object")
@@ -86,6 +103,11 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--link", help="also keep this path as a symlink to the pty")
     serve.add_argument("--seconds", type=float, default=None, help=argparse.SUPPRESS)
     return parser
+
+
+def _before_after(row: dict, what: str) -> str:
+    before, after = row.get(f"{what}_before"), row.get(f"{what}_after")
+    return "" if after is None else f"{'–' if before is None else before}→{after}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,6 +152,22 @@ def main(argv: list[str] | None = None) -> int:
             if session.manifest["status"] == "complete":
                 print(f"model: {session.path / 'model.json'}, report: {session.path / 'report.html'}, "
                       f"CAD: {session.path / 'model.step'}, mesh: {session.path / 'model.stl'}")
+        elif args.command == "refit":
+            from .refit import refit
+
+            rows = refit(args.sessions, args.out, args.config, args.registration, args.scheduler,
+                         args.workers)
+            print(f"{'session':<32} {'status':<11} {'s':>6} {'surfaces':>9} {'relations':>9} "
+                  f"{'+rel':>4} {'-rel':>4} {'largest change':>22}")
+            for r in rows:
+                change = (f"{r['largest_change_sigma']:.2f} σ {r['largest_change']}"
+                          if r.get("largest_change") else "")
+                print(f"{r['session']:<32} {r['status']:<11} {r.get('seconds', 0):>6.1f} "
+                      f"{_before_after(r, 'surfaces'):>9} {_before_after(r, 'relations'):>9} "
+                      f"{len(r.get('added', [])):>4} {len(r.get('dropped', [])):>4} {change:>22}"
+                      + (f"  {r['error']}" if r.get("error") else ""))
+            print(f"summary: {args.out}/refit.json, {args.out}/refit.csv")
+            return 0 if all(r["status"] != "failed" for r in rows) else 1
         elif args.command == "report":
             from .station import rewrite_report
 

@@ -30,7 +30,7 @@ from .sensor_profile import read_sensor_profile
 from .station import (Merged, deliver, model_cloud, next_views, station_systematic,
                       worst_uncertainty)
 
-__all__ = ["run_scan", "run_batch", "register_session"]
+__all__ = ["run_scan", "run_batch", "register_session", "loaded_views", "self_calibration"]
 
 log = logging.getLogger("scan2model.scan")
 
@@ -128,7 +128,8 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
         summary.update(views=len(done), stop_reason=stop, worst_std_mm=worst_mm,
                        worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
                        relations=len(model["constraints"]), model_rounds=rounds.count)
-        deliver(session, rounds.merged, rounds.keep, rounds.result, summary)
+        deliver(session.path, rounds.merged, rounds.keep, rounds.result, summary,
+                rounds.registration.to_json())
         status, reason = "complete", f"{len(done)} views; {stop}"
     except KeyboardInterrupt:
         reason = "stopped by the user (Ctrl-C); resume with --resume"
@@ -357,25 +358,36 @@ def _merge_truth(old: dict | None, new: dict) -> dict:
     return {**new, "views": [views[k] for k in sorted(views)]}
 
 
+def loaded_views(session: ScanSession, loaded: dict[int, tuple] | None = None
+                 ) -> tuple[list, list]:
+    """The session's views on disk and their cleaned points, in view order; ``loaded``: views
+    read and cleaned before (index → (record, clean points)), filled in as it goes."""
+    loaded = {} if loaded is None else loaded
+    for i in session.views_done():
+        if i not in loaded:
+            record = session.load_view(i)
+            loaded[i] = (record, clean_points(record.view))
+    done = session.views_done()
+    return [loaded[i][0] for i in done], [loaded[i][1] for i in done]
+
+
+def self_calibration(records: list, clean: list, config: StationConfig) -> TurntableCalibration:
+    """The turntable axis from a scan's own views (no station calibration)."""
+    return calibrate(records, min_correction_deg=config.registration.min_correction_deg,
+                     clean=clean)
+
+
 def register_session(session: ScanSession, config: StationConfig,
                      loaded: dict[int, tuple] | None = None,
                      earlier: Registration | None = None) -> Registration:
     """Register the session's views; write registration.json and merged.ply. ``loaded``: views
     read and cleaned by earlier rounds (index → (record, clean points)), filled in as it goes;
     ``earlier``: the previous round's registration (its views keep their poses)."""
-    loaded = {} if loaded is None else loaded
-    for i in session.views_done():
-        if i not in loaded:
-            record = session.load_view(i)
-            loaded[i] = (record, clean_points(record.view))
-    records = [loaded[i][0] for i in session.views_done()]
-    clean = [loaded[i][1] for i in session.views_done()]
+    records, clean = loaded_views(session, loaded)
     if session.manifest.get("calibration"):
         calibration = TurntableCalibration(**session.manifest["calibration"])
     else:
-        # self-calibration from this very scan
-        calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg,
-                                clean=clean)
+        calibration = self_calibration(records, clean, config)
         session.manifest["calibration"] = calibration.__dict__
         session.manifest["calibration_source"] = "self (from this scan's views)"
         session.save_manifest()

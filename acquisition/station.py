@@ -32,7 +32,7 @@ from .durable import atomic_write
 from .session import ScanSession
 
 __all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "next_views",
-           "deliver", "rewrite_report"]
+           "deliver", "read_merged", "rewrite_report"]
 
 
 @dataclass
@@ -147,30 +147,42 @@ def next_views(model: dict, points: np.ndarray, normals: np.ndarray, labels: np.
     return chosen
 
 
-def deliver(session: ScanSession, merged: Merged, keep: np.ndarray, result: Reconstruction,
-            summary: dict) -> dict:
-    """Write model.json, merged.ply (with labels), model.stl, model.step and report.html."""
+def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstruction,
+            summary: dict, registration: dict) -> dict:
+    """Write model.json, merged.ply (with labels), model.stl, model.step and report.html into
+    ``directory`` (a session's, or a refit's output); ``registration``: registration.json's
+    structure (the views' table angles, for the report)."""
+    directory = Path(directory)
     start = time.perf_counter()
     model = result.to_dict()
     model["scan"] = summary
     labels = np.full(len(merged.points), -1)
     labels[keep] = result.labels
-    write_merged_ply(session.path / "merged.ply", merged.points, merged.normals, merged.view_index,
+    write_merged_ply(directory / "merged.ply", merged.points, merged.normals, merged.view_index,
                      labels, merged.view_count)
     ids = [s["id"] for s in model["surfaces"]]
     members = {sid: merged.points[labels == i] for i, sid in enumerate(ids)}
     charts = [chart_for(s["id"], s, members[s["id"]]) for s in model["surfaces"]]
-    write_stl(session.path / "model.stl", charts, members)
-    faces = write_step(session.path / "model.step", charts, members)
+    write_stl(directory / "model.stl", charts, members)
+    faces = write_step(directory / "model.step", charts, members)
     model["exports"] = {"step": "model.step", "step_faces": faces, "stl": "model.stl",
                         "cloud": "merged.ply", "report": "report.html"}
     summary.setdefault("seconds", {})["exports"] = time.perf_counter() - start
-    atomic_write(session.path / "model.json", json.dumps(model, indent=2).encode())
-    angles = {v["view"]: v["table_angle_deg"]
-              for v in (session.read_json("registration.json") or {"views": []})["views"]}
-    write_report(session.path / "report.html", model, merged.points[keep], result.labels,
+    atomic_write(directory / "model.json", json.dumps(model, indent=2).encode())
+    angles = {v["view"]: v["table_angle_deg"] for v in registration["views"]}
+    write_report(directory / "report.html", model, merged.points[keep], result.labels,
                  merged.view_index[keep], angles, summary)
     return model
+
+
+def read_merged(path: Path) -> Merged:
+    """A session's merged.ply as a :class:`Merged` cloud (its labels left out)."""
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    seen = cloud.point.views_seen.numpy().ravel() if "views_seen" in cloud.point else None
+    return Merged(cloud.point.positions.numpy().astype(float),
+                  cloud.point.normals.numpy().astype(float),
+                  cloud.point.view.numpy().ravel().astype(int),
+                  None if seen is None else seen.astype(int))
 
 
 def rewrite_report(directory: str | Path) -> Path:

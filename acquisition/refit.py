@@ -1,0 +1,326 @@
+"""``scan2model refit``: stored scan sessions re-modelled with the current code and settings,
+each session a task, fanned out by Dask.
+
+A lab's archive of sessions is re-modelled when the fitter improves, the discovery settings
+change or the station's calibration is found to have drifted. Each session is read where it is
+and never written: its result goes to ``OUT/<session name>/`` (model.json, merged.ply, STEP,
+STL, report.html, registration.json and the session's summary row ``refit_row.json``), built in
+a hidden directory beside it and renamed into place when complete, so that an interrupted refit
+resumes by skipping the sessions whose directory is there.
+
+:func:`refit_session` does one session in the calling process (what the tests run);
+:func:`refit` runs it over many sessions: in this process (``workers=0``), on a Dask
+``LocalCluster`` of this machine, or on a cluster at a scheduler address — the same function in
+every case, so the results are the same. The workers of a cluster need the package installed
+and the sessions' storage mounted at the same paths.
+"""
+
+from __future__ import annotations
+
+import csv
+import glob
+import io
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .calibration import TurntableCalibration, load_calibration
+from .config import load_config
+from .durable import atomic_write
+from .errors import StationError
+from .sensor_profile import read_sensor_profile
+from .session import ScanSession
+from .station import Merged, deliver, model_cloud, read_merged, station_systematic
+
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "REGISTRATION_MODES"]
+
+REGISTRATION_MODES = ("keep", "redo")
+ROW_FILE = "refit_row.json"
+MATCH_DEG, MATCH_MM = 10.0, 5.0     # surfaces farther apart than this are not the same surface
+CSV_COLUMNS = ("session", "status", "seconds", "surfaces_before", "surfaces_after",
+               "relations_before", "relations_after", "added", "dropped", "largest_change_sigma",
+               "largest_change", "error")
+
+
+def sessions_from(patterns: list[str]) -> list[Path]:
+    """The session directories named by ``patterns`` (paths or shell globs), in order, each
+    once; a pattern naming nothing is an error."""
+    out: list[Path] = []
+    for pattern in patterns:
+        found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+        found = [Path(p) for p in found if (Path(p) / "manifest.json").is_file()]
+        if not found:
+            raise StationError(f"{pattern}: no scan session there (a directory with a "
+                               "manifest.json); give session directories or a glob of them")
+        out += [p for p in found if p not in out]
+    return out
+
+
+def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str | None = None,
+                  registration: str = "keep") -> dict:
+    """Re-model one session into ``out_dir/<name>/``; returns its summary row (never raises:
+    a failure is a row with ``status`` "failed" and the ``error``).
+
+    ``config_path``: the settings to model with (default: the config the session was scanned
+    with); a calibration file it names replaces the session's station calibration (a drifted
+    calibration corrected). ``registration``: "keep" (the session's merged cloud and
+    registration.json) or "redo" (its views registered again; a self-calibrated session is
+    calibrated again from its views)."""
+    from .scan import loaded_views, self_calibration
+
+    directory = Path(session_dir)
+    start = time.perf_counter()
+    row: dict = {"session": directory.name, "path": str(directory), "status": "failed"}
+    try:
+        if registration not in REGISTRATION_MODES:
+            raise StationError(f"--registration {registration!r}: one of "
+                               f"{', '.join(REGISTRATION_MODES)}")
+        session = ScanSession.open(directory)
+        source = config_path or session.manifest["config"]["source"]
+        if not Path(source).is_file():
+            raise StationError(f"{directory}: its config {source} is not here; give --config")
+        config = load_config(source)
+        calibration = session.manifest.get("calibration")
+        if not calibration:
+            raise StationError(f"{directory}: no calibration in its manifest (was the scan "
+                               "ever registered?)")
+        if config_path and config.calibration_path.is_file():
+            calibration = load_calibration(config.calibration_path).__dict__
+        if registration == "keep":
+            for name in ("merged.ply", "registration.json"):
+                if not (directory / name).is_file():
+                    raise StationError(f"{directory}: no {name}; refit it with "
+                                       "--registration redo")
+            merged = read_merged(directory / "merged.ply")
+            record = json.loads((directory / "registration.json").read_text())
+        else:
+            from .registration import register_views
+
+            records, clean = loaded_views(session)
+            if str(session.manifest.get("calibration_source", "")).startswith("self") \
+                    and not config_path:
+                turntable = self_calibration(records, clean, config)
+            else:
+                turntable = TurntableCalibration(**calibration)
+            calibration = turntable.__dict__
+            result = register_views(records, turntable, config.registration,
+                                    config.sim.world.platter_radius_mm + 10.0, clean, None)
+            merged = Merged(result.points, result.normals, result.view_index, result.view_count)
+            record = result.to_json()
+        sensor = read_sensor_profile(config.sensor_profile_path) \
+            if config.sensor_profile_path else None
+        systematic = station_systematic(record, calibration, config.turntable.repeatability_deg,
+                                        sensor)
+        keep, result = model_cloud(merged, config, None, systematic)
+        partial = Path(out_dir) / f".{directory.name}.partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        partial.mkdir(parents=True)
+        atomic_write(partial / "registration.json", json.dumps(record, indent=2).encode())
+        summary = {"refit_of": str(directory), "registration": registration,
+                   "config": config.source, "views": len(record["views"])}
+        after = deliver(partial, merged, keep, result, summary, record)
+        before_path = directory / "model.json"
+        before = json.loads(before_path.read_text()) if before_path.is_file() else None
+        row.update(compare_models(before, after), status="done")
+        row["seconds"] = time.perf_counter() - start
+        atomic_write(partial / ROW_FILE, json.dumps(row, indent=2).encode())
+        target = Path(out_dir) / directory.name
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(partial, target)
+    except Exception as exc:   # noqa: BLE001 - a failed session is a row, never the end of a run
+        row["error"] = f"{type(exc).__name__}: {exc}"
+    row["seconds"] = time.perf_counter() - start
+    return row
+
+
+def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = None,
+          registration: str = "keep", scheduler: str | None = None, workers: int | None = None,
+          progress: bool = True) -> list[dict]:
+    """Re-model every session of ``patterns`` (paths or globs) into ``out_dir``; sessions done
+    by an earlier run (their output directory complete) are skipped and keep their row. Writes
+    ``refit.json`` and ``refit.csv`` (one row per session) and returns the rows.
+
+    ``scheduler``: a Dask scheduler address ("tcp://host:8786"); else a ``LocalCluster`` of
+    ``workers`` processes (default: one per core); ``workers=0``: in this process, no Dask."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sessions = sessions_from(patterns)
+    names = [s.name for s in sessions]
+    if len(set(names)) != len(names):
+        raise StationError("two sessions share a name; their results would share "
+                           f"{out}/<name>: refit them into different --out directories")
+    rows: dict[str, dict] = {}
+    todo = []
+    for session in sessions:
+        done = out / session.name / ROW_FILE
+        if done.is_file():
+            rows[session.name] = {**json.loads(done.read_text()), "status": "done before"}
+        else:
+            todo.append(session)
+    args = (str(out), config_path, registration)
+    for row in _run(todo, args, scheduler, workers, progress):
+        rows[row["session"]] = row
+        _write_summary(out, [rows[n] for n in names if n in rows])
+    ordered = [rows[n] for n in names]
+    _write_summary(out, ordered)
+    return ordered
+
+
+def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int | None,
+         progress: bool):
+    """Each session's row as it is done: in this process, or by Dask."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(sessions), desc="refit", unit="session", disable=not progress)
+    try:
+        if not sessions:
+            return
+        if workers == 0 and scheduler is None:
+            for session in sessions:
+                row = refit_session(session, *args)
+                bar.update()
+                yield row
+            return
+        from dask.distributed import Client, LocalCluster, as_completed
+
+        cluster = None
+        if scheduler is None:
+            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                                   processes=True, dashboard_address=None)
+        with Client(scheduler or cluster) as client:
+            futures = {client.submit(refit_session, str(s), *args, pure=False, key=f"refit-{s.name}"): s
+                       for s in sessions}
+            for future in as_completed(futures):
+                session = futures[future]
+                try:
+                    row = future.result()
+                except Exception as exc:   # noqa: BLE001 - a worker lost, not a session's error
+                    row = {"session": session.name, "path": str(session), "status": "failed",
+                           "error": f"{type(exc).__name__} on the cluster: {exc}"}
+                bar.update()
+                yield row
+        if cluster is not None:
+            cluster.close()
+    finally:
+        bar.close()
+
+
+def _write_summary(out: Path, rows: list[dict]) -> None:
+    atomic_write(out / "refit.json", json.dumps({"sessions": rows}, indent=2).encode())
+    text = io.StringIO()
+    writer = csv.DictWriter(text, CSV_COLUMNS, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({**row, "added": "; ".join(row.get("added", [])),
+                         "dropped": "; ".join(row.get("dropped", []))})
+    atomic_write(out / "refit.csv", text.getvalue().encode())
+
+
+# --- what changed ---------------------------------------------------------------------------------
+def _direction(surface: dict) -> np.ndarray | None:
+    key = "normal" if surface["type"] == "plane" else "axis_direction"
+    return np.asarray(surface[key], float) if key in surface else None
+
+
+def _point(surface: dict) -> np.ndarray:
+    """A point of the surface: a plane's foot from the origin, an axis point, apex or centre."""
+    kind = surface["type"]
+    if kind == "plane":
+        return np.asarray(surface["normal"], float) * surface["d"]
+    return np.asarray(surface[{"cylinder": "axis_point", "cone": "apex", "sphere": "center"}[kind]],
+                      float)
+
+
+def _offset(a: dict, b: dict) -> float:
+    """How far surface ``b`` lies from ``a`` (mm): along a plane's normal, across an axis, or
+    between centres and apexes."""
+    delta = _point(b) - _point(a)
+    if a["type"] == "plane":
+        return abs(float(np.asarray(a["normal"]) @ delta))
+    if a["type"] == "cylinder":
+        axis = np.asarray(a["axis_direction"], float)
+        return float(np.linalg.norm(delta - (delta @ axis) * axis))
+    return float(np.linalg.norm(delta))
+
+
+def _angle_deg(a: dict, b: dict) -> float:
+    u, v = _direction(a), _direction(b)
+    if u is None or v is None:
+        return 0.0
+    return float(np.degrees(np.arccos(np.clip(abs(u @ v), 0.0, 1.0))))
+
+
+def match_surfaces(before: list[dict], after: list[dict]) -> dict[str, str]:
+    """Before id → after id for the surfaces that are the same one: the same type, directions
+    within MATCH_DEG and positions within MATCH_MM, nearest pairs first."""
+    pairs = []
+    for a in before:
+        for b in after:
+            if a["type"] != b["type"]:
+                continue
+            angle, offset = _angle_deg(a, b), _offset(a, b)
+            if angle <= MATCH_DEG and offset <= MATCH_MM:
+                pairs.append((angle / MATCH_DEG + offset / MATCH_MM, a["id"], b["id"]))
+    out: dict[str, str] = {}
+    for _, a, b in sorted(pairs):
+        if a not in out and b not in out.values():
+            out[a] = b
+    return out
+
+
+def _relation_text(c: dict, rename: dict[str, str] | None = None) -> str | None:
+    ids = [rename.get(s) if rename is not None else s for s in c["surfaces"]]
+    if any(i is None for i in ids):
+        return None
+    value = c.get("value_deg", c.get("value"))
+    return f"{c['type']}({', '.join(ids)})" + ("" if value is None else f" = {value:.6g}")
+
+
+def _changes(a: dict, b: dict) -> dict[str, float]:
+    """Change of each of a matched pair's quantities, in units of the refit's std (b's)."""
+    std = b["std"]
+    out = {}
+    if _direction(a) is not None:
+        key = "normal" if a["type"] == "plane" else "axis_direction"
+        sigma = float(np.degrees(max(std[key])))
+        out["direction"] = _angle_deg(a, b) / sigma if sigma > 0 else 0.0
+    sigma = std["location_mm"]
+    out["position"] = _offset(a, b) / sigma if sigma > 0 else 0.0
+    for key in ("radius", "half_angle_deg"):
+        if key in a and std.get(key, 0) > 0:
+            out[key] = abs(a[key] - b[key]) / std[key]
+    return out
+
+
+def compare_models(before: dict | None, after: dict) -> dict:
+    """What a refit changed: surfaces and relations before and after, relations added and
+    dropped (on the refit's surface ids, matched by :func:`match_surfaces`), and the largest change
+    of a matched surface's direction, position or size in units of the refit's std."""
+    out = {"surfaces_before": None, "relations_before": None,
+           "surfaces_after": len(after["surfaces"]), "relations_after": len(after["constraints"])}
+    now = {_relation_text(c) for c in after["constraints"]}
+    if before is None:
+        return {**out, "added": sorted(now), "dropped": [], "largest_change_sigma": None,
+                "largest_change": None}
+    rename = match_surfaces(before["surfaces"], after["surfaces"])
+    then = {c["id"]: c for c in before["surfaces"]}
+    surfaces = {c["id"]: c for c in after["surfaces"]}
+    # each earlier relation on the refit's ids, or on its own where a surface was not found again
+    old = [(_relation_text(c, rename), _relation_text(c)) for c in before["constraints"]]
+    kept = {new for new, _ in old if new is not None}
+    largest, where = 0.0, None
+    for a, b in rename.items():
+        for name, z in _changes(then[a], surfaces[b]).items():
+            if z > largest:
+                largest, where = z, f"{b}.{name}"
+    return {**out, "surfaces_before": len(before["surfaces"]),
+            "relations_before": len(before["constraints"]),
+            "added": sorted(now - kept),
+            "dropped": sorted([new if new is not None else f"{text} [a surface not found again]"
+                               for new, text in old if new is None or new not in now]),
+            "largest_change_sigma": largest, "largest_change": where}

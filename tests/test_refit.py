@@ -1,0 +1,106 @@
+"""``scan2model refit``: stored sessions re-modelled, in this process and through Dask, never
+written to; what changed measured against the session's own model; an interrupted or failing
+archive handled session by session."""
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+from conftest import REPO, station_config
+
+from acquisition.cli import main
+from acquisition.refit import compare_models, refit, refit_session
+
+
+def _digest(directory):
+    return {p.relative_to(directory).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory):
+    """Two sessions of a short sim scan (the second a copy under another name) and a third
+    whose manifest is damaged."""
+    tmp = tmp_path_factory.mktemp("archive")
+    config = station_config(tmp, views=8, max_views=8)
+    run = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
+                          "--part", "stepped_block", "--out", str(tmp / "scan-a")], cwd=REPO,
+                         env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True,
+                         text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    shutil.copytree(tmp / "scan-a", tmp / "scan-b")
+    shutil.copytree(tmp / "scan-a", tmp / "scan-c")
+    (tmp / "scan-c" / "manifest.json").write_text("{ not json")
+    return tmp
+
+
+def test_one_session_in_process_gives_the_sessions_own_model_and_leaves_it_untouched(archive, tmp_path):
+    """The same code and settings on the same merged cloud: the same surfaces and relations,
+    no parameter moved by a measurable fraction of its std; the session's files unchanged."""
+    before = _digest(archive / "scan-a")
+    row = refit_session(archive / "scan-a", tmp_path)
+    assert row["status"] == "done", row
+    assert _digest(archive / "scan-a") == before
+    out = tmp_path / "scan-a"
+    assert {"model.json", "merged.ply", "model.step", "model.stl", "report.html",
+            "registration.json", "refit_row.json"} <= {p.name for p in out.iterdir()}
+    assert not list(tmp_path.glob(".*partial"))
+    session_model = json.loads((archive / "scan-a" / "model.json").read_text())
+    assert row["surfaces_after"] == row["surfaces_before"] == len(session_model["surfaces"])
+    assert row["relations_after"] == row["relations_before"]
+    assert row["added"] == row["dropped"] == []
+    assert row["largest_change_sigma"] < 1e-3
+    # registered again from the views: the same registration, so the same model
+    redo = refit_session(archive / "scan-a", tmp_path / "redo", registration="redo")
+    assert redo["status"] == "done", redo
+    assert redo["surfaces_after"] == row["surfaces_after"] and redo["largest_change_sigma"] < 0.5
+
+
+def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
+    model = json.loads((archive / "scan-a" / "model.json").read_text())
+    changed = json.loads(json.dumps(model))
+    plane = next(s for s in changed["surfaces"] if s["type"] == "plane")
+    plane["d"] += 3 * plane["std"]["location_mm"]         # moved by 3 σ along its normal
+    dropped = changed["constraints"].pop()
+    row = compare_models(model, changed)
+    assert row["largest_change"] == f"{plane['id']}.position"
+    assert row["largest_change_sigma"] == pytest.approx(3.0, rel=1e-6)
+    assert len(row["dropped"]) == 1 and row["dropped"][0].startswith(dropped["type"])
+    assert compare_models(changed, model)["added"] == row["dropped"]
+
+
+def test_an_archive_through_dask_matches_the_serial_run_and_resumes(archive, tmp_path):
+    """Two workers of a LocalCluster: each good session done, the damaged one a row with its
+    error (not the end of the run); the models equal the in-process ones to the printed digits;
+    run again, the finished sessions are skipped and the failed one tried again."""
+    serial = refit([str(archive / "scan-a")], tmp_path / "serial", workers=0, progress=False)
+    rows = refit([str(archive / "scan-*")], tmp_path / "dask", workers=2, progress=False)
+    status = {r["session"]: r["status"] for r in rows}
+    assert status == {"scan-a": "done", "scan-b": "done", "scan-c": "failed"}
+    failed = next(r for r in rows if r["session"] == "scan-c")
+    assert "manifest.json is damaged" in failed["error"]
+    ours = json.loads((tmp_path / "dask" / "scan-a" / "model.json").read_text())
+    theirs = json.loads((tmp_path / "serial" / "scan-a" / "model.json").read_text())
+    for a, b in zip(ours["surfaces"], theirs["surfaces"]):
+        assert a["type"] == b["type"]
+        for key in ("d", "radius"):
+            if key in a:
+                assert f"{a[key]:.4f}" == f"{b[key]:.4f}"
+    assert serial[0]["largest_change_sigma"] == pytest.approx(
+        next(r for r in rows if r["session"] == "scan-a")["largest_change_sigma"], abs=1e-3)
+    csv_rows = (tmp_path / "dask" / "refit.csv").read_text().strip().splitlines()
+    assert len(csv_rows) == 4 and csv_rows[0].startswith("session,status")
+    again = refit([str(archive / "scan-*")], tmp_path / "dask", workers=0, progress=False)
+    assert [r["status"] for r in again] == ["done before", "done before", "failed"]
+
+
+def test_the_command_line(archive, tmp_path, capsys):
+    assert main(["refit", str(archive / "scan-b"), "--out", str(tmp_path), "--workers", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "scan-b" in out and "done" in out and "refit.csv" in out
+    assert main(["refit", str(archive / "nothing-*"), "--out", str(tmp_path)]) == 2
+    assert "no scan session there" in capsys.readouterr().err
