@@ -1,0 +1,101 @@
+"""Refit of an archive: 12 stored sim sessions re-modelled in this process, one after another,
+and by a 2-worker Dask ``LocalCluster``, in the same run.
+
+The sessions (library parts in turn, 12 views each, a new placement each) are scanned once into
+``--sessions`` and reused by later runs. Prints the serial and the cluster wall time and their
+ratio (target ≥ 1.7× on 2 cores), the cluster's overhead per session (its wall time times the
+workers, less the sessions' own seconds, over the sessions; and the round trip of an empty
+task), and whether every model is the same in both runs to the printed digits.
+
+    python bench/refit.py [--sessions /tmp/refit_sessions] [--count 12] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from acquisition.config import write_config_variant
+from acquisition.refit import refit
+from hardware_sim.parts import PART_LIBRARY
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def stored_sessions(directory: Path, count: int) -> list[Path]:
+    """``count`` finished sim sessions under ``directory``, scanned now where missing."""
+    directory.mkdir(parents=True, exist_ok=True)
+    parts = list(PART_LIBRARY)
+    out = []
+    for k in range(count):
+        session = directory / f"session{k:02d}-{parts[k % len(parts)]}"
+        if not (session / "model.json").is_file():
+            shutil.rmtree(session, ignore_errors=True)
+            config = write_config_variant(directory / f"config{k:02d}.toml",
+                                          {"views": 12, "max_views": 12, "seed": 200 + k})
+            subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config",
+                            str(config), "--part", parts[k % len(parts)], "--out", str(session)],
+                           cwd=REPO, check=True, capture_output=True,
+                           env={**os.environ, "DEPTHAI_LEVEL": "error"})
+        out.append(session)
+    return out
+
+
+def _printed(model: dict) -> list[str]:
+    """A model's surfaces as printed: type and parameters to 4 decimals."""
+    return [f"{s['type']} " + " ".join(f"{v:.4f}" for key in ("d", "radius", "half_angle_deg")
+                                        if key in s for v in [s[key]])
+            for s in model["surfaces"]]
+
+
+def empty_task_round_trip(workers: int, tasks: int = 200) -> float:
+    """Seconds per empty task submitted to a LocalCluster and gathered."""
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        client.gather(client.map(abs, range(workers)))       # workers up
+        start = time.perf_counter()
+        client.gather(client.map(abs, range(tasks), pure=False))
+        return (time.perf_counter() - start) / tasks
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sessions", default="/tmp/refit_sessions")
+    parser.add_argument("--count", type=int, default=12)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    sessions = stored_sessions(Path(args.sessions), args.count)
+    patterns = [str(s) for s in sessions]
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        serial = refit(patterns, Path(tmp) / "serial", workers=0, progress=False)
+        serial_s = time.perf_counter() - start
+        start = time.perf_counter()
+        parallel = refit(patterns, Path(tmp) / "dask", workers=args.workers, progress=False)
+        dask_s = time.perf_counter() - start
+        models = {run: [_printed(json.loads((Path(tmp) / run / s.name / "model.json").read_text()))
+                        for s in sessions] for run in ("serial", "dask")}
+        same = models["serial"] == models["dask"]
+    failed = [r["session"] for r in serial + parallel if r["status"] != "done"]
+    task_s = sum(r["seconds"] for r in parallel)
+    overhead = (dask_s * args.workers - task_s) / len(sessions)
+    print(f"{len(sessions)} sessions, {args.workers} workers")
+    print(f"{'serial s':>9} {'dask s':>7} {'speed-up':>8} | {'overhead/session s':>18} "
+          f"{'empty task ms':>13} | same models")
+    print(f"{serial_s:>9.1f} {dask_s:>7.1f} {serial_s / dask_s:>8.2f} | {overhead:>18.2f} "
+          f"{1000 * empty_task_round_trip(args.workers):>13.2f} | {same}")
+    print(f"target: speed-up ≥ 1.7 {'met' if serial_s / dask_s >= 1.7 else 'MISSED'}"
+          + (f"; FAILED sessions: {', '.join(failed)}" if failed else ""))
+
+
+if __name__ == "__main__":
+    main()
