@@ -29,7 +29,8 @@ from .session import ViewRecord
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
                                    correction_threshold, view_cloud)
 
-__all__ = ["TurntableCalibration", "calibrate", "load_calibration", "table_frame"]
+__all__ = ["TurntableCalibration", "CalibrationCache", "calibrate", "prepare_calibration",
+           "load_calibration", "table_frame"]
 
 
 @dataclass
@@ -69,35 +70,102 @@ def load_calibration(path: str | Path) -> TurntableCalibration:
                            "'scan2model calibrate' again") from exc
 
 
+class CalibrationCache:
+    """What calibration computes view by view — the platter plane of the first view, each
+    view's cloud above it, the ICP between neighbouring views — kept, so that a scan's views can
+    be prepared while it is being captured (:func:`prepare_calibration`). :func:`calibrate`
+    with a cache gives the result it gives without one (to rounding)."""
+
+    def __init__(self):
+        self.first: int | None = None      # the view the platter plane came from
+        self.platter = None                # (normal, offset, point on the platter)
+        self.clouds: dict[int, object] = {}    # view index → its cloud above the platter
+        self.views: dict[int, o3d.geometry.PointCloud] = {}
+        self.pairs: dict[tuple[int, int], tuple | None] = {}
+
+    def _prepare(self, records: list[ViewRecord], clean: list[np.ndarray],
+                 min_height_mm: float) -> tuple:
+        if self.first != records[0].index:
+            self.__init__()
+            self.first = records[0].index
+            first = back_project(records[0].view)
+            # the platter: the dominant plane of the first view; its normal approximates the axis
+            normal, offset, on_plane = plane_fit(first, distance_mm=1.0)
+            if normal[1] > 0:             # point up, towards the camera (camera y points down)
+                normal, offset = -normal, -offset
+            self.platter = (normal, offset, first[on_plane].mean(axis=0))
+        normal, offset, _ = self.platter
+        for c, r in zip(clean, records):
+            if r.index not in self.clouds:
+                cloud = self.clouds[r.index] = view_cloud(c, (normal, offset), min_height_mm,
+                                                          seed=r.index)
+                self.views[r.index] = to_o3d(cloud.points, voxel_mm=1.0, viewpoint=np.zeros(3))
+        return [self.clouds[r.index] for r in records]
+
+    def relative_poses(self, records: list[ViewRecord], pairs: list[tuple[int, int]],
+                       icp_distance_mm: float) -> list[tuple]:
+        """:func:`_relative_poses` of the pairs (positions in ``records``), each computed once."""
+        normal, _, point = self.platter
+        angles = [r.commanded_deg for r in records]
+        out = []
+        for i, j in pairs:
+            key = (records[i].index, records[j].index)
+            if key not in self.pairs:
+                found = _relative_poses([self.views[records[i].index], self.views[records[j].index]],
+                                        [angles[i], angles[j]], [(0, 1)], normal, point,
+                                        [4 * icp_distance_mm, 2 * icp_distance_mm, icp_distance_mm])
+                self.pairs[key] = found[0] if found else None
+            if self.pairs[key] is not None:
+                out.append(self.pairs[key])
+        return out
+
+
+def _neighbours(records: list[ViewRecord], closed: bool) -> list[tuple[int, int]]:
+    """Pairs of records next to each other in commanded angle (positions in ``records``), the
+    last with the first too when ``closed``."""
+    order = np.argsort([r.commanded_deg for r in records])
+    pairs = [(int(i), int(j)) for i, j in zip(order, np.roll(order, -1))]
+    return pairs if closed else pairs[:-1]
+
+
+def prepare_calibration(records: list[ViewRecord], clean: list[np.ndarray],
+                        cache: CalibrationCache, icp_distance_mm: float = 3.0,
+                        min_height_mm: float = 2.0) -> None:
+    """Do for the views captured so far what :func:`calibrate` will do with them: their clouds,
+    the ICP between neighbours (a scan's views arrive in order of angle), into ``cache``."""
+    if len(records) < 2:
+        return
+    cache._prepare(records, clean, min_height_mm)
+    cache.relative_poses(records, _neighbours(records, closed=False), icp_distance_mm)
+
+
 def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
               min_height_mm: float = 2.0, min_correction_deg: float = 0.25,
-              clean: list[np.ndarray] | None = None) -> TurntableCalibration:
+              clean: list[np.ndarray] | None = None,
+              cache: CalibrationCache | None = None) -> TurntableCalibration:
     """Estimate the turntable axis from views of a rigid object at their commanded angles.
 
     The angle scale is measured too, but the table's own (1: the firmware's steps per degree) is
     kept unless the measured one differs by more than its error can explain and turns some view
     by more than ``min_correction_deg`` away from the commanded angle (a wrong ``$100``): the
     same evidence :func:`acquisition.registration.register_views` asks of one view's correction.
-    ``clean``: each record's :func:`~acquisition.clouds.clean_points`, if already at hand."""
+    ``clean``: each record's :func:`~acquisition.clouds.clean_points`, if already at hand;
+    ``cache``: what :func:`prepare_calibration` did with the views already."""
     if len(records) < 3:
         raise StationError("calibration needs at least 3 views at different table angles")
-    first = back_project(records[0].view)
-    # The platter: the dominant plane of the first view; its normal approximates the axis.
-    normal, offset, on_plane = plane_fit(first, distance_mm=1.0)
-    if normal[1] > 0:                     # point up, towards the camera (camera y points down)
-        normal, offset = -normal, -offset
+    cache = cache if cache is not None else CalibrationCache()
     clean = clean if clean is not None else [clean_points(r.view) for r in records]
-    clouds = [view_cloud(c, (normal, offset), min_height_mm, seed=r.index) for c, r in zip(clean, records)]
+    clouds = cache._prepare(records, clean, min_height_mm)
+    normal, offset, _ = cache.platter
     if min(len(c.points) for c in clouds) < 200:
         raise StationError("too few points above the platter: put an object on the table "
                            "(any rigid, not rotationally symmetric object) and calibrate again")
     angles_cmd = [r.commanded_deg for r in records]
     # A start: ICP between neighbouring views (small turns) from the platter-based guess ...
-    views = [to_o3d(c.points, voxel_mm=1.0, viewpoint=np.zeros(3)) for c in clouds]
-    order = np.argsort(angles_cmd)
-    neighbours = [(int(i), int(j)) for i, j in zip(order, np.roll(order, -1))]
-    start = _relative_poses(views, angles_cmd, neighbours, normal, first[on_plane].mean(axis=0),
-                            [4 * icp_distance_mm, 2 * icp_distance_mm, icp_distance_mm])
+    start = cache.relative_poses(records, _neighbours(records, closed=True), icp_distance_mm)
+    if len(start) < 2:
+        raise StationError("the views do not overlap enough for calibration: use more views "
+                           "(e.g. 24 over a turn) of a larger object")
     axis, point = _axis_from(start, normal)
     # ... then the turntable bundle adjustment over all overlapping pairs.
     fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0)
@@ -125,7 +193,8 @@ def _wrap(angle_deg: float) -> float:
 
 def _relative_poses(views, angles_cmd, pairs, axis, point, distances):
     """(rotation, translation, commanded turn, fitness, rmse) of each overlapping view pair, by
-    coarse-to-fine ICP starting from the turn about (axis, point)."""
+    coarse-to-fine ICP starting from the turn about (axis, point); pairs that overlap too
+    little are left out."""
     out = []
     for i, j in pairs:
         # turning by +Δ maps view-j points onto view i by a rotation of −Δ about the up axis
@@ -138,9 +207,6 @@ def _relative_poses(views, angles_cmd, pairs, axis, point, distances):
             pose = result.transformation
         if result.fitness >= 0.3:        # else: little overlap (the other side of the object)
             out.append((pose[:3, :3], pose[:3, 3], delta, result.fitness, result.inlier_rmse))
-    if len(out) < 2:
-        raise StationError("the views do not overlap enough for calibration: use more views "
-                           "(e.g. 24 over a turn) of a larger object")
     return out
 
 

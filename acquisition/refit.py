@@ -70,7 +70,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
     calibration corrected). ``registration``: "keep" (the session's merged cloud and
     registration.json) or "redo" (its views registered again; a self-calibrated session is
     calibrated again from its views)."""
-    from .scan import loaded_views, self_calibration
+    from .scan import loaded_views, registered, self_calibration
 
     directory = Path(session_dir)
     start = time.perf_counter()
@@ -98,8 +98,6 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
             merged = read_merged(directory / "merged.ply")
             record = json.loads((directory / "registration.json").read_text())
         else:
-            from .registration import register_views
-
             records, clean = loaded_views(session)
             if str(session.manifest.get("calibration_source", "")).startswith("self") \
                     and not config_path:
@@ -107,8 +105,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
             else:
                 turntable = TurntableCalibration(**calibration)
             calibration = turntable.__dict__
-            result = register_views(records, turntable, config.registration,
-                                    config.sim.world.platter_radius_mm + 10.0, clean, None)
+            result = registered(records, clean, turntable, config)
             merged = Merged(result.points, result.normals, result.view_index, result.view_count)
             record = result.to_json()
         sensor = read_sensor_profile(config.sensor_profile_path) \

@@ -17,12 +17,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from .calibration import TurntableCalibration, calibrate, load_calibration
+from .calibration import (CalibrationCache, TurntableCalibration, calibrate, load_calibration,
+                          prepare_calibration)
 from .config import StationConfig, load_config
 from .devices import open_devices
 from .live_view import LiveView, open_live_view
 from .model_worker import ModelWorker
-from .errors import SessionError
+from .errors import SessionError, StationError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
@@ -30,9 +31,12 @@ from .sensor_profile import read_sensor_profile
 from .station import (Merged, deliver, model_cloud, next_views, station_systematic,
                       worst_uncertainty)
 
-__all__ = ["run_scan", "run_batch", "register_session", "loaded_views", "self_calibration"]
+__all__ = ["run_scan", "run_batch", "register_session", "registered", "loaded_views",
+           "self_calibration"]
 
 log = logging.getLogger("scan2model.scan")
+
+PROVISIONAL_MIN_VIEWS = 6    # a self-calibrating sweep is modelled provisionally from here on
 
 
 @contextlib.contextmanager
@@ -100,17 +104,18 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     rounds = _Rounds(session, config, summary, live, progress)
     try:
         while True:
-            # with the axis known, the model grows beside the capture, view by view
-            worker = ModelWorker(rounds.run) if session.manifest.get("calibration") else None
+            # with the axis known, the model grows beside the capture, view by view; before,
+            # the views are read and what the self-calibration does with them done as they come
+            worker = ModelWorker(rounds.run if session.manifest.get("calibration")
+                                 else rounds.prepare)
             start = time.perf_counter()
             try:
                 timings = capture(session, config, part, progress, connection,
-                                  on_view=worker.poke if worker else None)
+                                  on_view=worker.poke)
             finally:
                 _add(summary, "capture", time.perf_counter() - start)
                 start = time.perf_counter()
-                if worker is not None:
-                    worker.close()
+                worker.close()
             for key, value in timings.items():
                 _add(summary, key, value)
             if rounds.views != session.views_done():
@@ -159,6 +164,8 @@ class _Rounds:
         self.session, self.config, self.summary = session, config, summary
         self.live, self.progress = live, progress
         self.loaded = {}                   # views read and cleaned, kept across rounds
+        self.calibration_cache = CalibrationCache()    # the self-calibration's work view by view
+        self.provisional_views = 0         # views in the last provisional model
         self.registration: Registration | None = None
         self.earlier = None                # the part's points and reconstruction of the round before
         self.views: list[int] = []
@@ -167,10 +174,43 @@ class _Rounds:
         path = config.sensor_profile_path
         self.sensor = read_sensor_profile(path) if path else None
 
+    def prepare(self) -> None:
+        """Beside the first sweep of a self-calibrating scan: each new view read and cleaned,
+        and what the self-calibration will do with it (:func:`prepare_calibration`) done; from
+        half the sweep on, a provisional model — the views registered with a calibration from
+        those so far, kept out of the session — and another each quarter of the sweep more, that
+        the model after the sweep grows from warm instead of starting cold."""
+        start = time.perf_counter()
+        records, clean = loaded_views(self.session, self.loaded)
+        prepare_calibration(records, clean, self.calibration_cache)
+        _add(self.summary, "registration", time.perf_counter() - start)
+        sweep = self.config.scan.views
+        if len(records) < max(PROVISIONAL_MIN_VIEWS, sweep // 2) or \
+                len(records) < self.provisional_views + sweep // 4:
+            return          # a provisional model at half the sweep, then each quarter more
+        self.provisional_views = len(records)
+        start = time.perf_counter()
+        try:
+            calibration = self_calibration(records, clean, self.config, self.calibration_cache)
+        except StationError as exc:      # too little overlap yet: the sweep's end will tell
+            log.info("no provisional model at %d views: %s", len(records), exc)
+            return
+        registration = registered(records, clean, calibration, self.config)
+        merged = Merged(registration.points, registration.normals, registration.view_index,
+                        registration.view_count)
+        systematic = station_systematic(registration.to_json(), calibration.__dict__,
+                                        self.config.turntable.repeatability_deg, self.sensor)
+        keep, result = model_cloud(merged, self.config, self.earlier, systematic)
+        self.earlier = (merged.points[keep], result)
+        _add(self.summary, "provisional", time.perf_counter() - start)
+        log.info("provisional model at %d views: %d surfaces", len(records),
+                 len(result.model.surface_ids))
+
     def run(self) -> None:
         start = time.perf_counter()
         shown = set(self.views)
-        registration = register_session(self.session, self.config, self.loaded, self.registration)
+        registration = register_session(self.session, self.config, self.loaded, self.registration,
+                                        self.calibration_cache)
         _add(self.summary, "registration", time.perf_counter() - start)
         warning = registration.overlap_warning()
         if warning:
@@ -371,23 +411,34 @@ def loaded_views(session: ScanSession, loaded: dict[int, tuple] | None = None
     return [loaded[i][0] for i in done], [loaded[i][1] for i in done]
 
 
-def self_calibration(records: list, clean: list, config: StationConfig) -> TurntableCalibration:
-    """The turntable axis from a scan's own views (no station calibration)."""
+def self_calibration(records: list, clean: list, config: StationConfig,
+                     cache: CalibrationCache | None = None) -> TurntableCalibration:
+    """The turntable axis from a scan's own views (no station calibration); ``cache``: what
+    :func:`~acquisition.calibration.prepare_calibration` did with them already."""
     return calibrate(records, min_correction_deg=config.registration.min_correction_deg,
-                     clean=clean)
+                     clean=clean, cache=cache)
+
+
+def registered(records: list, clean: list, calibration: TurntableCalibration,
+               config: StationConfig, earlier: Registration | None = None) -> Registration:
+    """The views registered and merged with the station's registration settings."""
+    return register_views(records, calibration, config.registration,
+                          config.sim.world.platter_radius_mm + 10.0, clean, earlier)
 
 
 def register_session(session: ScanSession, config: StationConfig,
                      loaded: dict[int, tuple] | None = None,
-                     earlier: Registration | None = None) -> Registration:
+                     earlier: Registration | None = None,
+                     cache: CalibrationCache | None = None) -> Registration:
     """Register the session's views; write registration.json and merged.ply. ``loaded``: views
     read and cleaned by earlier rounds (index → (record, clean points)), filled in as it goes;
-    ``earlier``: the previous round's registration (its views keep their poses)."""
+    ``earlier``: the previous round's registration (its views keep their poses); ``cache``: the
+    self-calibration's work on the views done beside the capture."""
     records, clean = loaded_views(session, loaded)
     if session.manifest.get("calibration"):
         calibration = TurntableCalibration(**session.manifest["calibration"])
     else:
-        calibration = self_calibration(records, clean, config)
+        calibration = self_calibration(records, clean, config, cache)
         session.manifest["calibration"] = calibration.__dict__
         session.manifest["calibration_source"] = "self (from this scan's views)"
         session.save_manifest()
@@ -396,8 +447,7 @@ def register_session(session: ScanSession, config: StationConfig,
                  calibration.axis_std_deg, calibration.angle_scale,
                  calibration.angle_scale_measured, calibration.scale_std,
                  calibration.error_inflation)
-    result = register_views(records, calibration, config.registration,
-                            config.sim.world.platter_radius_mm + 10.0, clean, earlier)
+    result = registered(records, clean, calibration, config, earlier)
     session.write_json("registration.json", result.to_json())
     write_merged_ply(session.path / "merged.ply", result.points, result.normals, result.view_index,
                      view_count=result.view_count)
