@@ -352,7 +352,8 @@ class Connection:
 
 def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool,
             connection: Connection | None = None, on_view=None) -> dict:
-    """Capture every planned view not yet on disk; returns seconds spent moving and capturing.
+    """Capture every planned view not yet on disk; returns seconds spent connecting (homing
+    the table), moving and capturing.
     Uses ``connection``'s devices, or connects for this call only; ``on_view()`` is called after
     each view is on disk."""
     todo = session.views_to_do()
@@ -363,7 +364,9 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
     own = connection is None
     connection = connection or Connection(session, config, part)
     try:
+        start = time.perf_counter()
         devices = connection.devices()
+        timings["connect"] = time.perf_counter() - start     # homing the table, if not yet
         truth = session.read_json("sim_truth.json") if devices.bench else None
         bar = tqdm(todo, desc="views", unit="view", disable=not progress)
         for index in bar:

@@ -4,8 +4,9 @@ baseline, as ratios measured in this process.
 
     python bench/fit_speed.py [--quick]
 
-Target: a 20-surface, 40-relation model on 10⁶ points solves in under 1 s, and the cost after the
-sufficient statistics (the iterations) does not grow with the point count.
+Target: a 20-surface, 39-relation model on 10⁶ points: the constrained solve ≤ 0.1 s after the
+reduction to sufficient statistics and ≤ 0.25 s with it, ≥ 10× faster than the scipy baseline;
+the cost after the reduction (the iterations) does not grow with the point count.
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ def _constrained(part, solver: str) -> dict:
     total = time.perf_counter() - total_start
     # the solve alone, on the reduced data, from the unconstrained start
     fresh = _surfaces_only(part)
+    for s in fresh._surfaces.values():
+        s.reduced = None       # the model caches each surface's reduction: time it afresh
     t_reduce, problem = _timed(lambda: fresh._problem(
         fresh.surface_ids, [ConstraintRecord(fresh._make(c)) for c in part.constraints]))
     t_solve, _ = _timed(lambda: (solve_exact if solver == "slsqp" else solve_penalty)(problem))
@@ -118,14 +121,19 @@ def main() -> None:
             print(f"{len(part.truth):>8} {len(part.constraints):>9} {solver:>7} {r['total']:8.3f}"
                   f" {r['solve']:9.3f} {r['worst']:9.1e}")
 
-    print("\n== target: 20 surfaces, 39 relations, 10⁶ points in all")
+    print("\n== target: 20 surfaces, 39 relations, 10⁶ points in all: the constrained solve "
+          "≤ 0.1 s after the reduction, ≤ 0.25 s with it, ≥ 10× faster than scipy")
     part = plate_array(rng, 4, n=50_000, pose=random_pose(rng))
+    t_scipy = scipy_unconstrained(_surfaces_only(part))
     for solver in ("slsqp", "penalty"):
         r = _constrained(part, solver)
-        verdict = "meets" if r["total"] < 1.0 else "MISSES"
-        print(f"{solver:>7}: {r['total']:.3f} s in all (surfaces alone {r['surfaces']:.3f} s, "
-              f"relations {r['constraints']:.3f} s), iterations alone {r['solve']:.3f} s, "
-              f"max |c| {r['worst']:.1e}: {verdict} the 1 s target")
+        met = (r["solve"] <= 0.1 and r["solve"] + r["reduce"] <= 0.25
+               and 10 * (r["solve"] + r["reduce"]) <= t_scipy)
+        print(f"{solver:>7}: reduction {r['reduce']:.3f} s, iterations {r['solve']:.3f} s "
+              f"(scipy unconstrained {t_scipy:.2f} s: ×{t_scipy / (r['solve'] + r['reduce']):.0f}); "
+              f"whole fit {r['total']:.3f} s (surfaces alone {r['surfaces']:.3f} s, relations "
+              f"{r['constraints']:.3f} s), max |c| {r['worst']:.1e}: "
+              f"{'meets' if met else 'MISSES'} the target")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,9 @@ what the first sweep gives the faces, above the station's systematic floor for m
 the time per view split into motion, capture, registration and modelling, and the model scored
 against the sim's truth.
 
-Prints per part and run: views, wall time, seconds per view (motion, camera, registration,
+Prints per part and run: views, wall time and its ratio to the table's motion and the camera's
+capture (÷(m+c): the target is ≤ 1.25), and to those with the homing at connection too
+(÷(m+h+c)), seconds per view (motion, camera, registration,
 modelling; processing = registration + modelling must stay under motion; wait: what the loop
 waited for processing after the capture, per view), worst standard deviation
 (mm), surfaces found / scorable, designed relations recalled, worst designed-dimension error.
@@ -55,9 +57,9 @@ def main() -> None:
             # re-scanned while views help, the model grown beside the capture, view by view
             ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.04,
                                                                    "target_std_deg": 1.0})))
-    print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} | {'motion':>6} {'camera':>6} "
-          f"{'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | {'worst std':>9} {'found':>6} {'recall':>7} "
-          f"{'dim mm':>7} {'dim °':>6}  stop")
+    print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} {'÷(m+c)':>6} {'÷(m+h+c)':>8} | "
+          f"{'motion':>6} {'camera':>6} {'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | "
+          f"{'worst std':>9} {'found':>6} {'recall':>7} {'dim mm':>7} {'dim °':>6}  stop")
     for part in args.parts:
         for run, config in runs:
             out = base / f"{part}-{run}"
@@ -71,7 +73,10 @@ def main() -> None:
             dim_mm, dim_deg = worst_dimension_errors(rel["dimensions"])
             scored = len(match["found"]) + len(match["missed"])
             designed = len(rel["recalled"]) + len(rel["missed"])
-            print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} | {sec.get('motion', 0):>6.2f} "
+            total = scan["seconds"]
+            table = total.get("motion", 0) + total.get("camera", 0)
+            print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} {wall / table:>6.2f} "
+                  f"{wall / (table + total.get('connect', 0)):>8.2f} | {sec.get('motion', 0):>6.2f} "
                   f"{sec.get('camera', 0):>6.2f} {sec.get('registration', 0):>6.2f} "
                   f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} "
                   f"{sec.get('waited', 0):>5.2f} | "
