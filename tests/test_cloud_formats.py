@@ -162,12 +162,12 @@ def test_progress_off_a_terminal_is_one_line_per_stage_and_quiet_is_silent(tmp_p
 
 
 def test_fit_imports_no_camera_library_and_no_plotting(tmp_path):
-    """``fit`` without --report needs neither depthai (whose USB warning it used to print)
-    nor matplotlib."""
+    """``fit`` of a PLY without --report needs neither depthai (whose USB warning it used to
+    print), nor matplotlib, nor open3d (whose import pulls in its plotting)."""
     out = str(tmp_path / "m.json")
     code = ("import sys; from acquisition.cli import main; "
             f"main(['fit', {str(CLOUD)!r}, '--no-discover', '--quiet', '--out', {out!r}]); "
-            "print(sorted(m for m in ('depthai', 'matplotlib') if m in sys.modules))")
+            "print(sorted(m for m in ('depthai', 'matplotlib', 'open3d') if m in sys.modules))")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "[]"
