@@ -45,7 +45,7 @@ from acquisition.sensor_profile import read_sensor_profile
 from fitting import Constraint, Model, view_share
 from fitting.unit_vectors import tangent_basis
 from fitting.discovery import discover
-from hardware_sim.labelled_clouds import labelled_cloud
+from hardware_sim.labelled_clouds import labelled_cloud, labelled_model
 from hardware_sim.parts import PART_LIBRARY
 from hardware_sim.evaluate import near_miss_line, near_miss_scores, score_session
 from hardware_sim.truth import relation_value, transform_surface, truth_primitive
@@ -143,12 +143,7 @@ def z_scores(model: Model, truth: dict, relations: list[dict],
 def fit_labelled(cloud, systematic) -> Model:
     """The truth-labelled cloud fitted as ``fit --labels`` would, types from the truth, and its
     relations discovered."""
-    model = Model(systematic=systematic)
-    for k, s in enumerate(cloud.part.surfaces):
-        mask = cloud.labels == k
-        if mask.sum() >= 300:
-            model.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
-    model.solve()
+    model = labelled_model(cloud, systematic)
     discover(model)
     return model
 

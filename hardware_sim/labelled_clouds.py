@@ -22,7 +22,7 @@ from .parts import Part, load_part
 from .truth import truth_primitive
 from .world import World, WorldSettings
 
-__all__ = ["LabelledCloud", "truth_labels", "labelled_cloud"]
+__all__ = ["LabelledCloud", "truth_labels", "labelled_cloud", "labelled_model"]
 
 
 @dataclass
@@ -115,3 +115,19 @@ def labelled_cloud(part: str | Part, angles_deg=(0, 60, 120, 180, 240, 300), see
         points = np.vstack([points, rng.uniform(lo, hi, (n_out, 3))])
         labels, views = np.r_[labels, np.full(n_out, -1)], np.r_[views, np.full(n_out, -1)]
     return LabelledCloud(points, labels, part, views)
+
+
+def labelled_model(cloud: LabelledCloud, systematic=None, min_points: int = 300):
+    """The cloud fitted as ``fit --labels`` would fit it, each surface of ``min_points`` or
+    more with its true type and its points' views, solved (no relation yet): a
+    :class:`fitting.Model` with ``systematic`` errors (None: statistical only)."""
+    from fitting import Model
+
+    model = Model(systematic=systematic)
+    for k, s in enumerate(cloud.part.surfaces):
+        mask = cloud.labels == k
+        if mask.sum() >= min_points:
+            model.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
+    model.solve()
+    return model
+

@@ -99,17 +99,12 @@ def test_a_precise_sensor_keeps_the_drafted_blocks_near_misses_and_finds_its_des
     from fitting import Systematic
     from hardware_sim.depth_camera import DepthPhysics
     from hardware_sim.evaluate import near_miss_scores, relation_scores
-    from hardware_sim.labelled_clouds import labelled_cloud
+    from hardware_sim.labelled_clouds import labelled_cloud, labelled_model
 
     physics = DepthPhysics(static_share=0.0, long_range_share=0.0)
     cloud = labelled_cloud("drafted_block", angles_deg=np.arange(12) * 30.0, physics=physics)
     profile = Systematic(surface_mm=0.02, surface_deg=0.06)
-    model = Model(systematic=profile)
-    for k, s in enumerate(cloud.part.surfaces):
-        mask = cloud.labels == k
-        if mask.sum() >= 300:
-            model.add_surface(s["id"], s["type"], cloud.points[mask], views=cloud.views[mask])
-    model.solve()
+    model = labelled_model(cloud, profile)
     discover(model)
     mapping = {sid: sid for sid in model.surface_ids}
     misses = near_miss_scores(model, cloud.part, mapping)
