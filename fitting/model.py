@@ -431,11 +431,17 @@ class Model:
         thetas = [problem.theta0[i] for i in index]
         constraint.prepare(kinds, thetas, [problem.bases[i] for i in index])
         r, blocks, units = constraint.evaluate(thetas)
-        charts = problem.chart_jacobians(np.zeros(problem.dof))
-        jac = np.zeros((len(r), problem.dof))
+        # the rows' tangent Jacobian on the columns of the relation's own surfaces only
+        own = list(dict.fromkeys(index))
+        cols = np.concatenate([np.arange(problem.offsets[i], problem.offsets[i + 1]) for i in own])
+        start = dict(zip(own, np.cumsum([0] + [problem.kinds[i].dof for i in own])))
+        jac = np.zeros((len(r), len(cols)))
         for i, block in zip(index, blocks):
-            jac[:, problem.offsets[i]:problem.offsets[i + 1]] += block @ charts[i]
-        return np.asarray(r, float), list(units), jac @ stat @ jac.T, jac @ sys @ jac.T
+            kind = problem.kinds[i]
+            chart = kind.retract_jacobian(problem.theta0[i], problem.bases[i], np.zeros(kind.dof))
+            jac[:, start[i]:start[i] + kind.dof] += block @ chart
+        sub = np.ix_(cols, cols)
+        return np.asarray(r, float), list(units), jac @ stat[sub] @ jac.T, jac @ sys[sub] @ jac.T
 
     def undo(self) -> list[ConstraintRecord]:
         """Take back the last :meth:`add_constraints`: its relations leave, and every surface
