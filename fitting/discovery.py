@@ -47,6 +47,8 @@ from .model import Model
 
 __all__ = ["DiscoverySettings", "Decision", "discover", "STAGES"]
 
+FAR_OFF = 100.0     # a candidate whose first χ² is this many times its quantile is refused then
+
 STAGES = {
     "orientation": ("parallel", "orthogonal", "angle"),
     "incidence": ("coplanar", "coaxial", "concentric", "axis_in_plane", "tangent", "symmetric"),
@@ -148,12 +150,18 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
     for stage, types in STAGES.items():
         if progress:
             progress(stage)
-        candidates = [((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint)
+        candidates = [((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint, test)
                       for constraint, test in _tested(model, _candidates(model, supported, types, settings),
                                                       settings)]
         candidates.sort(key=lambda c: c[0])
-        for _, constraint in candidates:
-            decisions.append(_decide(model, constraint, settings, stage))
+        for _, constraint, first in candidates:
+            if first.chi2 > FAR_OFF * _chi2_quantile(settings.confidence, first.dof):
+                # ten times the deviation the test admits: relations added meanwhile shrink the
+                # covariance and move the surfaces by their σ, they cannot bring it within
+                decisions.append(_decision(constraint, False, _verdict(constraint, first, settings)[1],
+                                           first, stage))
+            else:
+                decisions.append(_decide(model, constraint, settings, stage))
     return decisions
 
 
