@@ -190,8 +190,10 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
             cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                    processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
-            futures = {client.submit(refit_session, str(s), *args, pure=False, key=f"refit-{s.name}"): s
-                       for s in sessions}
+            # the largest sessions first, so that the last ones to finish are short
+            futures = {client.submit(refit_session, str(s), *args, pure=False,
+                                     key=f"refit-{s.name}", priority=_size(s)): s
+                       for s in sorted(sessions, key=_size, reverse=True)}
             for future in as_completed(futures):
                 session = futures[future]
                 try:
@@ -205,6 +207,11 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
             cluster.close()
     finally:
         bar.close()
+
+
+def _size(session: Path) -> int:
+    """Bytes of a session's views: how long its refit will take, roughly."""
+    return sum(p.stat().st_size for p in (session / "views").glob("*") if p.is_file())
 
 
 def _write_summary(out: Path, rows: list[dict]) -> None:

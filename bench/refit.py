@@ -1,7 +1,7 @@
 """Refit of an archive: 12 stored sim sessions re-modelled in this process, one after another,
 and by a 2-worker Dask ``LocalCluster``, in the same run.
 
-The sessions (library parts in turn, 18 views each, a new placement each) are scanned once into
+The sessions (library parts in turn, the default 24-view sweep, a new placement each) are scanned once into
 ``--sessions`` and reused by later runs. Prints the serial and the cluster wall time and their
 ratio (target ≥ 1.7× on 2 cores), the cluster's overhead per session (its wall time times the
 workers, less the sessions' own seconds, over the sessions; and the round trip of an empty
@@ -39,7 +39,7 @@ def stored_sessions(directory: Path, count: int) -> list[Path]:
         if not (session / "model.json").is_file():
             shutil.rmtree(session, ignore_errors=True)
             config = write_config_variant(directory / f"config{k:02d}.toml",
-                                          {"views": 18, "max_views": 18, "seed": 200 + k})
+                                          {"views": 24, "max_views": 24, "seed": 200 + k})
             subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config",
                             str(config), "--part", parts[k % len(parts)], "--out", str(session)],
                            cwd=REPO, check=True, capture_output=True,
