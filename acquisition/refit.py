@@ -34,7 +34,7 @@ from .durable import atomic_write
 from .errors import StationError
 from .sensor_profile import read_sensor_profile
 from .session import ScanSession
-from .station import Merged, deliver, model_cloud, read_merged, station_systematic
+from .station import deliver, merged_as_stored, model_cloud, read_merged, station_systematic
 
 __all__ = ["refit", "refit_session", "compare_models", "sessions_from", "REGISTRATION_MODES"]
 
@@ -106,7 +106,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
                 turntable = TurntableCalibration(**calibration)
             calibration = turntable.__dict__
             result = registered(records, clean, turntable, config)
-            merged = Merged(result.points, result.normals, result.view_index, result.view_count)
+            merged = merged_as_stored(result)
             record = result.to_json()
         sensor = read_sensor_profile(config.sensor_profile_path) \
             if config.sensor_profile_path else None
@@ -277,10 +277,16 @@ def match_surfaces(before: list[dict], after: list[dict]) -> dict[str, str]:
     return out
 
 
-def _relation_text(c: dict, rename: dict[str, str] | None = None) -> str | None:
+def _relation_text(c: dict, kinds: dict[str, str], rename: dict[str, str] | None = None
+                   ) -> str | None:
+    """A relation as text on the refit's surface ids (``rename``: earlier id → refit id, None:
+    as it is), or None when a surface of it was not found again. A relation between two
+    surfaces of one type names them in order (their roles are the same)."""
     ids = [rename.get(s) if rename is not None else s for s in c["surfaces"]]
     if any(i is None for i in ids):
         return None
+    if len(ids) == 2 and len({kinds[s] for s in c["surfaces"]}) == 1:
+        ids = sorted(ids, key=lambda i: (len(i), i))
     value = c.get("value_deg", c.get("value"))
     return f"{c['type']}({', '.join(ids)})" + ("" if value is None else f" = {value:.6g}")
 
@@ -307,7 +313,8 @@ def compare_models(before: dict | None, after: dict) -> dict:
     of a matched surface's direction, position or size in units of the refit's std."""
     out = {"surfaces_before": None, "relations_before": None,
            "surfaces_after": len(after["surfaces"]), "relations_after": len(after["constraints"])}
-    now = {_relation_text(c) for c in after["constraints"]}
+    kinds_after = {c["id"]: c["type"] for c in after["surfaces"]}
+    now = {_relation_text(c, kinds_after) for c in after["constraints"]}
     if before is None:
         return {**out, "added": sorted(now), "dropped": [], "largest_change_sigma": None,
                 "largest_change": None}
@@ -315,7 +322,9 @@ def compare_models(before: dict | None, after: dict) -> dict:
     then = {c["id"]: c for c in before["surfaces"]}
     surfaces = {c["id"]: c for c in after["surfaces"]}
     # each earlier relation on the refit's ids, or on its own where a surface was not found again
-    old = [(_relation_text(c, rename), _relation_text(c)) for c in before["constraints"]]
+    kinds_before = {c["id"]: c["type"] for c in before["surfaces"]}
+    old = [(_relation_text(c, kinds_before, rename), _relation_text(c, kinds_before))
+           for c in before["constraints"]]
     kept = {new for new, _ in old if new is not None}
     largest, where = 0.0, None
     for a, b in rename.items():

@@ -23,20 +23,18 @@ from .config import StationConfig, load_config
 from .devices import open_devices
 from .live_view import LiveView, open_live_view
 from .model_worker import ModelWorker
-from .errors import SessionError, StationError
+from .errors import SessionError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
 from .sensor_profile import read_sensor_profile
-from .station import (Merged, deliver, model_cloud, next_views, station_systematic,
+from .station import (deliver, merged_as_stored, model_cloud, next_views, station_systematic,
                       worst_uncertainty)
 
 __all__ = ["run_scan", "run_batch", "register_session", "registered", "loaded_views",
            "self_calibration"]
 
 log = logging.getLogger("scan2model.scan")
-
-PROVISIONAL_MIN_VIEWS = 6    # a self-calibrating sweep is modelled provisionally from here on
 
 
 @contextlib.contextmanager
@@ -165,7 +163,6 @@ class _Rounds:
         self.live, self.progress = live, progress
         self.loaded = {}                   # views read and cleaned, kept across rounds
         self.calibration_cache = CalibrationCache()    # the self-calibration's work view by view
-        self.provisional_views = 0         # views in the last provisional model
         self.registration: Registration | None = None
         self.earlier = None                # the part's points and reconstruction of the round before
         self.views: list[int] = []
@@ -176,35 +173,13 @@ class _Rounds:
 
     def prepare(self) -> None:
         """Beside the first sweep of a self-calibrating scan: each new view read and cleaned,
-        and what the self-calibration will do with it (:func:`prepare_calibration`) done; from
-        half the sweep on, a provisional model — the views registered with a calibration from
-        those so far, kept out of the session — and another each quarter of the sweep more, that
-        the model after the sweep grows from warm instead of starting cold."""
+        and what the self-calibration will do with it (:func:`prepare_calibration`) done. (No
+        provisional model from part of the sweep: a model grown warm from one made of half the
+        views kept that one's over-segmentation, a face split in two.)"""
         start = time.perf_counter()
         records, clean = loaded_views(self.session, self.loaded)
         prepare_calibration(records, clean, self.calibration_cache)
         _add(self.summary, "registration", time.perf_counter() - start)
-        sweep = self.config.scan.views
-        if len(records) < max(PROVISIONAL_MIN_VIEWS, sweep // 2) or \
-                len(records) < self.provisional_views + sweep // 4:
-            return          # a provisional model at half the sweep, then each quarter more
-        self.provisional_views = len(records)
-        start = time.perf_counter()
-        try:
-            calibration = self_calibration(records, clean, self.config, self.calibration_cache)
-        except StationError as exc:      # too little overlap yet: the sweep's end will tell
-            log.info("no provisional model at %d views: %s", len(records), exc)
-            return
-        registration = registered(records, clean, calibration, self.config)
-        merged = Merged(registration.points, registration.normals, registration.view_index,
-                        registration.view_count)
-        systematic = station_systematic(registration.to_json(), calibration.__dict__,
-                                        self.config.turntable.repeatability_deg, self.sensor)
-        keep, result = model_cloud(merged, self.config, self.earlier, systematic)
-        self.earlier = (merged.points[keep], result)
-        _add(self.summary, "provisional", time.perf_counter() - start)
-        log.info("provisional model at %d views: %d surfaces", len(records),
-                 len(result.model.surface_ids))
 
     def run(self) -> None:
         start = time.perf_counter()
@@ -225,8 +200,7 @@ class _Rounds:
                 if index not in shown:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
         start = time.perf_counter()
-        merged = Merged(registration.points, registration.normals, registration.view_index,
-                        registration.view_count)
+        merged = merged_as_stored(registration)
         systematic = station_systematic(registration.to_json(), self.session.manifest["calibration"],
                                         self.config.turntable.repeatability_deg, self.sensor)
         keep, result = model_cloud(merged, self.config, self.earlier, systematic)

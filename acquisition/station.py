@@ -32,7 +32,7 @@ from .durable import atomic_write
 from .session import ScanSession
 
 __all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "next_views",
-           "deliver", "read_merged", "rewrite_report"]
+           "deliver", "merged_as_stored", "read_merged", "rewrite_report"]
 
 
 @dataclass
@@ -173,6 +173,14 @@ def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstru
     write_report(directory / "report.html", model, merged.points[keep], result.labels,
                  merged.view_index[keep], angles, summary)
     return model
+
+
+def merged_as_stored(registration) -> Merged:
+    """A registration's merged cloud as merged.ply stores it (float32 positions and normals):
+    what the model is made of, so that a refit of the session's files finds the same model."""
+    return Merged(*(np.asarray(a, np.float32).astype(float)
+                    for a in (registration.points, registration.normals)),
+                  registration.view_index, registration.view_count)
 
 
 def read_merged(path: Path) -> Merged:

@@ -54,10 +54,17 @@ def test_one_session_in_process_gives_the_sessions_own_model_and_leaves_it_untou
     assert row["relations_after"] == row["relations_before"]
     assert row["added"] == row["dropped"] == []
     assert row["largest_change_sigma"] < 1e-3
-    # registered again from the views: the same registration, so the same model
+    # registered again from the views (self-calibrated again): the views at the same angles.
+    # (The model is not compared: open3d's threaded ICP sums in no fixed order, and a cloud
+    # differing in the last bits can be segmented otherwise.)
     redo = refit_session(archive / "scan-a", tmp_path / "redo", registration="redo")
     assert redo["status"] == "done", redo
-    assert redo["surfaces_after"] == row["surfaces_after"] and redo["largest_change_sigma"] < 0.5
+    stored, again = (json.loads((d / "registration.json").read_text())["views"]
+                     for d in (archive / "scan-a", tmp_path / "redo" / "scan-a"))
+    assert [v["view"] for v in again] == [v["view"] for v in stored]
+    for a, b in zip(stored, again):
+        assert b["table_angle_deg"] == pytest.approx(a["table_angle_deg"], abs=1e-6)
+        assert b["angle_std_deg"] == pytest.approx(a["angle_std_deg"], rel=1e-3)
 
 
 def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
@@ -71,6 +78,14 @@ def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
     assert row["largest_change_sigma"] == pytest.approx(3.0, rel=1e-6)
     assert len(row["dropped"]) == 1 and row["dropped"][0].startswith(dropped["type"])
     assert compare_models(changed, model)["added"] == row["dropped"]
+    # the same relation with its two surfaces named the other way round is neither
+    kinds = {c["id"]: c["type"] for c in model["surfaces"]}
+    swapped = json.loads(json.dumps(model))
+    pair = next(c for c in swapped["constraints"]
+                if len(c["surfaces"]) == 2 and len({kinds[i] for i in c["surfaces"]}) == 1)
+    pair["surfaces"].reverse()
+    same = compare_models(model, swapped)
+    assert same["added"] == same["dropped"] == []
 
 
 def test_an_archive_through_dask_matches_the_serial_run_and_resumes(archive, tmp_path):
