@@ -159,23 +159,28 @@ class Problem:
         return f * scale, grad * scale, [b * scale for b in blocks]
 
     def constraint_terms(self, delta: np.ndarray, active_only: bool = True):
-        """Stacked constraint residuals (m,) and tangent Jacobian (m, dof), scaled to order one."""
+        """Stacked constraint residuals (m,) and tangent Jacobian (m, dof), scaled to order one:
+        of the rows kept as independent (``active_only``), or of all."""
+        res, jac, active = self.all_constraint_terms(delta)
+        return (res[active], jac[active]) if active_only else (res, jac)
+
+    def all_constraint_terms(self, delta: np.ndarray):
+        """Every constraint row's residual and tangent Jacobian, scaled to order one, and which
+        rows are kept as independent (``row_mask``)."""
         thetas, charts = self.thetas_at(delta), self.chart_jacobians(delta)
-        res, jac = [], []
+        res, jac, active = [], [], []
         for k, (c, idx) in enumerate(self.constraints):
             r, blocks, units = c.evaluate([thetas[i] for i in idx])
             j = np.zeros((len(r), self.dof))
             for i, b in zip(idx, blocks):
                 j[:, self.offsets[i]:self.offsets[i + 1]] += b @ charts[i]
             w = self._row_weights(units)
-            r, j = r * w, j * w[:, None]
-            if active_only and k in self.row_mask:
-                r, j = r[self.row_mask[k]], j[self.row_mask[k]]
-            res.append(r)
-            jac.append(j)
+            res.append(r * w)
+            jac.append(j * w[:, None])
+            active.append(self.row_mask.get(k, np.ones(len(r), bool)))
         if not res:
-            return np.zeros(0), np.zeros((0, self.dof))
-        return np.concatenate(res), np.vstack(jac)
+            return np.zeros(0), np.zeros((0, self.dof)), np.zeros(0, bool)
+        return np.concatenate(res), np.vstack(jac), np.concatenate(active)
 
     def _row_weights(self, units: list[str]) -> np.ndarray:
         return np.array([1.0 if u == "angle" else 1.0 / self.length_scale for u in units])
@@ -388,10 +393,10 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
     for _ in range(max_steps):
         zero = np.zeros(problem.dof)
         f, g, blocks = problem.data_terms(zero, want_hessian=True)
-        c, cj = problem.constraint_terms(zero)
-        step = _kkt_step(scipy.linalg.block_diag(*blocks), g, cj, c)
+        c, cj, active = problem.all_constraint_terms(zero)
+        step = _kkt_step(scipy.linalg.block_diag(*blocks), g, cj[active], c[active])
         f1 = problem.data_terms(step)[0]
-        before = np.abs(problem.constraint_terms(zero, active_only=False)[0]).max(initial=0)
+        before = np.abs(c).max(initial=0)
         after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
         worse_fit = f1 > f * (1 + 1e-12) + 1e-15
         small = np.linalg.norm(step) < CONVERGED_STEP
