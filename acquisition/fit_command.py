@@ -76,16 +76,13 @@ def _labels(labels: str | None, data, stages: StageProgress):
     return None
 
 
-def write_model(result: Reconstruction, out: str | Path, read_seconds: float | None = None,
-                cloud: dict | None = None) -> dict:
+def write_model(result: Reconstruction, out: str | Path, read_seconds: float, cloud: dict) -> dict:
     """Write model.json atomically (temp file + rename); returns the dict. ``read_seconds``:
     how long reading the cloud took, recorded beside the reconstruction's stages; ``cloud``:
     what was read (file, points, units)."""
     model = result.to_dict()
-    if read_seconds is not None:
-        model["fit"]["stage_seconds"] = {"read": read_seconds, **model["fit"]["stage_seconds"]}
-    if cloud is not None:
-        model["cloud"] = cloud
+    model["fit"]["stage_seconds"] = {"read": read_seconds, **model["fit"]["stage_seconds"]}
+    model["cloud"] = cloud
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write(Path(out), json.dumps(model, indent=2).encode())
     return model

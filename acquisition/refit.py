@@ -32,14 +32,14 @@ from .calibration import TurntableCalibration, load_calibration
 from .config import load_config
 from .durable import atomic_write
 from .errors import StationError
-from .sensor_profile import read_sensor_profile
 from .session import ScanSession
-from .station import deliver, merged_as_stored, model_cloud, read_merged, station_systematic
+from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
 __all__ = ["refit", "refit_session", "compare_models", "sessions_from", "REGISTRATION_MODES"]
 
 REGISTRATION_MODES = ("keep", "redo")
 ROW_FILE = "refit_row.json"
+SUMMARY_EVERY_S = 30.0              # refit.json and refit.csv rewritten at most this often
 MATCH_DEG, MATCH_MM = 10.0, 5.0     # surfaces farther apart than this are not the same surface
 CSV_COLUMNS = ("session", "status", "seconds", "surfaces_before", "surfaces_after",
                "relations_before", "relations_after", "added", "dropped", "largest_change_sigma",
@@ -95,7 +95,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
                 if not (directory / name).is_file():
                     raise StationError(f"{directory}: no {name}; refit it with "
                                        "--registration redo")
-            merged = read_merged(directory / "merged.ply")
+            merged, _ = read_merged(directory / "merged.ply")
             record = json.loads((directory / "registration.json").read_text())
         else:
             records, clean = loaded_views(session)
@@ -108,10 +108,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
             result = registered(records, clean, turntable, config)
             merged = merged_as_stored(result)
             record = result.to_json()
-        sensor = read_sensor_profile(config.sensor_profile_path) \
-            if config.sensor_profile_path else None
-        systematic = station_systematic(record, calibration, config.turntable.repeatability_deg,
-                                        sensor)
+        systematic = config_systematic(config, record, calibration)
         keep, result = model_cloud(merged, config, None, systematic)
         partial = Path(out_dir) / f".{directory.name}.partial"
         shutil.rmtree(partial, ignore_errors=True)
@@ -160,9 +157,14 @@ def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = No
         else:
             todo.append(session)
     args = (str(out), config_path, registration)
+    written = time.monotonic()
     for row in _run(todo, args, scheduler, workers, progress):
         rows[row["session"]] = row
-        _write_summary(out, [rows[n] for n in names if n in rows])
+        if time.monotonic() - written > SUMMARY_EVERY_S:
+            # the summary as it stands, for a person watching a long run (each session's own
+            # refit_row.json is the record a resumed run reads)
+            _write_summary(out, [rows[n] for n in names if n in rows])
+            written = time.monotonic()
     ordered = [rows[n] for n in names]
     _write_summary(out, ordered)
     return ordered
@@ -191,9 +193,10 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
                                    processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
             # the largest sessions first, so that the last ones to finish are short
+            sizes = {s: _size(s) for s in sessions}
             futures = {client.submit(refit_session, str(s), *args, pure=False,
-                                     key=f"refit-{s.name}", priority=_size(s)): s
-                       for s in sorted(sessions, key=_size, reverse=True)}
+                                     key=f"refit-{s.name}", priority=sizes[s]): s
+                       for s in sorted(sessions, key=sizes.get, reverse=True)}
             for future in as_completed(futures):
                 session = futures[future]
                 try:

@@ -27,8 +27,7 @@ from .errors import SessionError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
-from .sensor_profile import read_sensor_profile
-from .station import (deliver, merged_as_stored, model_cloud, next_views, station_systematic,
+from .station import (config_systematic, deliver, merged_as_stored, model_cloud, next_views,
                       worst_uncertainty)
 
 __all__ = ["run_scan", "run_batch", "register_session", "registered", "loaded_views",
@@ -168,8 +167,6 @@ class _Rounds:
         self.views: list[int] = []
         self.count = 0
         self.merged = self.keep = self.result = self.model = None
-        path = config.sensor_profile_path
-        self.sensor = read_sensor_profile(path) if path else None
 
     def prepare(self) -> None:
         """Beside the first sweep of a self-calibrating scan: each new view read and cleaned,
@@ -201,8 +198,8 @@ class _Rounds:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
         start = time.perf_counter()
         merged = merged_as_stored(registration)
-        systematic = station_systematic(registration.to_json(), self.session.manifest["calibration"],
-                                        self.config.turntable.repeatability_deg, self.sensor)
+        systematic = config_systematic(self.config, registration.to_json(),
+                                       self.session.manifest["calibration"])
         keep, result = model_cloud(merged, self.config, self.earlier, systematic)
         _add(self.summary, "modelling", time.perf_counter() - start)
         model = result.to_dict()

@@ -28,10 +28,11 @@ from .config import StationConfig, load_config
 from .exports import chart_for, write_stl, write_step
 from .registration import write_merged_ply
 from .report import write_report
+from .sensor_profile import read_sensor_profile
 from .durable import atomic_write
 from .session import ScanSession
 
-__all__ = ["Merged", "model_cloud", "station_systematic", "worst_uncertainty", "next_views",
+__all__ = ["Merged", "model_cloud", "station_systematic", "config_systematic", "worst_uncertainty", "next_views",
            "deliver", "merged_as_stored", "read_merged", "rewrite_report"]
 
 
@@ -68,6 +69,14 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
                    view_std_deg={int(v): float(e) for v, e in zip(views, angle_std_deg)},
                    source="the station: turntable calibration and per-view registration"
                           + (f"; the camera's {sensor.source}" if sensor.source else ""))
+
+
+def config_systematic(config: StationConfig, registration: dict, calibration: dict) -> Systematic:
+    """:func:`station_systematic` of a session modelled with ``config``: its table's
+    repeatability and its camera's sensor profile (``[camera] sensor_profile``)."""
+    path = config.sensor_profile_path
+    return station_systematic(registration, calibration, config.turntable.repeatability_deg,
+                              read_sensor_profile(path) if path else None)
 
 
 def model_cloud(merged: Merged, config: StationConfig,
@@ -183,14 +192,17 @@ def merged_as_stored(registration) -> Merged:
                   registration.view_index, registration.view_count)
 
 
-def read_merged(path: Path) -> Merged:
-    """A session's merged.ply as a :class:`Merged` cloud (its labels left out)."""
+def read_merged(path: Path) -> tuple[Merged, np.ndarray | None]:
+    """A session's merged.ply: the :class:`Merged` cloud and each point's surface label (−1
+    unassigned; None before the session was modelled)."""
     cloud = o3d.t.io.read_point_cloud(str(path))
-    seen = cloud.point.views_seen.numpy().ravel() if "views_seen" in cloud.point else None
+
+    def field(name):
+        return cloud.point[name].numpy().ravel().astype(int) if name in cloud.point else None
+
     return Merged(cloud.point.positions.numpy().astype(float),
-                  cloud.point.normals.numpy().astype(float),
-                  cloud.point.view.numpy().ravel().astype(int),
-                  None if seen is None else seen.astype(int))
+                  cloud.point.normals.numpy().astype(float), field("view"),
+                  field("views_seen")), field("label")
 
 
 def rewrite_report(directory: str | Path) -> Path:
@@ -203,10 +215,8 @@ def rewrite_report(directory: str | Path) -> Path:
             raise SessionError(f"{directory}: no {name}; run or resume the scan first "
                                f"(scan2model scan --resume {directory})")
     model = json.loads((directory / "model.json").read_text())
-    cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
-    points = cloud.point.positions.numpy().astype(float)
-    labels = cloud.point.label.numpy().ravel().astype(int)
-    views = cloud.point.view.numpy().ravel().astype(int)
+    merged, labels = read_merged(directory / "merged.ply")
+    points, views = merged.points, merged.view_index
     registration = json.loads((directory / "registration.json").read_text()) \
         if (directory / "registration.json").is_file() else {"views": []}
     angles = {v["view"]: v["table_angle_deg"] for v in registration["views"]}

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from acquisition.config import DEFAULT_CONFIG, load_config, write_config_variant
-from acquisition.station import station_systematic
+from acquisition.station import config_systematic, read_merged
 from acquisition.sensor_profile import read_sensor_profile
 from fitting import Constraint, Model, view_share
 from fitting.unit_vectors import tangent_basis
@@ -152,25 +152,17 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict], dict]:
     """A finished sim scan's model rebuilt from its files, the truth of each surface matched
     with its own type, in the part frame (model ids), the designed relations on those, and the
     session's :func:`hardware_sim.evaluate.score_session`."""
-    import open3d as o3d
-
     model_json = json.loads((directory / "model.json").read_text())
     manifest = json.loads((directory / "manifest.json").read_text())
     registration = json.loads((directory / "registration.json").read_text())
-    config = load_config(manifest["config"]["source"])
-    profile = config.sensor_profile_path
-    systematic = station_systematic(registration, manifest["calibration"],
-                                    config.turntable.repeatability_deg,
-                                    read_sensor_profile(profile) if profile else None)
-    cloud = o3d.t.io.read_point_cloud(str(directory / "merged.ply"))
-    points = cloud.point.positions.numpy().astype(float)
-    labels = cloud.point.label.numpy().ravel().astype(int)
-    views = cloud.point.view.numpy().ravel().astype(int)
-    seen = cloud.point.views_seen.numpy().ravel() if "views_seen" in cloud.point else None
+    systematic = config_systematic(load_config(manifest["config"]["source"]), registration,
+                                   manifest["calibration"])
+    merged, labels = read_merged(directory / "merged.ply")
+    seen = merged.view_count
     model = Model(systematic=systematic)
     for k, s in enumerate(model_json["surfaces"]):
         mask = labels == k
-        model.add_surface(s["id"], s["type"], points[mask], views=views[mask],
+        model.add_surface(s["id"], s["type"], merged.points[mask], views=merged.view_index[mask],
                           view_weights=None if seen is None else view_share(seen[mask]))
     model.add_constraints([Constraint(c["type"], tuple(c["surfaces"]), relation_value(c))
                            for c in model_json["constraints"]])
