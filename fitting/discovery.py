@@ -101,6 +101,8 @@ class Decision:
     dof: int = 0
     deviation: float | None = None    # largest residual row, mm or degrees
     stage: str = ""
+    std_mm: float | None = None       # total σ of the deviation of its length rows, mm
+    std_deg: float | None = None      # ... and of its angle rows, degrees (None: no such rows)
 
     def to_dict(self) -> dict:
         out = {"type": self.type, "surfaces": list(self.surfaces), "stage": self.stage,
@@ -115,6 +117,8 @@ class Decision:
                        p_value=float(chdtrc(self.dof, self.chi2)))
         if self.deviation is not None:
             out["deviation"] = float(self.deviation)
+        out.update({k: float(v) for k, v in (("std_mm", self.std_mm), ("std_deg", self.std_deg))
+                    if v is not None})
         return out
 
 
@@ -233,10 +237,14 @@ def _tested(model: Model, constraints, s: "_Settings"):
 
 def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test | None",
               stage: str) -> Decision:
+    if test is None:
+        return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
+                        stage=stage)
+    std_mm, std_deg = (sigma["total"] if sigma["total"] > 0 else None
+                       for sigma in (test.sigma_mm, test.sigma_angle_deg))
     return Decision(constraint.type, constraint.surfaces, constraint.value, accepted, reason,
-                    None if test is None else test.chi2, 0 if test is None else test.dof,
-                    None if test is None else max(test.deviation_angle_deg, test.deviation_mm),
-                    stage)
+                    test.chi2, test.dof, max(test.deviation_angle_deg, test.deviation_mm), stage,
+                    std_mm, std_deg)
 
 
 def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",

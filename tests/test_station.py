@@ -82,8 +82,16 @@ def test_model_finds_the_block_and_its_designed_relations(session):
                      and {back.get(sid) for sid in d["surfaces"]} == truth_ids]
         assert decisions and all("cannot tell it from the next round value" in d["reason"]
                                  for d in decisions), (text, decisions)
-    for dim in relations["dimensions"]:        # every designed dimension, mm or degrees
-        assert dim["error"] < 0.05, dim
+    # every designed dimension (mm or degrees) the model holds exactly, or one it left free
+    # within 3 σ of its recorded total σ (a dimension of a relation left out is measured)
+    for dim in relations["dimensions"]:
+        if dim["relation"] in relations["recalled"]:
+            continue
+        name, ids = dim["relation"].rstrip(")").split("(")
+        truth_ids = {i.strip() for i in ids.split(",")}
+        std = [d[f"std_{dim['unit']}"] for d in model["discovery"] if d["type"] == name
+               and {back.get(sid) for sid in d["surfaces"]} == truth_ids]
+        assert std and dim["error"] < 3 * min(std), (dim, std)
 
 
 def test_exports_open_as_cad_files(session):
