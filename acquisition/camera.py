@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import depthai as dai
 import numpy as np
 
-from .errors import CameraError, CameraTimeout
+from .errors import CameraError, CameraLost, CameraTimeout
 
 __all__ = ["DepthFrame", "View", "CaptureSettings", "QueueCamera", "DepthaiCamera", "SimCamera",
            "frame_from_imgframe", "intrinsics_for"]
@@ -56,7 +56,8 @@ class CaptureSettings:
     """frames: frames averaged per view; settle_s: wait after the table stops (vibration);
     min_valid_fraction: a frame with fewer valid pixels is re-captured; max_retries: bad frames
     tolerated per view; frame_timeout_s: longest wait for one frame; min_votes: a pixel is kept
-    when valid in at least this share of the frames."""
+    when valid in at least this share of the frames; reconnect_s: how long to keep trying to
+    open the camera again after its link dropped (the view is then captured from the start)."""
 
     frames: int = 4
     settle_s: float = 0.3
@@ -64,6 +65,7 @@ class CaptureSettings:
     max_retries: int = 8
     frame_timeout_s: float = 2.0
     min_votes: float = 0.5
+    reconnect_s: float = 10.0
 
 
 def frame_from_imgframe(frame: dai.ImgFrame) -> DepthFrame:
@@ -93,6 +95,7 @@ class QueueCamera:
         self.capture = capture
         self.queue = None
         self.calibration: dai.CalibrationHandler | None = None
+        self.reconnects = 0
 
     def start(self) -> "QueueCamera":
         raise NotImplementedError
@@ -116,7 +119,10 @@ class QueueCamera:
     def next_frame(self, timeout_s: float | None = None) -> DepthFrame:
         """The next frame from the queue, or :class:`CameraTimeout`."""
         timeout_s = self.capture.frame_timeout_s if timeout_s is None else timeout_s
-        message = self.queue.get(datetime.timedelta(seconds=timeout_s))
+        try:
+            message = self.queue.get(datetime.timedelta(seconds=timeout_s))
+        except (dai.MessageQueue.QueueException, RuntimeError) as exc:
+            raise CameraLost(f"the camera's stream ended ({exc})") from exc
         if message is None:
             raise CameraTimeout(f"no depth frame within {timeout_s:.1f} s: the stream stalled "
                                 "(check the USB cable and power; a USB2 port may be too slow)")
@@ -124,16 +130,50 @@ class QueueCamera:
 
     def flush(self) -> None:
         """Drop the frames queued so far (taken while the table was moving)."""
-        while self.queue.tryGet() is not None:
-            pass
+        try:
+            while self.queue.tryGet() is not None:
+                pass
+        except (dai.MessageQueue.QueueException, RuntimeError) as exc:
+            raise CameraLost(f"the camera's stream ended ({exc})") from exc
+
+    def reconnect(self) -> None:
+        """Open the camera again after its link dropped, trying for ``reconnect_s``."""
+        deadline = time.monotonic() + self.capture.reconnect_s
+        while True:
+            try:
+                self.stop()
+                self.start()
+                self.reconnects += 1
+                return
+            except (CameraError, RuntimeError) as exc:
+                if time.monotonic() > deadline:
+                    raise CameraLost(f"the camera went away and did not come back within "
+                                     f"{self.capture.reconnect_s:.0f} s ({exc}); check its USB "
+                                     "cable (a USB3 port, a powered hub) and resume the scan") from exc
+                time.sleep(0.25)
 
     def capture_view(self) -> View:
-        """Wait ``settle_s``, drop stale frames, average ``frames`` good frames into one view."""
+        """Wait ``settle_s``, drop the frames exposed before, average ``frames`` good frames into
+        one view. If the camera's link drops, it is opened again and the view captured from the
+        start (no frame of a view comes from before the drop)."""
+        try:
+            return self._capture_view()
+        except CameraLost:
+            self.reconnect()
+            return self._capture_view()
+
+    def _capture_view(self) -> View:
+        # a frame exposed before the table had settled may still be on its way (the device's
+        # pipeline, or the host node rendering it): frames are taken by their exposure time
+        # (depthai's host-synced steady clock, Python's monotonic one), not by their arrival
+        settled = time.monotonic() + self.capture.settle_s
         time.sleep(self.capture.settle_s)
         self.flush()
         frames, rejected = [], 0
         while len(frames) < self.capture.frames:
             frame = self.next_frame()
+            if frame.timestamp_s < settled:
+                continue
             if frame.valid_fraction < self.capture.min_valid_fraction:
                 rejected += 1
                 if rejected > self.capture.max_retries:
@@ -165,7 +205,7 @@ class SimCamera(QueueCamera):
         self._sim = sim_camera
 
     def start(self) -> "SimCamera":
-        if self._sim.queue is None:
+        if self._sim.queue is None or self._sim.queue.isClosed():
             self._sim.start()
         self.queue, self.calibration = self._sim.queue, self._sim.calibration
         return self

@@ -55,6 +55,9 @@ def _parser() -> argparse.ArgumentParser:
     scan.add_argument("--part", help="simulated part: library name or mesh file")
     scan.add_argument("--out", help="session directory to create (default scans/scan-<time>)")
     scan.add_argument("--resume", help="continue the session in this directory")
+    scan.add_argument("--capture-only", action="store_true",
+                      help="capture the first sweep into the session and stop; model it later "
+                           "with --resume")
     scan.add_argument("--repeat", type=int, help="scan N parts in a row, each in its own session "
                       "under --out (on the sim: --part a,b,c cycles through parts)")
     scan.add_argument("--view", nargs="?", const="spawn", metavar="spawn|serve|FILE.rrd",
@@ -146,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                           f"{str(r.get('relations', '')):>4} {r.get('worst_std_mm') or 0:>12.4f} "
                           f"{r['seconds']:>7.1f}  {r.get('error', r.get('stop_reason', ''))}")
                 return 0 if all(r["status"] == "complete" for r in rows) else 1
-            session = run_scan(args.config, args.out, args.resume, args.part, view=args.view)
+            session = run_scan(args.config, args.out, args.resume, args.part, view=args.view,
+                               capture_only=args.capture_only)
             print(f"session {session.path}: {session.manifest['status']} "
                   f"({session.manifest['runs'][-1]['reason']})")
             if session.manifest["status"] == "complete":
@@ -203,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
                   duration_s=args.seconds)
     except (FitError, ValueError, StationError) as exc:
         print(f"scan2model {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:          # a file a library read or wrote itself
+        print(f"scan2model {args.command}: error: {exc.filename or 'a file'}: "
+              f"{exc.strerror or exc}; check the disk and the path", file=sys.stderr)
         return 2
     return 0
 

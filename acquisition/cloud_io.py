@@ -179,11 +179,9 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
     """Binary PLY, written atomically: positions (mm), and where given normals, ``label``
     (−1 unassigned), ``view`` and ``views_seen`` (how many views a merged point averages) per
     point."""
-    import tempfile
-
     import open3d as o3d
 
-    from .durable import atomic_write
+    from .durable import written_by
 
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
     if normals is not None:
@@ -191,10 +189,7 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
     for name, values in (("label", labels), ("view", views), ("views_seen", view_counts)):
         if values is not None:
             setattr(cloud.point, name, o3d.core.Tensor(np.asarray(values, np.int32)[:, None]))
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp_path = Path(tmp) / "cloud.ply"
-        o3d.t.io.write_point_cloud(str(tmp_path), cloud)
-        atomic_write(Path(path), tmp_path.read_bytes())
+    written_by(Path(path), lambda tmp: o3d.t.io.write_point_cloud(str(tmp), cloud), ".ply")
 
 
 def write_labels(path: str | Path, cloud: Cloud, labels: np.ndarray) -> None:

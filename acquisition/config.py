@@ -148,9 +148,10 @@ def load_config(path: str | Path | None = None) -> StationConfig:
     return StationConfig(**{**config.__dict__, "sim": sim_settings, "source": str(path)})
 
 
-def write_config_variant(path: str | Path, values: dict[str, object]) -> Path:
+def write_config_variant(path: str | Path, values: dict[str, object], tables: str = "") -> Path:
     """The default config (config/sim.toml) with the keys in ``values`` set to them (each key
-    name once in the file, e.g. ``views``, ``target_std_mm``), written to ``path``: a station
+    name once in the file, e.g. ``views``, ``target_std_mm``; values as TOML text), and the TOML
+    text ``tables`` appended (e.g. ``[[sim.faults]]`` entries), written to ``path``: a station
     variant for a test or a bench run; the default's sensor profile is named by its absolute
     path. Returns ``path``."""
     lines = []
@@ -161,5 +162,5 @@ def write_config_variant(path: str | Path, values: dict[str, object]) -> Path:
             values = {**values, key: f'"{(DEFAULT_CONFIG.parent / name).as_posix()}"'}
         lines.append(f"{key} = {values[key]}" if key in values else line)
     path = Path(path)
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text("\n".join(lines) + "\n" + tables)
     return path

@@ -3,6 +3,7 @@ OAK-D. ``open_devices`` is a context manager that always closes what it opened."
 
 from __future__ import annotations
 
+import contextlib
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -10,6 +11,7 @@ from hardware_sim.bench import SimulatedBench
 
 from .camera import DepthaiCamera, QueueCamera, SimCamera
 from .config import StationConfig
+from .durable import write_faults
 from .errors import ConfigError
 from .turntable import GrblTurntable, find_grbl_port
 
@@ -42,15 +44,19 @@ def open_devices(config: StationConfig, part: str | None = None):
                           "the table instead")
     t = config.turntable
     port = bench.port if simulated else (find_grbl_port() if t.port == "auto" else t.port)
+    # a board that comes back under another name is found again: the sim's new pty, or by USB id
+    locate = ((lambda: bench.firmware.port) if simulated
+              else find_grbl_port if t.port == "auto" else None)
     table = GrblTurntable(port, baudrate=t.baudrate, boot_timeout_s=t.boot_timeout_s,
                           reply_timeout_s=t.reply_timeout_s, home_on_open=t.home_on_open,
-                          reconnect_s=t.reconnect_s)
+                          reconnect_s=t.reconnect_s, locate=locate)
     camera = (SimCamera(bench.camera, config.camera.capture) if simulated
               else DepthaiCamera(config.camera.stereo, config.camera.capture, config.camera.device_id))
     try:
-        table.open()
-        camera.start()
-        yield Devices(table, camera, bench)
+        with write_faults(bench.faults.write_error) if simulated else contextlib.nullcontext():
+            table.open()
+            camera.start()
+            yield Devices(table, camera, bench)
     finally:
         table.close()
         try:

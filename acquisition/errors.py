@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-__all__ = ["StationError", "TurntableError", "TurntableAlarm", "TurntableTimeout", "PortNotFound",
-           "PortBusy", "PortLost", "CameraError", "CameraTimeout", "SessionError", "ConfigError",
-           "GRBL_ERRORS", "GRBL_ALARMS"]
+__all__ = ["StationError", "TurntableError", "TurntableAlarm", "TurntableReset", "TurntableTimeout",
+           "PortNotFound", "PortBusy", "PortLost", "CameraError", "CameraLost", "CameraTimeout",
+           "SessionError", "StorageError", "ConfigError", "GRBL_ERRORS", "GRBL_ALARMS"]
 
 # GRBL 1.1 error and alarm meanings (from the GRBL 1.1 interface documentation).
 GRBL_ERRORS = {
@@ -66,6 +66,11 @@ class TurntableAlarm(StationError):
                          "'scan2model table unlock' (or home it) once the cause is fixed")
 
 
+class TurntableReset(StationError):
+    """The controller rebooted under the station (a power dip, a reset) and its angle could
+    not be re-established."""
+
+
 class TurntableTimeout(StationError, TimeoutError):
     """The controller did not answer in time; the message says what was waited for."""
 
@@ -86,8 +91,17 @@ class CameraError(StationError):
     """The camera delivered nothing usable."""
 
 
+class CameraLost(CameraError):
+    """The camera's link dropped (cable, power) and it could not be opened again."""
+
+
 class CameraTimeout(CameraError, TimeoutError):
     """No frame arrived in time."""
+
+
+class StorageError(StationError):
+    """A file could not be written (a full disk, an I/O error, no permission); the message
+    names the file and the fix."""
 
 
 class SessionError(StationError):

@@ -25,6 +25,8 @@ import trimesh
 
 from fitting.unit_vectors import tangent_basis
 
+from .durable import written_by
+
 __all__ = ["SurfaceChart", "chart_for", "write_stl", "write_step"]
 
 
@@ -142,7 +144,7 @@ def write_stl(path: str | Path, charts: list[SurfaceChart], points: dict[str, np
         faces.append(f + sum(len(x) for x in vertices))
         vertices.append(v)
     mesh = trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=True)
-    mesh.export(path)
+    written_by(Path(path), lambda tmp: mesh.export(tmp), ".stl")
     return mesh
 
 
@@ -176,12 +178,15 @@ def write_step(path: str | Path, charts: list[SurfaceChart], points: dict[str, n
         if face.IsDone():
             builder.Add(compound, face.Face())
             count += 1
-    with _quiet_stdout():            # Open CASCADE prints transfer statistics on fd 1
-        writer = STEPControl_Writer()
-        writer.Transfer(compound, STEPControl_AsIs)
-        status = writer.Write(str(path))
-    if status != IFSelect_RetDone:
-        raise OSError(f"could not write the STEP file {path}")
+    def write(tmp: Path) -> None:
+        with _quiet_stdout():            # Open CASCADE prints transfer statistics on fd 1
+            writer = STEPControl_Writer()
+            writer.Transfer(compound, STEPControl_AsIs)
+            status = writer.Write(str(tmp))
+        if status != IFSelect_RetDone:
+            raise OSError(f"Open CASCADE could not write the STEP file (status {status})")
+
+    written_by(Path(path), write, ".step")
     return count
 
 

@@ -21,6 +21,8 @@ import numpy as np  # noqa: E402
 
 from fitting.primitives import from_fields  # noqa: E402
 
+from .durable import atomic_write  # noqa: E402
+
 __all__ = ["write_report"]
 
 _MAX_POINTS = 40_000
@@ -210,5 +212,5 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>scan2model report</title>"
             f"<style>{style}</style></head><body>{''.join(sections)}</body></html>")
     path = Path(path)
-    path.write_text(page, encoding="utf-8")
+    atomic_write(path, page.encode("utf-8"))
     return path

@@ -23,7 +23,7 @@ from .config import StationConfig, load_config
 from .devices import open_devices
 from .live_view import LiveView, open_live_view
 from .model_worker import ModelWorker
-from .errors import SessionError
+from .errors import SessionError, StorageError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
@@ -58,48 +58,100 @@ def _default_dir() -> Path:
 
 def run_scan(config_path: str | None = None, out: str | None = None, resume: str | None = None,
              part: str | None = None, progress: bool = True, sim_seed: int | None = None,
-             view: str | None = None) -> ScanSession:
+             view: str | None = None, capture_only: bool = False) -> ScanSession:
     """Capture (or continue capturing) a session, model it, re-scan while needed, deliver.
+
+    ``capture_only``: capture the first sweep and stop (status ``captured``); a later
+    ``--resume`` models it (and re-scans, if the config allows).
 
     ``view``: show the growing scan live (:mod:`acquisition.live_view`: "spawn", "serve" or
     a .rrd file).
 
-    ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch)."""
-    if resume:
-        session = ScanSession.open(resume)
-        config = _seeded(load_config(session.manifest["config"]["source"]), session.manifest.get("sim_seed"))
-        part = part or session.manifest.get("part")
-        if session.manifest["plan"]["angles_deg"][:config.scan.views] != config.scan.angles():
-            raise SessionError(f"{resume}: its plan differs from {config.source}'s [scan]; "
-                               "resume with the config the scan was started with")
-        session.begin_run()
-    else:
+    ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch).
+    The session is held by this call (:meth:`ScanSession.lock`): a second scan on it is refused."""
+    session = ScanSession.open(resume) if resume else None
+    if session is None:
         config = _seeded(load_config(config_path), sim_seed)
         calibration = (load_calibration(config.calibration_path).__dict__
                        if config.calibration_path.is_file() else None)
         session = ScanSession.create(out or _default_dir(), {"source": config.source},
                                      config.scan.angles(), {}, calibration)
-        session.manifest["part"] = part or (config.sim.part if config.turntable.port == "sim" else None)
-        session.manifest["sim_seed"] = sim_seed
-        session.save_manifest()
-    with _session_log(session):
-        log.info("run %d of %s: config %s, part %s", len(session.manifest["runs"]), session.path,
-                 config.source, part or session.manifest.get("part"))
-        live = open_live_view(view, session.path.name)
+    session.lock()
+    try:
+        if resume:
+            config = _seeded(load_config(session.manifest["config"]["source"]),
+                             session.manifest.get("sim_seed"))
+            part = part or session.manifest.get("part")
+            if session.manifest["plan"]["angles_deg"][:config.scan.views] != config.scan.angles():
+                raise SessionError(f"{resume}: its plan differs from {config.source}'s [scan]; "
+                                   "resume with the config the scan was started with")
+            session.begin_run()
+        else:
+            session.manifest["part"] = part or (config.sim.part if config.turntable.port == "sim"
+                                                else None)
+            session.manifest["sim_seed"] = sim_seed
+            session.save_manifest()
+        with _session_log(session):
+            log.info("run %d of %s: config %s, part %s", len(session.manifest["runs"]),
+                     session.path, config.source, part or session.manifest.get("part"))
+            if resume:
+                session.set_aside_damaged()
+            live = open_live_view(view, session.path.name)
+            try:
+                if capture_only:
+                    return _capture_only(session, config, part, progress)
+                return _scan_loop(session, config, part, progress, live)
+            finally:
+                if live is not None:
+                    live.close()
+    finally:
+        session.unlock()
+
+
+def _capture_only(session: ScanSession, config: StationConfig, part: str | None,
+                  progress: bool) -> ScanSession:
+    connection = Connection(session, config, part)
+    with _run_record(session, "capture", connection) as outcome:
+        capture(session, config, part, progress, connection)
+        outcome.update(status="captured",
+                       reason=f"{len(session.views_done())} views captured, not modelled; model "
+                              f"them with --resume {session.path}")
+    return session
+
+
+@contextlib.contextmanager
+def _run_record(session: ScanSession, what: str, connection: "Connection"):
+    """The run's stop record in the manifest and the log, however the run ends: yields a dict
+    whose ``status`` and ``reason`` the run sets when it succeeds. The devices are closed first;
+    a record the disk refuses (the disk that stopped the run) is logged, and a resume then
+    records the run as died."""
+    outcome = {"status": "failed", "reason": "interrupted"}
+    try:
+        yield outcome
+    except KeyboardInterrupt:
+        outcome["reason"] = "stopped by the user (Ctrl-C); resume with --resume"
+        raise
+    except Exception as exc:
+        outcome["reason"] = f"{type(exc).__name__}: {exc}"
+        log.exception("the %s failed", what)
+        raise
+    finally:
         try:
-            return _scan_loop(session, config, part, progress, live)
+            connection.close()
         finally:
-            if live is not None:
-                live.close()
+            try:
+                session.finish(outcome["status"], outcome["reason"])
+            except StorageError as exc:
+                log.error("%s: the run's stop record is not in the manifest", exc)
+            log.info("run ended: %s (%s)", outcome["status"], outcome["reason"])
 
 
 def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                progress: bool, live: LiveView | None) -> ScanSession:
-    status, reason = "failed", "interrupted"
     connection = Connection(session, config, part)
     summary = {"part": session.manifest.get("part"), "seconds": {}}
     rounds = _Rounds(session, config, summary, live, progress)
-    try:
+    with _run_record(session, "scan", connection) as outcome:
         while True:
             # with the axis known, the model grows beside the capture, view by view; before,
             # the views are read and what the self-calibration does with them done as they come
@@ -132,20 +184,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                        relations=len(model["constraints"]), model_rounds=rounds.count)
         deliver(session.path, rounds.merged, rounds.keep, rounds.result, summary,
                 rounds.registration.to_json())
-        status, reason = "complete", f"{len(done)} views; {stop}"
-    except KeyboardInterrupt:
-        reason = "stopped by the user (Ctrl-C); resume with --resume"
-        raise
-    except Exception as exc:
-        reason = f"{type(exc).__name__}: {exc}"
-        log.exception("the scan failed")
-        raise
-    finally:
-        try:
-            connection.close()
-        finally:
-            session.finish(status, reason)
-            log.info("run ended: %s (%s)", status, reason)
+        outcome.update(status="complete", reason=f"{len(done)} views; {stop}")
     return session
 
 

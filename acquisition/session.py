@@ -1,12 +1,15 @@
 """Scan sessions on disk: a manifest and one record per view, every file written atomically
 (temp file, fsync, rename), so a crash or a pulled cable at any moment leaves a valid session that
 ``scan2model scan --resume DIR`` continues. Files are data only (JSON and npz, no pickle); loading
-validates them and names a damaged file.
+validates them and names a damaged file; a damaged view found on resume is set aside
+(``views/0007.npz.damaged``) and captured again. One process at a time works on a session: a
+second one is refused (:meth:`ScanSession.lock`).
 
 ::
 
     session/
       manifest.json      format, software version, config, calibration, devices, plan, status
+      manifest.copy.json the same, written just before it (one of them is whole, whatever happens)
       views/0007.npz     depth_mm (float32), valid_count, intrinsics, commanded/reported angle,
                          frame sequence numbers and times
       registration.json  written by registration
@@ -15,8 +18,11 @@ validates them and names a damaged file.
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
+import logging
+import os
 import time
 import zipfile
 from dataclasses import dataclass
@@ -30,10 +36,38 @@ from .errors import SessionError
 
 __all__ = ["ScanSession", "ViewRecord", "SOFTWARE_VERSION"]
 
+log = logging.getLogger("scan2model.session")
+
 FORMAT = 1
+BACKUP = "manifest.copy.json"
+MAX_JSON_BYTES = 256 * 2 ** 20
 SOFTWARE_VERSION = "0.1.0"
 _VIEW_KEYS = {"depth_mm", "valid_count", "intrinsics", "commanded_deg", "reported_deg",
               "sequences", "timestamps_s", "rejected_frames", "captured_at"}
+
+
+def _read_manifest(path: Path) -> dict:
+    if not path.is_file():
+        raise SessionError(f"{path} is missing")
+    try:
+        manifest = json.loads(read_limited(path, MAX_JSON_BYTES))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SessionError(f"{path} is damaged ({exc})") from exc
+    missing = {"format", "plan", "config", "status"} - set(manifest)
+    if missing or manifest.get("format") != FORMAT:
+        raise SessionError(f"{path}: not a format-{FORMAT} manifest "
+                           f"(missing {', '.join(sorted(missing)) or 'nothing'})")
+    return manifest
+
+
+def read_limited(path: Path, limit: int) -> str:
+    """A text file's content, refused (:class:`SessionError`) when over ``limit`` bytes: a
+    session's JSON files are data from disk, never trusted to be of a sane size."""
+    size = path.stat().st_size
+    if size > limit:
+        raise SessionError(f"{path} is {size / 1e6:.1f} MB, over the {limit / 1e6:.0f} MB a "
+                           "session file may hold: not a file this program wrote")
+    return path.read_text()
 
 
 @dataclass
@@ -52,6 +86,27 @@ class ScanSession:
 
     def __init__(self, path: Path, manifest: dict):
         self.path, self.manifest = Path(path), manifest
+        self._lock_fd: int | None = None
+
+    def lock(self) -> None:
+        """Hold the session for this process (an advisory lock on ``.lock``, let go when the
+        process ends, however it ends); :class:`SessionError` if another process holds it."""
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
+            raise SessionError(f"{self.path} is in use by another scan (process {holder}); wait "
+                               "for it to end, or stop it, before resuming") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        self._lock_fd = fd
+
+    def unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     @property
     def views_dir(self) -> Path:
@@ -76,23 +131,27 @@ class ScanSession:
     @classmethod
     def open(cls, path: str | Path) -> "ScanSession":
         path = Path(path)
-        manifest_path = path / "manifest.json"
-        if not manifest_path.is_file():
+        manifest_path, backup = path / "manifest.json", path / BACKUP
+        if not manifest_path.is_file() and not backup.is_file():
             raise SessionError(f"{path} is not a scan session (no manifest.json)")
         try:
-            manifest = json.loads(manifest_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise SessionError(f"{manifest_path} is damaged ({exc}); the view files are intact "
-                               "but the session cannot be resumed without it") from exc
-        missing = {"format", "plan", "config", "status"} - set(manifest)
-        if missing or manifest.get("format") != FORMAT:
-            raise SessionError(f"{manifest_path}: not a format-{FORMAT} manifest "
-                               f"(missing {', '.join(sorted(missing)) or 'nothing'})")
+            manifest = _read_manifest(manifest_path)
+        except SessionError as exc:
+            try:
+                manifest = _read_manifest(backup)
+            except SessionError:
+                raise SessionError(f"{exc}; its copy {BACKUP} is damaged too: the view files "
+                                   "are intact but the session cannot be resumed") from None
+            log.warning("%s; continuing from its copy %s", exc, BACKUP)
         (path / "views").mkdir(exist_ok=True)
         return cls(path, manifest)
 
     def save_manifest(self) -> None:
-        atomic_write(self.path / "manifest.json", json.dumps(self.manifest, indent=2).encode())
+        """Write the manifest, its copy first (a reader finds one of them whole whatever
+        happens to the other: a crash between the two writes, a damaged disk block)."""
+        data = json.dumps(self.manifest, indent=2).encode()
+        atomic_write(self.path / BACKUP, data)
+        atomic_write(self.path / "manifest.json", data)
 
     def write_json(self, name: str, data: dict) -> Path:
         target = self.path / name
@@ -104,8 +163,8 @@ class ScanSession:
         if not target.is_file():
             return None
         try:
-            return json.loads(target.read_text())
-        except json.JSONDecodeError as exc:
+            return json.loads(read_limited(target, MAX_JSON_BYTES))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise SessionError(f"{target} is damaged ({exc})") from exc
 
     # --- views --------------------------------------------------------------------------------
@@ -158,6 +217,22 @@ class ScanSession:
                 continue
             done.append(int(path.stem))
         return done
+
+    def set_aside_damaged(self) -> list[int]:
+        """Rename every view file that does not load to ``NNNN.npz.damaged`` (kept for a
+        look, never read) so that it is captured again; returns their indices."""
+        damaged = []
+        for path in sorted(self.views_dir.glob("[0-9][0-9][0-9][0-9].npz")):
+            try:
+                self.load_view(int(path.stem))
+            except SessionError as exc:
+                log.warning("%s; set aside as %s.damaged, to be captured again", exc, path.name)
+                os.replace(path, path.with_name(path.name + ".damaged"))
+                damaged.append(int(path.stem))
+        if damaged:
+            self.manifest["views_done"] = [i for i in self.manifest["views_done"] if i not in damaged]
+            self.save_manifest()
+        return damaged
 
     def views_to_do(self) -> list[int]:
         done = set(self.views_done())

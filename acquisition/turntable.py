@@ -4,21 +4,25 @@ GRBL's simple send-response protocol: one line out, wait for its ``ok`` / ``erro
 means a line was queued; a move is done when a following ``G4 P0.01`` (GRBL's documented sync)
 has answered and ``?`` reports Idle at the target. ``?`` is polled at most at 5 Hz. Every wait has
 a timeout; errors and alarms become typed exceptions with GRBL's meaning; a lost port is reopened
-and the position re-established. Works with stock GRBL 1.1 (its start-up messages, ``[MSG:...]``
+(found again under a new name when it comes back as another device) and a board that rebooted
+under us (its banner out of turn: a power dip) is noticed; the position is re-established by
+homing, or where the table cannot have moved, and otherwise the driver stops rather than guess. Works with stock GRBL 1.1 (its start-up messages, ``[MSG:...]``
 lines, status fields in any order, ``WCO:``/``Bf:``/``Ov:`` present or not).
 """
 
 from __future__ import annotations
 
+import logging
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import serial
 import serial.tools.list_ports
 
 from .errors import (PortBusy, PortLost, PortNotFound, TurntableAlarm, TurntableError,
-                     TurntableTimeout)
+                     TurntableReset, TurntableTimeout)
 
 __all__ = ["GrblTurntable", "TableStatus", "parse_status", "find_grbl_port", "describe_ports",
            "KNOWN_BOARDS"]
@@ -29,6 +33,7 @@ KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno"
                 (0x1A86, 0x7523): "CH340 USB-serial (Uno/Nano clone)",
                 (0x0403, 0x6001): "FTDI USB-serial", (0x10C4, 0xEA60): "CP210x USB-serial"}
 POLL_PERIOD_S = 0.2            # ? at 5 Hz at most
+log = logging.getLogger("scan2model.turntable")
 _STATUS = re.compile(r"<([^|>]+)\|([^>]*)>")
 
 
@@ -99,6 +104,8 @@ class GrblTurntable:
     home_on_open : run ``$H`` when opened (tables with a home switch, ``$22=1``).
     reconnect_s : how long to keep trying to reopen a lost port.
     tolerance_deg : how close to the target "arrived" is.
+    locate : where to look for the board when its port does not come back under the same name
+        (e.g. :func:`find_grbl_port`, by USB id); None: the same path only.
     """
 
     port: str
@@ -111,14 +118,15 @@ class GrblTurntable:
     tolerance_deg: float = 0.01
     settings: dict[int, float] = field(default_factory=dict)
     log: list[str] = field(default_factory=list)
+    locate: Callable[[], str] | None = None
 
     def __post_init__(self):
         self._serial: serial.Serial | None = None
         self._wco = 0.0
         self._last_wpos: float | None = None
         self._last_target: float | None = None
-        self._move_start: tuple | None = None     # (time, start, target, feed) of the last move
         self._in_flight = False
+        self._rebooted = False             # a banner arrived out of turn: the board reset
         self._alarm: int | None = None     # the last ALARM:N seen
         self._halted = False               # a limit alarm: GRBL serves nothing until a reset
         self._pending_wco: float | None = None   # the offset to set again once unlocked
@@ -179,7 +187,7 @@ class GrblTurntable:
             if line is None:
                 continue
             if line.startswith("Grbl "):
-                self.banner = line
+                self.banner, self._rebooted = line, False
                 locked = False
                 # stock GRBL follows with [MSG:'$H'|'$X' to unlock] when it starts in alarm
                 end = time.monotonic() + 0.3
@@ -195,7 +203,7 @@ class GrblTurntable:
         while time.monotonic() < deadline:
             line = self._readline()
             if line and line.startswith("Grbl "):
-                self.banner = line
+                self.banner, self._rebooted = line, False
                 return self._status_now().state.startswith("Alarm")
         raise TurntableTimeout(f"no GRBL banner from {self.port} within {self.boot_timeout_s:.0f} s "
                                "after opening and after a soft reset: is it a GRBL board, at "
@@ -224,6 +232,8 @@ class GrblTurntable:
             self._alarm = _code(line)
         elif line == "[MSG:Reset to continue]":
             self._halted = True
+        elif line.startswith("Grbl "):
+            self._rebooted = True
         return line or None
 
     def _reset_if_halted(self) -> None:
@@ -236,6 +246,9 @@ class GrblTurntable:
             self.reset()
 
     def _check_halted(self, doing: str) -> None:
+        if self._rebooted:
+            raise TurntableReset(f"the turntable controller rebooted while {doing} (a power dip "
+                                 "or a reset): its position is lost")
         if self._halted:
             raise TurntableAlarm(self._alarm, f"{doing}: the controller ignores everything until "
                                  "a soft reset ('scan2model table unlock' resets it first)")
@@ -262,27 +275,6 @@ class GrblTurntable:
                 continue
             lines.append(reply)
         raise TurntableTimeout(f"no 'ok' to {line!r} within {limit:.1f} s")
-
-    def _estimated_position(self) -> float | None:
-        """Where an interrupted move had got to: the trapezoidal profile ($110, $120) at the time
-        the port was lost (the board stops when it loses power)."""
-        if self._move_start is None:
-            return None
-        t0, start, target, feed = self._move_start
-        distance = abs(target - start)
-        v = min(min(feed, self.max_rate_deg_min) / 60.0, (distance * self.acceleration_deg_s2) ** 0.5)
-        a = max(self.acceleration_deg_s2, 1e-6)
-        t, t_acc = time.monotonic() - t0, v / a
-        total = self.move_time_s(distance, feed)
-        if t >= total:
-            done = distance
-        elif t < t_acc:
-            done = 0.5 * a * t * t
-        elif t < total - t_acc:
-            done = 0.5 * v * t_acc + v * (t - t_acc)
-        else:
-            done = distance - 0.5 * a * (total - t) ** 2
-        return start + (1.0 if target >= start else -1.0) * done
 
     def _status_now(self) -> TableStatus:
         """Send ``?`` and parse its report (skipping unrelated lines)."""
@@ -352,7 +344,6 @@ class GrblTurntable:
         if start.state.startswith("Alarm"):
             raise TurntableAlarm(None, f"cannot move to {angle:.3f}°")
         self._last_target, self._in_flight = angle, True
-        self._move_start = (time.monotonic(), start.wpos, angle, feed)
         expected = self.move_time_s(angle - start.wpos, feed)
         self.command(f"G90 G1 X{angle:.4f} F{feed:.1f}")
         self.command("G4 P0.01", timeout_s=2.0 * expected + 5.0)
@@ -433,43 +424,68 @@ class GrblTurntable:
 
     # --- recovery -----------------------------------------------------------------------------
     def _retrying(self, operation):
-        """Run ``operation``; if the port is lost, reopen it, restore the position, retry once."""
+        """Run ``operation``; if the port is lost or the board rebooted, restore the position
+        (:meth:`reconnect`) and retry once."""
         try:
             return operation()
-        except PortLost:
-            self.reconnect()
+        except (PortLost, TurntableReset) as exc:
+            log.warning("turntable: %s; recovering", exc)
+            self.reconnect(reopen=isinstance(exc, PortLost))
             return operation()
 
-    def reconnect(self) -> None:
-        """Reopen a lost port (same path, for up to ``reconnect_s``) and restore the work position.
+    def reconnect(self, reopen: bool = True) -> None:
+        """After a lost port (``reopen``: reopen it, for up to ``reconnect_s``, at its path or
+        where :attr:`locate` finds the board) or a board reset, restore the work position.
 
         The board rebooted. With a home switch (``$22=1``) the table is homed and the old work
-        offset applies again exactly; without one, the work position is set back to where the
-        table was last known (the last target if it had arrived, the last reported position if
-        it was moving: then uncertain by what it turned between two status polls)."""
-        known = self._last_target if not self._in_flight else self._estimated_position()
-        last_report, old_wco = self._last_wpos, self._wco
+        offset applies again exactly. Without one, the work position is set back to the last
+        target if the table had arrived there (it has not turned since); if it was moving its
+        angle is unknown, and this raises :class:`TurntableReset` rather than guess."""
+        in_flight, old_wco, target = self._in_flight, self._wco, self._last_target
+        if reopen:
+            self._reopen()
+        else:
+            while self._readline() is not None:     # the rest of the start-up messages
+                pass
+            self._rebooted, self._halted = False, False
+        self.reconnects += 1
+        self.settings = self.settings or self.read_settings()
+        if self.settings.get(22):
+            if not (reopen and self.home_on_open):
+                self.home()
+            self._restore_offset(old_wco)
+        elif in_flight or target is None:
+            raise TurntableReset(f"the turntable controller on {self.port} rebooted "
+                                 + ("during a move" if in_flight else "before any move")
+                                 + " and the table has no home switch ($22=0): its angle is "
+                                 "unknown; set it by hand ('scan2model table zero' at a known "
+                                 "angle) and resume the scan")
+        else:
+            if self._status_now().state.startswith("Alarm"):
+                self.unlock()
+            self.set_work_position(target)
+        self._in_flight = False
+        log.info("turntable: recovered on %s (%s)", self.port,
+                 "homed" if self.settings.get(22) else f"at its last target {target:.3f}°")
+
+    def _reopen(self) -> None:
         self.close()
         deadline = time.monotonic() + self.reconnect_s
         while True:
             try:
                 self.open()
-                break
-            except (PortNotFound, PortBusy, PortLost, TurntableTimeout):
+                return
+            except (PortNotFound, PortBusy, PortLost, TurntableTimeout) as exc:
                 if time.monotonic() > deadline:
                     raise PortLost(f"turntable port {self.port} went away and did not come back "
                                    f"within {self.reconnect_s:.0f} s; check the USB cable and "
-                                   f"power ({describe_ports()})")
+                                   f"power ({describe_ports()})") from exc
+                if self.locate is not None and isinstance(exc, PortNotFound):
+                    try:
+                        self.port = self.locate()
+                    except PortNotFound:
+                        pass
                 time.sleep(0.25)
-        self.reconnects += 1
-        if self.settings.get(22):
-            if not self.home_on_open:
-                self.home()
-            self._restore_offset(old_wco)
-            return
-        position = known if known is not None else last_report
-        if position is not None:
-            self.set_work_position(position)
 
 
 def _code(line: str) -> int | None:

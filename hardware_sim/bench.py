@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .depth_camera import SimDepthCamera
+from .faults import FaultSchedule
 from .firmware import TURNTABLE_SETTINGS, GrblSimulator
 from .parts import Part, load_part
 from .settings import SimSettings
@@ -40,12 +41,16 @@ class SimulatedBench:
             initial = float(np.random.default_rng(settings.seed).uniform(0.0, 360.0))
         self.firmware = GrblSimulator(settings={**TURNTABLE_SETTINGS, **fw.grbl},
                                       initial_angle_deg=initial,
-                                      faults=settings.firmware_faults, boot_delay_s=fw.boot_delay_s,
+                                      faults=dataclasses.replace(settings.firmware_faults),
+                                      boot_delay_s=fw.boot_delay_s,
                                       reset_on_open=fw.reset_on_open,
                                       home_switch_deg=fw.home_switch_deg, link=link,
-                                      seed=settings.seed)
+                                      seed=settings.seed, time_scale=settings.time_scale)
         self.camera = SimDepthCamera(self.world, lambda: self.firmware.table_angle_deg,
-                                     settings.camera, settings.camera_faults, seed=settings.seed)
+                                     settings.camera, settings.camera_faults, seed=settings.seed,
+                                     time_scale=settings.time_scale)
+        self.faults = FaultSchedule(settings.faults, self.firmware, self.camera,
+                                    settings.time_scale)
 
     @property
     def port(self) -> str:
@@ -54,9 +59,11 @@ class SimulatedBench:
     def start(self) -> "SimulatedBench":
         self.firmware.start()
         self.camera.start()
+        self.faults.start()
         return self
 
     def stop(self) -> None:
+        self.faults.stop()
         self.camera.stop()
         self.firmware.stop()
 

@@ -267,10 +267,14 @@ class _DepthSource(dai.node.ThreadedHostNode):
             cam._finished.set()
 
     def _stream(self, cam: "SimDepthCamera") -> None:
-        period = 1.0 / cam.physics.fps
+        period = 1.0 / (cam.physics.fps * cam.time_scale)
         seq, sent = 0, 0
         next_time = time.monotonic()
         while self.isRunning() and not cam._stopping.is_set():
+            if cam._link_down.is_set():
+                if cam.queue is not None:
+                    cam.queue.close()
+                break
             delay = next_time - time.monotonic()
             if delay > 0 and cam._stopping.wait(delay):
                 break
@@ -278,7 +282,7 @@ class _DepthSource(dai.node.ThreadedHostNode):
             faults = cam.faults
             if faults.stall_after_frames is not None and sent == faults.stall_after_frames:
                 sent += 1
-                cam._stopping.wait(faults.stall_s)
+                cam._stopping.wait(faults.stall_s / cam.time_scale)
                 next_time = time.monotonic()
                 continue
             stamp = datetime.timedelta(seconds=time.monotonic())
@@ -334,6 +338,7 @@ class SimDepthCamera:
     faults: CameraFaults = field(default_factory=CameraFaults)
     seed: int = 0
     queue_size: int = 4
+    time_scale: float = 1.0
 
     def __post_init__(self):
         self.calibration = oak_d_calibration(self.physics)
@@ -345,6 +350,8 @@ class SimDepthCamera:
         self._pipeline = None
         self.queue = None
         self.true_angles: dict[int, float] = {}   # sequence number -> physical angle rendered
+        self._offline_until: float | None = None  # monotonic time the USB link is back
+        self._link_down = threading.Event()
 
     def render(self, table_angle_deg: float, ideal: bool = False) -> np.ndarray:
         """One depth image (uint16 mm) at the given physical angle (thread-safe)."""
@@ -353,6 +360,12 @@ class SimDepthCamera:
                                 self._rng, ideal)
 
     def start(self) -> "SimDepthCamera":
+        """Open the device and start streaming; while its link is down (:meth:`disconnect`)
+        a ``RuntimeError`` as depthai raises for a device it cannot find."""
+        if self._offline_until is not None and time.monotonic() < self._offline_until:
+            raise RuntimeError("No available devices (the simulated OAK-D is disconnected)")
+        self._offline_until = None
+        self._link_down.clear()
         self._pipeline = dai.Pipeline(createImplicitDevice=False)
         source = self._pipeline.create(_DepthSource)
         source._camera = self
@@ -361,6 +374,14 @@ class SimDepthCamera:
         self._finished.clear()
         self._pipeline.start()
         return self
+
+    def disconnect(self, for_s: float) -> None:
+        """The USB link drops: the stream ends and its queue is closed (a reader's ``get``
+        raises ``MessageQueue.QueueException``); :meth:`start` fails for ``for_s`` camera
+        seconds. The stream's own thread closes it: the pipeline is stopped by its reader
+        (:meth:`stop`), never from another thread while a frame is being made."""
+        self._offline_until = time.monotonic() + for_s / self.time_scale
+        self._link_down.set()
 
     def stop(self) -> None:
         """Stop the stream. The host node's loop is let finish first: depthai's

@@ -109,12 +109,20 @@ class GrblSimulator:
     link : optional path of a symlink kept pointing at the current pty (a stable port name).
     seed : random seed of the byte faults.
     initial_angle_deg : where the table physically stands at power-up.
+    time_scale : the firmware's clock runs this many times faster than the wall clock (motion,
+        dwells, boot and reply delays; the protocol, buffers and states are unchanged): a soak
+        runs many scans quickly. Times given to the fault knobs are firmware seconds.
     """
 
     def __init__(self, settings: dict[int, float] | None = None,
                  faults: FirmwareFaults | None = None, boot_delay_s: float = 0.2,
                  reset_on_open: bool = True, home_switch_deg: float = 0.0,
-                 link: str | Path | None = None, seed: int = 0, initial_angle_deg: float = 0.0):
+                 link: str | Path | None = None, seed: int = 0, initial_angle_deg: float = 0.0,
+                 time_scale: float = 1.0):
+        if not time_scale > 0:
+            raise ValueError(f"time_scale must be positive, not {time_scale}")
+        self.time_scale = float(time_scale)
+        self._epoch = time.monotonic()
         self.settings = dict(TURNTABLE_SETTINGS if settings is None else settings)
         self.faults = faults or FirmwareFaults()
         self.boot_delay_s, self.reset_on_open = boot_delay_s, reset_on_open
@@ -134,7 +142,11 @@ class GrblSimulator:
         self.port = ""
         self._offline_until: float | None = None
         self.log: list[str] = []      # lines received, for tests and `sim serve`
-        self._last_advance = time.monotonic()
+        self._last_advance = self._clock()
+
+    def _clock(self) -> float:
+        """Firmware time (s): the wall clock since construction, times ``time_scale``."""
+        return (time.monotonic() - self._epoch) * self.time_scale
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> "GrblSimulator":
@@ -188,7 +200,7 @@ class GrblSimulator:
         with self._lock:
             self._abort_motion()
             self._close_pty()
-            self._offline_until = time.monotonic() + for_s
+            self._offline_until = self._clock() + for_s
 
     def trigger_alarm(self, code: int = 1) -> None:
         """A hard limit (ALARM:1) or another alarm: motion stops at once, the state locks. As in
@@ -212,19 +224,19 @@ class GrblSimulator:
     def table_angle_deg(self) -> float:
         """The physical table angle (degrees): what the platter really shows the camera."""
         with self._lock:
-            self._advance(time.monotonic())
+            self._advance(self._clock())
             return self._physical
 
     @property
     def state_name(self) -> str:
         with self._lock:
-            self._advance(time.monotonic())
+            self._advance(self._clock())
             return self._status_state()
 
     # --- the loop -----------------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
-            now = time.monotonic()
+            now = self._clock()
             with self._lock:
                 if self._master < 0:
                     if self._offline_until is not None and now >= self._offline_until:
@@ -265,7 +277,7 @@ class GrblSimulator:
         self._state = _State(alarm=0 if self.settings[22] else None)
         self._rx.clear()
         self._out.clear()
-        self._boot_at = time.monotonic() + self.boot_delay_s
+        self._boot_at = self._clock() + self.boot_delay_s
 
     def _send_banner(self) -> None:
         self._send("")
@@ -341,7 +353,7 @@ class GrblSimulator:
         return abs(self._state.speed) * 60.0
 
     def _abort_motion(self) -> None:
-        self._advance(time.monotonic())
+        self._advance(self._clock())
         s = self._state
         s.moves.clear()
         s.hold = s.homing = False
@@ -531,7 +543,7 @@ class GrblSimulator:
 
     def _status_report(self) -> str:
         s = self._state
-        now = time.monotonic()
+        now = self._clock()
         self._advance(now)
         s.reports += 1
         pos = s.mpos if int(self.settings[10]) & 1 else s.mpos - s.wco
@@ -547,7 +559,7 @@ class GrblSimulator:
         return "<" + "|".join(fields) + ">"
 
     def _send(self, text: str, now: float | None = None) -> None:
-        when = (time.monotonic() if now is None else now) + self.faults.reply_delay_s
+        when = (self._clock() if now is None else now) + self.faults.reply_delay_s
         self._out.append((when, (text + "\r\n").encode("ascii")))
 
     def _flush_output(self, now: float) -> None:

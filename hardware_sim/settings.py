@@ -11,6 +11,7 @@ import typing
 from dataclasses import dataclass, field
 
 from .depth_camera import CameraFaults, DepthPhysics
+from .faults import FaultEvent, faults_from_tables
 from .firmware import FirmwareFaults
 from .world import WorldSettings
 
@@ -37,7 +38,11 @@ class FirmwareSettings:
 
 @dataclass(frozen=True)
 class SimSettings:
-    """Everything the simulated bench takes: part, geometry, camera physics, faults, seed."""
+    """Everything the simulated bench takes: part, geometry, camera physics, faults, seed.
+
+    time_scale: the bench's clocks (firmware motion and delays, the camera's frame rate, the
+    fault schedule) run this many times faster than the wall clock, for soaks; faults: the
+    ``[[sim.faults]]`` schedule (:mod:`hardware_sim.faults`)."""
 
     part: str = "countersunk_block"
     seed: int = 0
@@ -46,6 +51,8 @@ class SimSettings:
     camera_faults: CameraFaults = field(default_factory=CameraFaults)
     firmware: FirmwareSettings = field(default_factory=FirmwareSettings)
     firmware_faults: FirmwareFaults = field(default_factory=FirmwareFaults)
+    time_scale: float = 1.0
+    faults: tuple[FaultEvent, ...] = ()
 
 
 def dataclass_from_table(cls, values: dict, where: str):
@@ -71,4 +78,11 @@ def sim_settings_from_dict(values: dict) -> SimSettings:
     """The ``[sim]`` table of a station config as :class:`SimSettings`."""
     settings = dataclass_from_table(SimSettings, values, "sim")
     grbl = {int(k): float(v) for k, v in settings.firmware.grbl.items()}
-    return dataclasses.replace(settings, firmware=dataclasses.replace(settings.firmware, grbl=grbl))
+    if not (isinstance(settings.time_scale, (int, float)) and settings.time_scale > 0):
+        raise SettingsError(f"[sim] time_scale must be a positive number, not {settings.time_scale!r}")
+    try:
+        faults = faults_from_tables(settings.faults)
+    except ValueError as exc:
+        raise SettingsError(str(exc)) from exc
+    return dataclasses.replace(settings, firmware=dataclasses.replace(settings.firmware, grbl=grbl),
+                               time_scale=float(settings.time_scale), faults=faults)

@@ -85,16 +85,16 @@ def test_silent_board_times_out_saying_what_was_awaited(capsys):
     assert code != 0 and "no GRBL banner" in err
 
 
-def test_port_vanishing_mid_move_is_recovered(tmp_path, capsys):
+def test_port_vanishing_mid_move_without_a_home_switch_stops_rather_than_guess(tmp_path, capsys):
     link = tmp_path / "ttyTABLE"
     with GrblSimulator(boot_delay_s=0.05, link=link) as sim:
         threading.Timer(1.5, sim.disconnect, kwargs={"for_s": 0.5}).start()   # mid-move
         code, out, err = _run(capsys, "table", "--port", str(link), "move", "90")
         physical = sim.table_angle_deg
-    assert code == 0, err
-    assert "at 90.000°" in out
-    # without a home switch, where the move stopped is estimated from the motion profile
-    assert physical == pytest.approx(90.0, abs=0.5)
+    # the board rebooted mid-move and nothing tells where the table stopped: one line, the fix
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "during a move" in err and "no home switch" in err and "table zero" in err
+    assert 0.0 < physical < 90.0
 
 
 def test_with_a_home_switch_a_lost_port_is_recovered_exactly(tmp_path):

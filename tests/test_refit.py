@@ -24,7 +24,7 @@ def _digest(directory):
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory):
     """Two sessions of a short sim scan (the second a copy under another name) and a third
-    whose manifest is damaged."""
+    whose manifest (and its copy) is damaged."""
     tmp = tmp_path_factory.mktemp("archive")
     config = station_config(tmp, views=8, max_views=8)
     run = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
@@ -34,7 +34,8 @@ def archive(tmp_path_factory):
     assert run.returncode == 0, run.stderr[-3000:]
     shutil.copytree(tmp / "scan-a", tmp / "scan-b")
     shutil.copytree(tmp / "scan-a", tmp / "scan-c")
-    (tmp / "scan-c" / "manifest.json").write_text("{ not json")
+    for name in ("manifest.json", "manifest.copy.json"):     # both copies: not resumable
+        (tmp / "scan-c" / name).write_text("{ not json")
     return tmp
 
 

@@ -46,8 +46,12 @@ def test_damaged_files_are_named(tmp_path):
     assert session.views_done() == [0]                 # the damaged view is to be captured again
     with pytest.raises(SessionError, match="0001.npz is damaged"):
         session.load_view(1)
+    # a damaged manifest: the session goes on from its copy; both damaged, it is named
     (tmp_path / "s" / "manifest.json").write_text("{not json")
-    with pytest.raises(SessionError, match="manifest.json is damaged"):
+    assert ScanSession.open(tmp_path / "s").manifest["plan"]["angles_deg"] == [0.0, 10.0]
+    (tmp_path / "s" / "manifest.copy.json").write_bytes(b"")
+    with pytest.raises(SessionError, match="manifest.json is damaged .*copy manifest.copy.json "
+                                           "is damaged too"):
         ScanSession.open(tmp_path / "s")
     with pytest.raises(SessionError, match="not a scan session"):
         ScanSession.open(tmp_path)
