@@ -23,6 +23,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from .clouds import back_project, clean_points, plane_fit, to_o3d
+from .data_files import read_json
 from .errors import StationError
 from .durable import atomic_write
 from .session import ViewRecord
@@ -62,7 +63,7 @@ class TurntableCalibration:
 def load_calibration(path: str | Path) -> TurntableCalibration:
     path = Path(path)
     try:
-        return TurntableCalibration(**json.loads(path.read_text()))
+        return TurntableCalibration(**read_json(path, StationError))
     except FileNotFoundError:
         raise StationError(f"no turntable calibration at {path}: run 'scan2model calibrate' first")
     except (json.JSONDecodeError, TypeError) as exc:

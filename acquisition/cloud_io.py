@@ -11,7 +11,6 @@ millimetres is refused with a message naming ``--units m``.
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +18,8 @@ import numpy as np
 
 from fitting import CONSTRAINT_TYPES, PRIMITIVES, FitError
 from fitting.constraints import ANGLE_VALUED
+
+from .data_files import read_toml
 
 __all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile",
            "write_cloud_ply", "write_labels", "CLOUD_FORMATS"]
@@ -231,12 +232,9 @@ def read_constraint_file(path: str | Path) -> ConstraintFile:
     """Parse and check a constraint TOML: ``[surfaces]`` (id = "plane" | "cylinder" | ...) and
     ``[[constraint]]`` tables (``type``, ``surfaces``, ``value`` in mm or ``value_deg``)."""
     try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
+        doc = read_toml(path, FitError)
     except FileNotFoundError:
         raise FitError(f"constraint file {path} does not exist")
-    except tomllib.TOMLDecodeError as exc:
-        raise FitError(f"{path}: not valid TOML ({exc})")
     unknown = set(doc) - {"surfaces", "constraint"}
     if unknown:
         raise FitError(f"{path}: unknown section(s) {', '.join(sorted(unknown))}; "

@@ -12,6 +12,7 @@ from hardware_sim.settings import (SettingsError, SimSettings, dataclass_from_ta
                                    sim_settings_from_dict)
 
 from .camera import CaptureSettings, StereoSettings
+from .data_files import read_toml
 from .errors import ConfigError
 
 __all__ = ["StationConfig", "TurntableConfig", "CameraConfig", "ScanConfig",
@@ -129,11 +130,7 @@ def load_config(path: str | Path | None = None) -> StationConfig:
     path = Path(path) if path else DEFAULT_CONFIG
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist (the default is {DEFAULT_CONFIG})")
-    try:
-        with open(path, "rb") as fh:
-            table = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    table = read_toml(path, ConfigError)
     sim = table.pop("sim", {})
     try:
         config = dataclass_from_table(StationConfig, table, "config")

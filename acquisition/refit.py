@@ -30,8 +30,9 @@ import numpy as np
 
 from .calibration import TurntableCalibration, load_calibration
 from .config import load_config
+from .data_files import read_json
 from .durable import atomic_write
-from .errors import StationError
+from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
@@ -96,7 +97,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
                     raise StationError(f"{directory}: no {name}; refit it with "
                                        "--registration redo")
             merged, _ = read_merged(directory / "merged.ply")
-            record = json.loads((directory / "registration.json").read_text())
+            record = read_json(directory / "registration.json", SessionError)
         else:
             records, clean = loaded_views(session)
             if str(session.manifest.get("calibration_source", "")).startswith("self") \
@@ -118,7 +119,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
                    "config": config.source, "views": len(record["views"])}
         after = deliver(partial, merged, keep, result, summary, record)
         before_path = directory / "model.json"
-        before = json.loads(before_path.read_text()) if before_path.is_file() else None
+        before = read_json(before_path, SessionError) if before_path.is_file() else None
         row.update(compare_models(before, after), status="done")
         row["seconds"] = time.perf_counter() - start
         atomic_write(partial / ROW_FILE, json.dumps(row, indent=2).encode())
@@ -153,7 +154,7 @@ def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = No
     for session in sessions:
         done = out / session.name / ROW_FILE
         if done.is_file():
-            rows[session.name] = {**json.loads(done.read_text()), "status": "done before"}
+            rows[session.name] = {**read_json(done, SessionError), "status": "done before"}
         else:
             todo.append(session)
     args = (str(out), config_path, registration)

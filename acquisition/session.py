@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import View
+from .data_files import read_json
 from .durable import atomic_write
 from .errors import SessionError
 
@@ -40,7 +41,6 @@ log = logging.getLogger("scan2model.session")
 
 FORMAT = 1
 BACKUP = "manifest.copy.json"
-MAX_JSON_BYTES = 256 * 2 ** 20
 SOFTWARE_VERSION = "0.1.0"
 _VIEW_KEYS = {"depth_mm", "valid_count", "intrinsics", "commanded_deg", "reported_deg",
               "sequences", "timestamps_s", "rejected_frames", "captured_at"}
@@ -49,25 +49,12 @@ _VIEW_KEYS = {"depth_mm", "valid_count", "intrinsics", "commanded_deg", "reporte
 def _read_manifest(path: Path) -> dict:
     if not path.is_file():
         raise SessionError(f"{path} is missing")
-    try:
-        manifest = json.loads(read_limited(path, MAX_JSON_BYTES))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SessionError(f"{path} is damaged ({exc})") from exc
+    manifest = read_json(path, SessionError)
     missing = {"format", "plan", "config", "status"} - set(manifest)
     if missing or manifest.get("format") != FORMAT:
         raise SessionError(f"{path}: not a format-{FORMAT} manifest "
                            f"(missing {', '.join(sorted(missing)) or 'nothing'})")
     return manifest
-
-
-def read_limited(path: Path, limit: int) -> str:
-    """A text file's content, refused (:class:`SessionError`) when over ``limit`` bytes: a
-    session's JSON files are data from disk, never trusted to be of a sane size."""
-    size = path.stat().st_size
-    if size > limit:
-        raise SessionError(f"{path} is {size / 1e6:.1f} MB, over the {limit / 1e6:.0f} MB a "
-                           "session file may hold: not a file this program wrote")
-    return path.read_text()
 
 
 @dataclass
@@ -162,10 +149,7 @@ class ScanSession:
         target = self.path / name
         if not target.is_file():
             return None
-        try:
-            return json.loads(read_limited(target, MAX_JSON_BYTES))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise SessionError(f"{target} is damaged ({exc})") from exc
+        return read_json(target, SessionError)
 
     # --- views --------------------------------------------------------------------------------
     def view_path(self, index: int) -> Path:

@@ -29,6 +29,7 @@ from .exports import chart_for, write_stl, write_step
 from .registration import write_merged_ply
 from .report import write_report
 from .sensor_profile import read_sensor_profile
+from .data_files import read_json
 from .durable import atomic_write
 from .session import ScanSession
 
@@ -214,10 +215,10 @@ def rewrite_report(directory: str | Path) -> Path:
         if not (directory / name).is_file():
             raise SessionError(f"{directory}: no {name}; run or resume the scan first "
                                f"(scan2model scan --resume {directory})")
-    model = json.loads((directory / "model.json").read_text())
+    model = read_json(directory / "model.json", SessionError)
     merged, labels = read_merged(directory / "merged.ply")
     points, views = merged.points, merged.view_index
-    registration = json.loads((directory / "registration.json").read_text()) \
+    registration = read_json(directory / "registration.json", SessionError) \
         if (directory / "registration.json").is_file() else {"views": []}
     angles = {v["view"]: v["table_angle_deg"] for v in registration["views"]}
     session = ScanSession.open(directory)
