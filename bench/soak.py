@@ -23,6 +23,7 @@ finished after the resumes), lost / doubled / corrupt views, crashes.
 
     python bench/soak.py [--schedules 1000] [--workers 2] [--views 8] [--time-scale 20]
                          [--seed 0] [--model] [--out DIR]
+    python bench/soak.py --summarise DIR      # the table of a soak still running
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -313,9 +315,17 @@ def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 2
     # the capture's bench seconds: the first run's wall time less ~3 s of start-up, scaled
     capture_s = max(first_s - 3.0, 1.0) * time_scale
     reference = reference_model(base, views, time_scale)[0] if model else None
+    lock = threading.Lock()
+
+    def one(i: int) -> dict:
+        row = run_schedule(i, seed, views, time_scale, capture_s, first_s, model, base)
+        with lock:            # each schedule recorded as it ends: a long soak can be read early
+            with open(base / "schedules.jsonl", "a") as fh:
+                fh.write(json.dumps({k: v for k, v in row.items() if k != "model"}) + "\n")
+        return row
+
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        rows = list(pool.map(lambda i: run_schedule(i, seed, views, time_scale, capture_s,
-                                                    first_s, model, base), range(schedules)))
+        rows = list(pool.map(one, range(schedules)))
     table = summarise(rows, reference)
     (base / "soak.json").write_text(json.dumps({"table": table, "schedules": rows}, indent=1))
     return table, rows
@@ -331,7 +341,14 @@ def main() -> None:
     parser.add_argument("--model", action="store_true",
                         help="model each session too and compare with an unfaulted scan")
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--summarise", type=Path, metavar="DIR",
+                        help="print the table of a soak's schedules so far (DIR/schedules.jsonl)")
     args = parser.parse_args()
+    if args.summarise:
+        rows = [json.loads(line) for line in (args.summarise / "schedules.jsonl").open()]
+        print_table(summarise(rows, None))
+        print(f"{len(rows)} schedules so far")
+        return
     start = time.monotonic()
     table, rows = soak(args.schedules, args.workers, args.views, args.time_scale, args.seed,
                        args.model, args.out)
