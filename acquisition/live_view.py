@@ -13,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import ConfigError
-from .exports import chart_for, surface_mesh
 
 __all__ = ["LiveView", "open_live_view"]
 
@@ -72,6 +71,8 @@ class LiveView:
             members = points[labels == k]
             if len(members) < 3:
                 continue
+            from .exports import chart_for, surface_mesh
+
             vertices, faces = surface_mesh(chart_for(surface["id"], surface, members), members)
             self.stream.log(f"part/surfaces/{surface['id']}",
                             rr.Mesh3D(vertex_positions=vertices, triangle_indices=faces,

@@ -25,9 +25,7 @@ from fitting.segmentation import SegmentationSettings
 
 from .clouds import rz
 from .config import StationConfig, load_config
-from .exports import chart_for, write_stl, write_step
 from .registration import write_merged_ply
-from .report import write_report
 from .sensor_profile import read_sensor_profile
 from .data_files import read_json
 from .durable import atomic_write
@@ -162,6 +160,9 @@ def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstru
     """Write model.json, merged.ply (with labels), model.stl, model.step and report.html into
     ``directory`` (a session's, or a refit's output); ``registration``: registration.json's
     structure (the views' table angles, for the report)."""
+    from .exports import chart_for, write_stl, write_step    # trimesh, OCP: only to deliver
+    from .report import write_report                          # matplotlib: only to deliver
+
     directory = Path(directory)
     start = time.perf_counter()
     model = result.to_dict()
@@ -209,6 +210,7 @@ def read_merged(path: Path) -> tuple[Merged, np.ndarray | None]:
 def rewrite_report(directory: str | Path) -> Path:
     """``scan2model report DIR``: report.html again from a session's model.json and merged.ply."""
     from .errors import SessionError
+    from .report import write_report
 
     directory = Path(directory)
     for name in ("model.json", "merged.ply"):
