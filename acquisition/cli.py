@@ -208,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
     except (FitError, ValueError, StationError) as exc:
         print(f"scan2model {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"scan2model {args.command}: stopped by the user (Ctrl-C); what was captured is "
+              "kept (a scan continues with --resume DIR)", file=sys.stderr)
+        return 130
     except OSError as exc:          # a file a library read or wrote itself
         print(f"scan2model {args.command}: error: {exc.filename or 'a file'}: "
               f"{exc.strerror or exc}; check the disk and the path", file=sys.stderr)

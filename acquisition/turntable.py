@@ -33,6 +33,8 @@ KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno"
                 (0x1A86, 0x7523): "CH340 USB-serial (Uno/Nano clone)",
                 (0x0403, 0x6001): "FTDI USB-serial", (0x10C4, 0xEA60): "CP210x USB-serial"}
 POLL_PERIOD_S = 0.2            # ? at 5 Hz at most
+_SILENT = ("; the controller stopped answering (a loose cable, electrical noise on the line, a "
+           "board that hung): check it, then resume the scan")
 log = logging.getLogger("scan2model.turntable")
 _STATUS = re.compile(r"<([^|>]+)\|([^>]*)>")
 
@@ -105,7 +107,8 @@ class GrblTurntable:
     reconnect_s : how long to keep trying to reopen a lost port.
     tolerance_deg : how close to the target "arrived" is.
     locate : where to look for the board when its port does not come back under the same name
-        (e.g. :func:`find_grbl_port`, by USB id); None: the same path only.
+        (e.g. :func:`find_grbl_port`, by USB id; an empty name or PortNotFound: not there yet),
+        asked before the old path is tried again; None: the same path only.
     """
 
     port: str
@@ -274,7 +277,7 @@ class GrblTurntable:
                 self._parse_status(reply)     # a late answer to an earlier '?'
                 continue
             lines.append(reply)
-        raise TurntableTimeout(f"no 'ok' to {line!r} within {limit:.1f} s")
+        raise TurntableTimeout(f"no 'ok' to {line!r} within {limit:.1f} s{_SILENT}")
 
     def _status_now(self) -> TableStatus:
         """Send ``?`` and parse its report (skipping unrelated lines)."""
@@ -290,7 +293,8 @@ class GrblTurntable:
                         return status
                 elif line and line.startswith("ALARM:"):
                     raise TurntableAlarm(_code(line))
-        raise TurntableTimeout(f"no status report from {self.port} within {self.reply_timeout_s:.1f} s")
+        raise TurntableTimeout(f"no status report from {self.port} within "
+                               f"{self.reply_timeout_s:.1f} s{_SILENT}")
 
     def _parse_status(self, line: str) -> TableStatus | None:
         parsed = parse_status(line, self._wco)
@@ -425,12 +429,18 @@ class GrblTurntable:
     # --- recovery -----------------------------------------------------------------------------
     def _retrying(self, operation):
         """Run ``operation``; if the port is lost or the board rebooted, restore the position
-        (:meth:`reconnect`) and retry once."""
+        (:meth:`reconnect`) and retry once; if a reply did not come (a garbled or lost ``ok``),
+        ask again once (every operation here is idempotent: absolute moves, reads, ``G92``)."""
         try:
             return operation()
         except (PortLost, TurntableReset) as exc:
             log.warning("turntable: %s; recovering", exc)
             self.reconnect(reopen=isinstance(exc, PortLost))
+            return operation()
+        except TurntableTimeout as exc:
+            log.warning("turntable: %s; asking again", exc)
+            while self._readline() is not None:    # what is left of a garbled reply
+                pass
             return operation()
 
     def reconnect(self, reopen: bool = True) -> None:
@@ -469,10 +479,17 @@ class GrblTurntable:
                  "homed" if self.settings.get(22) else f"at its last target {target:.3f}°")
 
     def _reopen(self) -> None:
+        """Open the port again: where :attr:`locate` finds the board (asked first: the old
+        name may be another device's by now), else at the same path."""
         self.close()
         deadline = time.monotonic() + self.reconnect_s
         while True:
             try:
+                if self.locate is not None:
+                    found = self.locate()
+                    if not found:
+                        raise PortNotFound(f"the board that was on {self.port} is not back yet")
+                    self.port = found
                 self.open()
                 return
             except (PortNotFound, PortBusy, PortLost, TurntableTimeout) as exc:
@@ -480,11 +497,6 @@ class GrblTurntable:
                     raise PortLost(f"turntable port {self.port} went away and did not come back "
                                    f"within {self.reconnect_s:.0f} s; check the USB cable and "
                                    f"power ({describe_ports()})") from exc
-                if self.locate is not None and isinstance(exc, PortNotFound):
-                    try:
-                        self.port = self.locate()
-                    except PortNotFound:
-                        pass
                 time.sleep(0.25)
 
 

@@ -139,7 +139,7 @@ class GrblSimulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._master = self._slave = -1
-        self.port = ""
+        self.port = self._last_port = ""
         self._offline_until: float | None = None
         self.log: list[str] = []      # lines received, for tests and `sim serve`
         self._last_advance = self._clock()
@@ -161,8 +161,6 @@ class GrblSimulator:
         if self._thread:
             self._thread.join(timeout=2)
         self._close_pty()
-        if self.link and self.link.is_symlink():
-            self.link.unlink()
 
     def __enter__(self) -> "GrblSimulator":
         return self.start()
@@ -170,8 +168,15 @@ class GrblSimulator:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def _open_pty(self) -> None:
+    def _open_pty(self, avoid: str = "") -> None:
+        """A new pty; not named ``avoid`` (the name the port had before it went away: a
+        replugged adapter comes back as the next ttyACMn while the old name is still held)."""
         self._master, self._slave = os.openpty()
+        if os.ttyname(self._slave) == avoid:
+            held = self._master, self._slave
+            self._master, self._slave = os.openpty()
+            for fd in held:
+                os.close(fd)
         tty.setraw(self._slave)       # no echo, no line editing: bytes as on a USB-serial bridge
         attrs = termios.tcgetattr(self._slave)
         attrs[3] &= ~termios.ECHO
@@ -188,14 +193,20 @@ class GrblSimulator:
             tmp.replace(self.link)
 
     def _close_pty(self) -> None:
+        """The port goes away: no path while it is gone (a pty number is soon another
+        process's), and the stable link removed, as udev removes a by-id link on unplug."""
         if self._master >= 0:
             os.close(self._master)
             self._master = -1
+        self.port, self._last_port = "", self.port or self._last_port
+        if self.link and self.link.is_symlink():
+            self.link.unlink()
 
     # --- fault knobs --------------------------------------------------------------------------
     def disconnect(self, for_s: float) -> None:
-        """The USB cable is pulled: the port vanishes; after ``for_s`` a new one appears (a new
-        pty path, like a replugged board that comes back under another name; ``link`` follows)
+        """The USB cable is pulled: the port vanishes (:attr:`port` is empty, ``link`` removed);
+        after ``for_s`` a new one appears (a new pty path, like a replugged board that comes back
+        under another name; ``link`` follows)
         and the board has rebooted (MPos lost, the table where it physically stopped)."""
         with self._lock:
             self._abort_motion()
@@ -241,7 +252,7 @@ class GrblSimulator:
                 if self._master < 0:
                     if self._offline_until is not None and now >= self._offline_until:
                         self._offline_until = None
-                        self._open_pty()
+                        self._open_pty(avoid=self._last_port)
                     else:
                         time.sleep(TICK_S * 5)
                         continue

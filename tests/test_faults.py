@@ -25,11 +25,12 @@ HOMING = {**TURNTABLE_SETTINGS, 22: 1.0, 25: 1800.0}
 
 
 def test_a_board_reset_mid_move_is_noticed_and_the_table_homed_back_to_its_angle():
-    with GrblSimulator(settings=HOMING, boot_delay_s=0.05, initial_angle_deg=200.0) as sim:
+    with GrblSimulator(settings=HOMING, boot_delay_s=0.5, initial_angle_deg=200.0,
+                       time_scale=10.0) as sim:          # homing turns one way: time-scaled
         table = GrblTurntable(sim.port, home_on_open=True).open()
         table.move_to(20.0)
         table.zero()                                      # work zero at physical 20°
-        threading.Timer(0.5, sim.power_cycle).start()     # the port stays; GRBL reboots
+        threading.Timer(0.1, sim.power_cycle).start()     # the port stays; GRBL reboots
         status = table.move_to(90.0)
         table.close()
     assert table.reconnects == 1
@@ -52,11 +53,12 @@ def test_a_board_reset_without_a_home_switch():
 
 
 def test_a_port_back_under_another_name_is_found_again():
-    with GrblSimulator(settings=HOMING, boot_delay_s=0.05) as sim:
+    # homing after the reboot turns the table one way to its switch: a time-scaled firmware
+    with GrblSimulator(settings=HOMING, boot_delay_s=0.5, time_scale=10.0) as sim:
         old = sim.port
         table = GrblTurntable(old, home_on_open=True, locate=lambda: sim.port).open()
         table.move_to(10.0)
-        threading.Timer(0.3, sim.disconnect, kwargs={"for_s": 0.5}).start()
+        threading.Timer(0.05, sim.disconnect, kwargs={"for_s": 5.0}).start()
         status = table.move_to(100.0)
         table.close()
         assert table.port == sim.port != old
