@@ -24,6 +24,7 @@ finished after the resumes), lost / doubled / corrupt views, crashes.
     python bench/soak.py [--schedules 1000] [--workers 2] [--views 8] [--time-scale 20]
                          [--seed 0] [--model] [--out DIR]
     python bench/soak.py --summarise DIR      # the table of a soak still running
+    (the same --out again goes on with the schedules not yet in DIR/schedules.jsonl)
 """
 
 from __future__ import annotations
@@ -131,6 +132,7 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
     rng = random.Random(seed * 1_000_003 + index)
     events = draw_schedule(rng, capture_s)
     directory = base / f"schedule{index:05d}"
+    shutil.rmtree(directory, ignore_errors=True)     # a schedule cut short by a stopped soak
     directory.mkdir(parents=True)
     session = directory / "scan"
     env = {**os.environ, "DEPTHAI_LEVEL": "error", "PYTHONPATH": str(REPO)}
@@ -240,6 +242,7 @@ def _check(session: Path, views: int, model: bool, finished: bool) -> dict:
 def reference_model(base: Path, views: int, time_scale: float) -> tuple[dict, float]:
     """An unfaulted scan (modelled) and its wall time."""
     directory = base / "reference"
+    shutil.rmtree(directory, ignore_errors=True)
     directory.mkdir(parents=True)
     config = _config(directory, views, time_scale, [])
     start = time.monotonic()
@@ -253,6 +256,7 @@ def reference_model(base: Path, views: int, time_scale: float) -> tuple[dict, fl
 def first_run_seconds(base: Path, views: int, time_scale: float) -> float:
     """Wall time of an unfaulted capture-only scan (the moments the host's faults are drawn in)."""
     directory = base / "timing"
+    shutil.rmtree(directory, ignore_errors=True)
     directory.mkdir(parents=True)
     config = _config(directory, views, time_scale, [])
     start = time.monotonic()
@@ -308,9 +312,13 @@ def print_table(table: list[dict]) -> None:
 
 def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 20.0,
          seed: int = 0, model: bool = False, out: Path | None = None) -> tuple[list[dict], list[dict]]:
-    """Run the soak; returns (table rows, schedule rows)."""
+    """Run the soak; returns (table rows, schedule rows). In an ``out`` that holds schedules
+    of an earlier soak (``schedules.jsonl``), those are kept and the rest run: a long soak
+    stopped part way goes on."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="soak-"))
     base.mkdir(parents=True, exist_ok=True)
+    record = base / "schedules.jsonl"
+    done = {r["schedule"]: r for r in map(json.loads, record.open())} if record.is_file() else {}
     first_s = first_run_seconds(base, views, time_scale)
     # the capture's bench seconds: the first run's wall time less ~3 s of start-up, scaled
     capture_s = max(first_s - 3.0, 1.0) * time_scale
@@ -320,12 +328,13 @@ def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 2
     def one(i: int) -> dict:
         row = run_schedule(i, seed, views, time_scale, capture_s, first_s, model, base)
         with lock:            # each schedule recorded as it ends: a long soak can be read early
-            with open(base / "schedules.jsonl", "a") as fh:
+            with open(record, "a") as fh:
                 fh.write(json.dumps({k: v for k, v in row.items() if k != "model"}) + "\n")
         return row
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        rows = list(pool.map(one, range(schedules)))
+        rows = list(pool.map(one, [i for i in range(schedules) if i not in done]))
+    rows = sorted([*done.values(), *rows], key=lambda r: r["schedule"])[:schedules]
     table = summarise(rows, reference)
     (base / "soak.json").write_text(json.dumps({"table": table, "schedules": rows}, indent=1))
     return table, rows
