@@ -82,9 +82,9 @@ def draw_schedule(rng: random.Random, capture_s: float) -> list[dict]:
     return events
 
 
-def _scan(args: list[str], env: dict) -> subprocess.Popen:
+def _scan(args: list[str]) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "acquisition.cli", "scan", *args], cwd=REPO,
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
 def _outcome(proc: subprocess.Popen, killed: bool) -> dict:
@@ -135,14 +135,13 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
     shutil.rmtree(directory, ignore_errors=True)     # a schedule cut short by a stopped soak
     directory.mkdir(parents=True)
     session = directory / "scan"
-    env = {**os.environ, "DEPTHAI_LEVEL": "error", "PYTHONPATH": str(REPO)}
     mode = [] if model else ["--capture-only"]
     host = {e["kind"]: e for e in events if e["kind"] in HOST_KINDS}
     row = {"schedule": index, "kinds": sorted({e["kind"] for e in events}), "events": events,
            "runs": [], "damaged": None, "lost": [], "doubled": []}
     config = _config(directory, views, time_scale, [e for e in events if e["kind"] in FAULT_KINDS])
     start = time.monotonic()
-    proc = _scan(["--config", str(config), "--out", str(session), "--part", PART, *mode], env)
+    proc = _scan(["--config", str(config), "--out", str(session), "--part", PART, *mode])
     second = None
     # the host's faults at their moments of the first run: a second process, a SIGKILL
     for kind in sorted(("second_process", "kill"), key=lambda k: host.get(k, {}).get("at_fraction", 0)):
@@ -155,7 +154,7 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
             if kind == "kill":
                 proc.send_signal(signal.SIGKILL)
             elif (session / "manifest.json").is_file():
-                second = _scan(["--resume", str(session), *mode], env)
+                second = _scan(["--resume", str(session), *mode])
     row["runs"].append(_outcome(proc, "kill" in host))
     if second is not None:
         refused = _outcome(second, False)
@@ -181,7 +180,7 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
         else:        # killed before the session was made: nothing to resume, start again
             shutil.rmtree(session, ignore_errors=True)
             args = ["--config", str(config), "--out", str(session), "--part", PART, *mode]
-        out = _outcome(_scan(args, env), False)
+        out = _outcome(_scan(args), False)
         row["runs"].append(out)
         now = _views(session)
         for i, digest in seen.items():
@@ -239,33 +238,23 @@ def _check(session: Path, views: int, model: bool, finished: bool) -> dict:
     return out
 
 
-def reference_model(base: Path, views: int, time_scale: float) -> tuple[dict, float]:
-    """An unfaulted scan (modelled) and its wall time."""
-    directory = base / "reference"
+def unfaulted_scan(base: Path, name: str, views: int, time_scale: float,
+                   mode: list[str]) -> tuple[Path, float]:
+    """A scan with no fault (``mode``: ``["--capture-only"]`` or ``[]``): its session and wall
+    time (the capture's length draws the faults' moments; the modelled one is the reference)."""
+    directory = base / name
     shutil.rmtree(directory, ignore_errors=True)
     directory.mkdir(parents=True)
     config = _config(directory, views, time_scale, [])
     start = time.monotonic()
     subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
-                    "--out", str(directory / "scan"), "--part", PART], cwd=REPO, check=True,
-                   env={**os.environ, "DEPTHAI_LEVEL": "error", "PYTHONPATH": str(REPO)},
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return json.loads((directory / "scan" / "model.json").read_text()), time.monotonic() - start
+                    "--out", str(directory / "scan"), "--part", PART, *mode], cwd=REPO,
+                   check=True, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return directory / "scan", time.monotonic() - start
 
 
-def first_run_seconds(base: Path, views: int, time_scale: float) -> float:
-    """Wall time of an unfaulted capture-only scan (the moments the host's faults are drawn in)."""
-    directory = base / "timing"
-    shutil.rmtree(directory, ignore_errors=True)
-    directory.mkdir(parents=True)
-    config = _config(directory, views, time_scale, [])
-    start = time.monotonic()
-    subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
-                    "--out", str(directory / "scan"), "--part", PART, "--capture-only"],
-                   cwd=REPO, check=True,
-                   env={**os.environ, "DEPTHAI_LEVEL": "error", "PYTHONPATH": str(REPO)},
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.monotonic() - start
+def _env() -> dict:
+    return {**os.environ, "DEPTHAI_LEVEL": "error", "PYTHONPATH": str(REPO)}
 
 
 def summarise(rows: list[dict], reference: dict | None) -> list[dict]:
@@ -319,10 +308,13 @@ def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 2
     base.mkdir(parents=True, exist_ok=True)
     record = base / "schedules.jsonl"
     done = {r["schedule"]: r for r in map(json.loads, record.open())} if record.is_file() else {}
-    first_s = first_run_seconds(base, views, time_scale)
+    first_s = unfaulted_scan(base, "timing", views, time_scale, ["--capture-only"])[1]
     # the capture's bench seconds: the first run's wall time less ~3 s of start-up, scaled
     capture_s = max(first_s - 3.0, 1.0) * time_scale
-    reference = reference_model(base, views, time_scale)[0] if model else None
+    reference = None
+    if model:
+        session = unfaulted_scan(base, "reference", views, time_scale, [])[0]
+        reference = json.loads((session / "model.json").read_text())
     lock = threading.Lock()
 
     def one(i: int) -> dict:
