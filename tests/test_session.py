@@ -86,6 +86,13 @@ def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path)
     killed_at = sorted(int(p.stem) for p in (out / "views").glob("[0-9]*.npz"))
     assert 8 <= len(killed_at) < 24
     stamps = {i: os.stat(out / "views" / f"{i:04d}.npz").st_mtime_ns for i in killed_at}
+    # the capture finished first (--capture-only), the model made by a second resume
+    result = subprocess.run(_scan_cmd("--resume", str(out), "--capture-only"), cwd=REPO, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    session = ScanSession.open(out)
+    assert session.manifest["status"] == "captured" and not (out / "model.json").exists()
+    assert session.views_done() == list(range(24))
     result = subprocess.run(_scan_cmd("--resume", str(out)), cwd=REPO, env=env, capture_output=True,
                             text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -95,7 +102,8 @@ def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path)
     assert all(os.stat(out / "views" / f"{i:04d}.npz").st_mtime_ns == stamps[i] for i in killed_at)
     commanded = [session.load_view(i).commanded_deg for i in range(24)]
     assert commanded == [15.0 * i for i in range(24)]
-    assert session.manifest["status"] == "complete" and len(session.manifest["runs"]) == 2
+    assert session.manifest["status"] == "complete" and len(session.manifest["runs"]) == 3
+    assert session.manifest["runs"][0]["exit_status"] == "died"
     truth = json.loads((out / "sim_truth.json").read_text())
     assert [v["view"] for v in truth["views"]] == list(range(24))
     assert (out / "merged.ply").is_file() and (out / "registration.json").is_file()

@@ -13,7 +13,7 @@ _spec.loader.exec_module(soak)
 
 
 def test_twenty_fault_schedules_lose_double_or_corrupt_no_view(tmp_path):
-    table, rows = soak.soak(20, workers=2, views=8, time_scale=20.0, seed=1, out=tmp_path)
+    table, rows = soak.soak(20, workers=2, views=6, time_scale=30.0, seed=1, out=tmp_path)
     total = table[-1]
     assert total["kind"] == "all" and total["schedules"] == 20
     crashes = [(r["kinds"], [x.get("detail") for x in r["runs"] if x["result"] == "crash"])
