@@ -6,8 +6,9 @@ has answered and ``?`` reports Idle at the target. ``?`` is polled at most at 5 
 a timeout; errors and alarms become typed exceptions with GRBL's meaning; a lost port is reopened
 (found again under a new name when it comes back as another device) and a board that rebooted
 under us (its banner out of turn: a power dip) is noticed; the position is re-established by
-homing, or where the table cannot have moved, and otherwise the driver stops rather than guess. Works with stock GRBL 1.1 (its start-up messages, ``[MSG:...]``
-lines, status fields in any order, ``WCO:``/``Bf:``/``Ov:`` present or not).
+homing, or where the table cannot have moved, and otherwise the driver stops rather than guess.
+Works with stock GRBL 1.1 (its start-up messages, ``[MSG:...]`` lines, status fields in any
+order, ``WCO:``/``Bf:``/``Ov:`` present or not).
 """
 
 from __future__ import annotations
