@@ -127,5 +127,10 @@ class FaultSchedule:
         elif kind == "garble":
             before = fw.faults.garble_probability, fw.faults.drop_probability
             fw.faults.garble_probability = fw.faults.drop_probability = GARBLE_PROBABILITY
-            self._stop.wait(event.for_s / self.time_scale)
-            fw.faults.garble_probability, fw.faults.drop_probability = before
+
+            def restore():
+                fw.faults.garble_probability, fw.faults.drop_probability = before
+
+            timer = threading.Timer(event.for_s / self.time_scale, restore)
+            timer.daemon = True
+            timer.start()
