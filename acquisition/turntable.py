@@ -36,6 +36,7 @@ KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno"
 POLL_PERIOD_S = 0.2            # ? at 5 Hz at most
 _SILENT = ("; the controller stopped answering (a loose cable, electrical noise on the line, a "
            "board that hung): check it, then resume the scan")
+_UNPLUGGED = "; check the board's USB cable and power, then resume the scan"
 log = logging.getLogger("scan2model.turntable")
 _STATUS = re.compile(r"<([^|>]+)\|([^>]*)>")
 
@@ -139,7 +140,16 @@ class GrblTurntable:
 
     # --- connection ---------------------------------------------------------------------------
     def open(self) -> "GrblTurntable":
-        """Open the port, wait for the banner, clear a start-up lock, read ``$$``."""
+        """Open the port, wait for the banner, clear a start-up lock (home or unlock), read
+        ``$$``; a port lost or a board reset on the way is met as in a move (:meth:`_reopen`)."""
+        try:
+            return self._open()
+        except (PortLost, TurntableReset) as exc:
+            log.warning("turntable: %s while opening; opening again", exc)
+            self._reopen()
+            return self
+
+    def _open(self) -> "GrblTurntable":
         try:
             self._serial = serial.Serial(self.port, self.baudrate, timeout=0.05, exclusive=True)
         except serial.SerialException as exc:
@@ -219,14 +229,16 @@ class GrblTurntable:
             self._serial.write(data)
             self._serial.flush()
         except (serial.SerialException, OSError, AttributeError) as exc:
-            raise PortLost(f"lost the turntable port {self.port} while writing: {exc}") from exc
+            raise PortLost(f"lost the turntable port {self.port} while writing ({exc})"
+                           f"{_UNPLUGGED}") from exc
 
     def _readline(self) -> str | None:
         """One line (stripped), or None if nothing arrived within the serial timeout."""
         try:
             raw = self._serial.readline()
         except (serial.SerialException, OSError, AttributeError) as exc:
-            raise PortLost(f"lost the turntable port {self.port} while reading: {exc}") from exc
+            raise PortLost(f"lost the turntable port {self.port} while reading ({exc})"
+                           f"{_UNPLUGGED}") from exc
         if not raw:
             return None
         line = raw.decode("ascii", "replace").strip()
@@ -491,9 +503,10 @@ class GrblTurntable:
                     if not found:
                         raise PortNotFound(f"the board that was on {self.port} is not back yet")
                     self.port = found
-                self.open()
+                self._open()
                 return
-            except (PortNotFound, PortBusy, PortLost, TurntableTimeout) as exc:
+            except (PortNotFound, PortBusy, PortLost, TurntableTimeout, TurntableReset) as exc:
+                self.close()
                 if time.monotonic() > deadline:
                     raise PortLost(f"turntable port {self.port} went away and did not come back "
                                    f"within {self.reconnect_s:.0f} s; check the USB cable and "

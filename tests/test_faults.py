@@ -66,6 +66,18 @@ def test_a_port_back_under_another_name_is_found_again():
     assert sim.table_angle_deg % 360 == pytest.approx(100.0, abs=0.03)
 
 
+def test_a_port_lost_while_homing_on_open_is_opened_again(caplog):
+    with GrblSimulator(settings=HOMING, boot_delay_s=0.5, initial_angle_deg=200.0,
+                       time_scale=10.0) as sim:
+        threading.Timer(0.2, sim.disconnect, kwargs={"for_s": 3.0}).start()   # mid-homing
+        table = GrblTurntable(sim.port, home_on_open=True, locate=lambda: sim.port).open()
+        status = table.move_to(30.0)
+        table.close()
+    assert "while opening; opening again" in caplog.text
+    assert status.wpos == pytest.approx(30.0)
+    assert sim.table_angle_deg % 360 == pytest.approx(30.0, abs=0.03)
+
+
 def test_the_camera_link_dropping_mid_view_gives_a_whole_view_of_later_frames():
     sim = SimDepthCamera(World(make_part("stepped_block")), lambda: 20.0,
                          physics=DepthPhysics(fps=30.0))
