@@ -136,6 +136,15 @@ class QueueCamera:
         except (dai.MessageQueue.QueueException, RuntimeError) as exc:
             raise CameraLost(f"the camera's stream ended ({exc})") from exc
 
+    def connect(self) -> "QueueCamera":
+        """:meth:`start`, trying for ``reconnect_s`` while the device is not there yet (a link
+        that dropped as the station connects), then :class:`CameraLost`."""
+        try:
+            return self.start()
+        except (CameraError, RuntimeError):
+            self.reconnect()
+            return self
+
     def reconnect(self) -> None:
         """Open the camera again after its link dropped, trying for ``reconnect_s``."""
         deadline = time.monotonic() + self.capture.reconnect_s

@@ -55,7 +55,7 @@ def open_devices(config: StationConfig, part: str | None = None):
     try:
         with write_faults(bench.faults.write_error) if simulated else contextlib.nullcontext():
             table.open()
-            camera.start()
+            camera.connect()
             yield Devices(table, camera, bench)
     finally:
         table.close()
