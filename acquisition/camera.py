@@ -9,6 +9,7 @@ device and is not exercised by the tests.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import time
 from dataclasses import dataclass
@@ -77,6 +78,15 @@ def frame_from_imgframe(frame: dai.ImgFrame) -> DepthFrame:
                       frame.getTimestamp().total_seconds())
 
 
+@contextlib.contextmanager
+def _stream_lost():
+    """A closed queue (depthai closes a lost device's queues) as :class:`CameraLost`."""
+    try:
+        yield
+    except (dai.MessageQueue.QueueException, RuntimeError) as exc:
+        raise CameraLost(f"the camera's stream ended ({exc})") from exc
+
+
 def intrinsics_for(calibration: dai.CalibrationHandler, width: int, height: int,
                    socket=REFERENCE_SOCKET) -> np.ndarray:
     """The reference camera's 3×3 intrinsics at the frame size (depthai scales them)."""
@@ -119,10 +129,8 @@ class QueueCamera:
     def next_frame(self, timeout_s: float | None = None) -> DepthFrame:
         """The next frame from the queue, or :class:`CameraTimeout`."""
         timeout_s = self.capture.frame_timeout_s if timeout_s is None else timeout_s
-        try:
+        with _stream_lost():
             message = self.queue.get(datetime.timedelta(seconds=timeout_s))
-        except (dai.MessageQueue.QueueException, RuntimeError) as exc:
-            raise CameraLost(f"the camera's stream ended ({exc})") from exc
         if message is None:
             raise CameraTimeout(f"no depth frame within {timeout_s:.1f} s: the stream stalled "
                                 "(check the USB cable and power; a USB2 port may be too slow)")
@@ -130,11 +138,9 @@ class QueueCamera:
 
     def flush(self) -> None:
         """Drop the frames queued so far (taken while the table was moving)."""
-        try:
+        with _stream_lost():
             while self.queue.tryGet() is not None:
                 pass
-        except (dai.MessageQueue.QueueException, RuntimeError) as exc:
-            raise CameraLost(f"the camera's stream ended ({exc})") from exc
 
     def connect(self) -> "QueueCamera":
         """:meth:`start`, trying for ``reconnect_s`` while the device is not there yet (a link

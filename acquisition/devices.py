@@ -4,7 +4,6 @@ OAK-D. ``open_devices`` is a context manager that always closes what it opened."
 from __future__ import annotations
 
 import contextlib
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 from hardware_sim.bench import SimulatedBench
@@ -30,7 +29,7 @@ class Devices:
                 "camera": self.camera.describe(), "simulated": self.bench is not None}
 
 
-@contextmanager
+@contextlib.contextmanager
 def open_devices(config: StationConfig, part: str | None = None):
     """Yield connected :class:`Devices`; the simulated bench when the turntable port is "sim"."""
     simulated = config.turntable.port == "sim"

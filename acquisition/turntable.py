@@ -472,7 +472,6 @@ class GrblTurntable:
                 pass
             self._rebooted, self._halted = False, False
         self.reconnects += 1
-        self.settings = self.settings or self.read_settings()
         if self.settings.get(22):
             if not (reopen and self.home_on_open):
                 self.home()
