@@ -36,7 +36,7 @@ from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
-__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "REGISTRATION_MODES"]
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "views_bytes", "REGISTRATION_MODES"]
 
 REGISTRATION_MODES = ("keep", "redo")
 ROW_FILE = "refit_row.json"
@@ -194,7 +194,7 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
                                    processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
             # the largest sessions first, so that the last ones to finish are short
-            sizes = {s: _size(s) for s in sessions}
+            sizes = {s: views_bytes(s) for s in sessions}
             futures = {client.submit(refit_session, str(s), *args, pure=False,
                                      key=f"refit-{s.name}", priority=sizes[s]): s
                        for s in sorted(sessions, key=sizes.get, reverse=True)}
@@ -213,7 +213,7 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
         bar.close()
 
 
-def _size(session: Path) -> int:
+def views_bytes(session: Path) -> int:
     """Bytes of a session's views: how long its refit will take, roughly."""
     return sum(p.stat().st_size for p in (session / "views").glob("*") if p.is_file())
 

@@ -5,7 +5,10 @@ The sessions (library parts in turn, the default 24-view sweep, a new placement 
 ``--sessions`` and reused by later runs. Prints the serial and the cluster wall time and their
 ratio (target ≥ 1.7× on 2 cores), the cluster's overhead per session (its wall time times the
 workers, less the sessions' own seconds, over the sessions; and the round trip of an empty
-task), and whether every model is the same in both runs to the printed digits.
+task), and whether every model is the same in both runs to the printed digits. Beside them, the
+machine's own ceiling for this work: as many plain processes as workers (``scan2model refit
+--workers 0``, no Dask), each given every other session of the largest-first order, started
+together — what any fan-out over these cores can reach — and the share of it Dask gets.
 
     python bench/refit.py [--sessions /tmp/refit_sessions] [--count 12] [--workers 2]
 """
@@ -23,7 +26,7 @@ import time
 from pathlib import Path
 
 from acquisition.config import write_config_variant
-from acquisition.refit import refit
+from acquisition.refit import refit, views_bytes
 from hardware_sim.parts import PART_LIBRARY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,6 +70,23 @@ def empty_task_round_trip(workers: int, tasks: int = 200) -> float:
         return (time.perf_counter() - start) / tasks
 
 
+def independent_processes(sessions: list[Path], out: Path, workers: int) -> float:
+    """Wall seconds of ``workers`` plain ``refit --workers 0`` processes started together, each
+    with its share of the sessions (every ``workers``-th of the largest-first order, as the
+    cluster is given them): the machine's ceiling, with no scheduler."""
+    order = sorted(sessions, key=views_bytes, reverse=True)
+    start = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-m", "acquisition.cli", "refit",
+                               *map(str, order[k::workers]), "--workers", "0",
+                               "--out", str(out / f"process{k}")],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env={**os.environ, "DEPTHAI_LEVEL": "error"})
+             for k in range(workers)]
+    if any(p.wait() for p in procs):
+        raise SystemExit("a plain refit process failed")
+    return time.perf_counter() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sessions", default="/tmp/refit_sessions")
@@ -85,14 +105,17 @@ def main() -> None:
         models = {run: [_printed(json.loads((Path(tmp) / run / s.name / "model.json").read_text()))
                         for s in sessions] for run in ("serial", "dask")}
         same = models["serial"] == models["dask"]
+        ceiling_s = independent_processes(sessions, Path(tmp) / "plain", args.workers)
     failed = [r["session"] for r in serial + parallel if r["status"] != "done"]
     task_s = sum(r["seconds"] for r in parallel)
     overhead = (dask_s * args.workers - task_s) / len(sessions)
     print(f"{len(sessions)} sessions, {args.workers} workers")
     print(f"{'serial s':>9} {'dask s':>7} {'speed-up':>8} | {'overhead/session s':>18} "
-          f"{'empty task ms':>13} | same models")
+          f"{'empty task ms':>13} | {'plain processes s':>17} {'ceiling':>7} {'dask/ceiling':>12} "
+          f"| same models")
     print(f"{serial_s:>9.1f} {dask_s:>7.1f} {serial_s / dask_s:>8.2f} | {overhead:>18.2f} "
-          f"{1000 * empty_task_round_trip(args.workers):>13.2f} | {same}")
+          f"{1000 * empty_task_round_trip(args.workers):>13.2f} | {ceiling_s:>17.1f} "
+          f"{serial_s / ceiling_s:>7.2f} {ceiling_s / dask_s:>12.2f} | {same}")
     print(f"target: speed-up ≥ 1.7 {'met' if serial_s / dask_s >= 1.7 else 'MISSED'}"
           + (f"; FAILED sessions: {', '.join(failed)}" if failed else ""))
 
