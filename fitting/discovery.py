@@ -29,7 +29,9 @@ relations before it) is not added. Accepted candidates are added one at a
 time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
 two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
 degenerate intersection the solver should not be asked to find), then the most certain (smallest
-χ² per row) first. Every decision is returned with its statistic and reason. Units: millimetres
+χ² per row) first. Every decision is returned with its statistic and reason, except for the
+equal distances and mirror planes whose pairs of planes alone show that their first test would
+refuse them (:func:`_not_far_off`), which are not proposed. Units: millimetres
 and degrees in the settings and records.
 """
 
@@ -48,6 +50,11 @@ from .model import Model
 __all__ = ["DiscoverySettings", "Decision", "discover", "STAGES"]
 
 FAR_OFF = 100.0     # a candidate whose first χ² is this many times its quantile is refused then
+# Relations on four / three planes made of pairs of planes (positions in the relation, the first
+# of each pair as ``coplanar`` takes it: its reference basis and sign), each pair parallel and
+# their gaps, signed s·d_b − d_a, adding to ±(one another) (equal_distance: |g_01| − |g_23|;
+# symmetric: g_20 + g_21, opposite gaps from the mirror), and their row count.
+PLANE_PAIRS = {"equal_distance": ((0, 1), (2, 3), True, 5), "symmetric": ((2, 0), (2, 1), False, 5)}
 
 STAGES = {
     "orientation": ("parallel", "orthogonal", "angle"),
@@ -154,9 +161,9 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
     for stage, types in STAGES.items():
         if progress:
             progress(stage)
+        proposed = _not_far_off(model, _candidates(model, supported, types, settings), settings)
         candidates = [((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint, test)
-                      for constraint, test in _tested(model, _candidates(model, supported, types, settings),
-                                                      settings)]
+                      for constraint, test in _tested(model, proposed, settings)]
         candidates.sort(key=lambda c: c[0])
         for _, constraint, first in candidates:
             if first.chi2 > FAR_OFF * _chi2_quantile(settings.confidence, first.dof):
@@ -233,6 +240,38 @@ def _tested(model: Model, constraints, s: "_Settings"):
             yield constraint, _test(model, constraint, s)
         except FitError:
             continue
+
+
+def _not_far_off(model: Model, constraints, s: "_Settings"):
+    """The candidates less the relations of :data:`PLANE_PAIRS` that their first test would
+    refuse as :data:`FAR_OFF`, told from their pairs alone: the whole relation's χ² is at least
+    each pair's parallel rows' χ² (a subset of its rows) and at least its gap row's square over
+    ``(σ_a + σ_b)²``, the largest variance two pair gaps of stds σ_a, σ_b can sum to. Among a
+    model's many pairs of planes these equal distances and mirror planes, O(n⁴) and O(n³), would
+    otherwise be most of discovery's tests. Each pair is tested once, as ``coplanar`` (its
+    parallel rows and its signed gap)."""
+    pairs: dict[tuple[str, str], tuple[float, float, float]] = {}
+
+    def pair(a: str, b: str):
+        """(χ² of the parallel rows, signed gap mm, its total std mm) of planes a, b."""
+        if (a, b) not in pairs:
+            r, _, stat, sys = model.constraint_test(Constraint("coplanar", (a, b)))
+            total = 0.5 * (stat + stat.T) + 0.5 * (sys + sys.T)
+            pairs[a, b] = (_chi2(r[:2], total[:2, :2]), float(r[2]),
+                           float(np.sqrt(max(total[2, 2], 0.0))))
+        return pairs[a, b]
+
+    for constraint in constraints:
+        sids = constraint.surfaces
+        if constraint.type in PLANE_PAIRS and all(model.kind(sid) == "plane" for sid in sids):
+            first, second, absolute, rows = PLANE_PAIRS[constraint.type]
+            (chi2_0, gap_0, std_0), (chi2_1, gap_1, std_1) = (pair(sids[i], sids[j])
+                                                              for i, j in (first, second))
+            gap = abs(gap_0) - abs(gap_1) if absolute else gap_0 + gap_1
+            bound = max(chi2_0, chi2_1, gap ** 2 / max((std_0 + std_1) ** 2, 1e-300))
+            if bound > FAR_OFF * _chi2_quantile(s.confidence, rows):
+                continue
+        yield constraint
 
 
 def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test | None",
