@@ -244,34 +244,48 @@ def _tested(model: Model, constraints, s: "_Settings"):
 
 def _not_far_off(model: Model, constraints, s: "_Settings"):
     """The candidates less the relations of :data:`PLANE_PAIRS` that their first test would
-    refuse as :data:`FAR_OFF`, told from their pairs alone: the whole relation's χ² is at least
-    each pair's parallel rows' χ² (a subset of its rows) and at least its gap row's square over
-    ``(σ_a + σ_b)²``, the largest variance two pair gaps of stds σ_a, σ_b can sum to. Among a
+    refuse as :data:`FAR_OFF`, told from their pairs alone (:func:`_chi2_lower_bound`). Among a
     model's many pairs of planes these equal distances and mirror planes, O(n⁴) and O(n³), would
-    otherwise be most of discovery's tests. Each pair is tested once, as ``coplanar`` (its
-    parallel rows and its signed gap)."""
-    pairs: dict[tuple[str, str], tuple[float, float, float]] = {}
+    otherwise be most of discovery's tests."""
+    bound = _chi2_lower_bound(model)
+    for constraint in constraints:
+        if constraint.type in PLANE_PAIRS and \
+                bound(constraint) > FAR_OFF * _chi2_quantile(s.confidence, PLANE_PAIRS[constraint.type][3]):
+            continue
+        yield constraint
 
-    def pair(a: str, b: str):
-        """(χ² of the parallel rows, signed gap mm, its total std mm) of planes a, b."""
+
+def _chi2_lower_bound(model: Model):
+    """A function giving, for a relation of :data:`PLANE_PAIRS` on planes, a lower bound of its
+    linearised χ² from its two pairs of planes (0 for any other): the whole relation's χ² is at
+    least each pair's parallel rows' χ² (a subset of its rows) and at least its gap row's square
+    over ``(σ_a + σ_b)²``, the largest variance two pair gaps of stds σ_a, σ_b can sum to — each
+    with a ridge (:func:`_chi2`) no smaller than the whole relation's. Each pair is tested once,
+    as ``coplanar`` (its parallel rows and its signed gap), at the model's current solution."""
+    pairs: dict[tuple[str, str], tuple] = {}
+
+    def pair(a: str, b: str) -> tuple:
+        """(parallel rows, their total covariance, signed gap mm, its total std mm) of a, b."""
         if (a, b) not in pairs:
             r, _, stat, sys = model.constraint_test(Constraint("coplanar", (a, b)))
             total = 0.5 * (stat + stat.T) + 0.5 * (sys + sys.T)
-            pairs[a, b] = (_chi2(r[:2], total[:2, :2]), float(r[2]),
-                           float(np.sqrt(max(total[2, 2], 0.0))))
+            pairs[a, b] = (r[:2], total[:2, :2], float(r[2]), float(np.sqrt(max(total[2, 2], 0.0))))
         return pairs[a, b]
 
-    for constraint in constraints:
+    def bound(constraint: Constraint) -> float:
         sids = constraint.surfaces
-        if constraint.type in PLANE_PAIRS and all(model.kind(sid) == "plane" for sid in sids):
-            first, second, absolute, rows = PLANE_PAIRS[constraint.type]
-            (chi2_0, gap_0, std_0), (chi2_1, gap_1, std_1) = (pair(sids[i], sids[j])
-                                                              for i, j in (first, second))
-            gap = abs(gap_0) - abs(gap_1) if absolute else gap_0 + gap_1
-            bound = max(chi2_0, chi2_1, gap ** 2 / max((std_0 + std_1) ** 2, 1e-300))
-            if bound > FAR_OFF * _chi2_quantile(s.confidence, rows):
-                continue
-        yield constraint
+        if constraint.type not in PLANE_PAIRS or any(model.kind(sid) != "plane" for sid in sids):
+            return 0.0
+        first, second, absolute, _ = PLANE_PAIRS[constraint.type]
+        (r_0, cov_0, gap_0, std_0), (r_1, cov_1, gap_1, std_1) = (pair(sids[i], sids[j])
+                                                                  for i, j in (first, second))
+        gap = abs(gap_0) - abs(gap_1) if absolute else gap_0 + gap_1
+        gap_var = (std_0 + std_1) ** 2
+        ridge = _ridge([*np.diag(cov_0), *np.diag(cov_1), gap_var])
+        return max(_chi2(r_0, cov_0, ridge), _chi2(r_1, cov_1, ridge),
+                   gap ** 2 / max(gap_var + ridge, 1e-300))
+
+    return bound
 
 
 def _decision(constraint: Constraint, accepted: bool, reason: str, test: "_Test | None",
@@ -456,11 +470,16 @@ def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
                   for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))})
 
 
-def _chi2(r: np.ndarray, cov: np.ndarray) -> float:
-    """``rᵀ cov⁻¹ r``; a row the covariance gives no variance counts as exact (a tiny ridge, so
-    a residual there is refused rather than ignored)."""
-    ridge = 1e-12 * max(float(np.max(np.diag(cov), initial=0.0)), 1e-300)
+def _chi2(r: np.ndarray, cov: np.ndarray, ridge: float | None = None) -> float:
+    """``rᵀ cov⁻¹ r``; a row the covariance gives no variance counts as exact (a tiny ridge,
+    :func:`_ridge` unless given, so a residual there is refused rather than ignored)."""
+    ridge = _ridge(np.diag(cov)) if ridge is None else ridge
     return max(float(r @ np.linalg.solve(cov + ridge * np.eye(len(r)), r)), 0.0)
+
+
+def _ridge(variances) -> float:
+    """The ridge :func:`_chi2` adds to a covariance with these diagonal variances."""
+    return 1e-12 * max(float(np.max(variances, initial=0.0)), 1e-300)
 
 
 def _sigma_along(r: np.ndarray, cov: np.ndarray, unit: float) -> float:

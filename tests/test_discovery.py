@@ -115,3 +115,38 @@ def test_a_precise_sensor_keeps_the_drafted_blocks_near_misses_and_finds_its_des
                              model.to_dict()["constraints"], cloud.part, mapping)
     recalled = len(scores["recalled"]) / (len(scores["recalled"]) + len(scores["missed"]))
     assert recalled >= 0.95, scores["missed"]
+
+
+def test_a_plane_relation_not_proposed_is_one_its_first_test_refuses_as_far_off():
+    """Equal distances and mirror planes are dropped from their pairs alone: the bound from the
+    pairs is never above the relation's own first χ² (so each one dropped is one its first test
+    refuses as FAR_OFF, and discovery decides as if it had tested them all), and it drops most
+    of them. The planes: a stack of parallel ones facing either way (at 0, 10, 25, 35, 50 mm:
+    equal distances and a mirror among them), and two faces across them."""
+    from fitting.discovery import (FAR_OFF, DiscoverySettings, _candidates, _chi2_lower_bound,
+                                   _chi2_quantile, _measured_settings, _not_far_off, _test)
+
+    rng = np.random.default_rng(3)
+    model = Model()
+    for k, (sign, d) in enumerate([(1, 0.0), (-1, 10.0), (1, 25.0), (-1, 35.0), (1, 50.0)]):
+        model.add_surface(f"P{k}", "plane", sample_plane(rng, [0, 0, sign], sign * d, 1500,
+                                                         centre=[0, 0, d], size=(60, 60), sigma=SIGMA)[0])
+    for k, normal in enumerate([[1, 0, 0], [0, -1, 0]]):
+        centre = 30.0 * np.abs(normal) * np.sum(normal) + [0, 0, 25.0]
+        model.add_surface(f"F{k}", "plane", sample_plane(rng, normal, float(np.dot(normal, centre)),
+                                                         1500, centre=centre, size=(50, 60), sigma=SIGMA)[0])
+    model.solve()
+    settings = _measured_settings(model, model.surface_ids, DiscoverySettings())
+    every = list(_candidates(model, model.surface_ids, ("symmetric", "equal_distance"), settings))
+    bound = _chi2_lower_bound(model)
+    for constraint in every:
+        first = _test(model, constraint, settings).chi2
+        assert bound(constraint) <= first * (1 + 1e-9), constraint
+    kept = list(_not_far_off(model, every, settings))
+    assert len(kept) < len(every) / 2
+    limit = FAR_OFF * _chi2_quantile(settings.confidence, 5)
+    assert all(_test(model, c, settings).chi2 > limit for c in every if c not in kept)
+    designed = {("equal_distance", frozenset({frozenset({"P0", "P1"}), frozenset({"P2", "P3"})})),
+                ("symmetric", frozenset({frozenset({"P0", "P4"}), frozenset({"P2"})}))}
+    assert designed <= {(c.type, frozenset({frozenset(c.surfaces[:2]), frozenset(c.surfaces[2:])}))
+                        for c in kept}
