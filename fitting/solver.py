@@ -36,8 +36,7 @@ MIN_SCALE_MM = 1e-6      # floor of the noise scale (exact synthetic data has no
 CONFLICT_TOLERANCE = 1e-4  # scaled residual that a feasible set never keeps at λ = 1e8
 RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied by earlier ones
 CONVERGED_STEP = 1e-9    # tangent step (mm, rad) below which the KKT steps have converged
-WARM_STEPS = 25          # KKT steps tried before the penalty warm-up ...
-WARM_NEW = 3             # ... when at most this many relations are not yet met
+WARM_STEPS = 25          # KKT steps tried before the long way (penalty warm-up, SLSQP)
 
 
 def objective_scale(data: list[SurfaceData], thetas: list[np.ndarray]) -> float:
