@@ -7,6 +7,10 @@ baseline, as ratios measured in this process.
 Target: a 20-surface, 39-relation model on 10⁶ points: the constrained solve ≤ 0.1 s after the
 reduction to sufficient statistics and ≤ 0.25 s with it, ≥ 10× faster than the scipy baseline;
 the cost after the reduction (the iterations) does not grow with the point count.
+
+Last, relation discovery on the same 20-surface model (target ≤ 1 s): its seconds, candidates
+tested, relations enforced (each a re-solve), and against the fit of the same surfaces given the
+relations it found (one ``add_constraints``), in this process.
 """
 
 from __future__ import annotations
@@ -134,6 +138,33 @@ def main() -> None:
               f"whole fit {r['total']:.3f} s (surfaces alone {r['surfaces']:.3f} s, relations "
               f"{r['constraints']:.3f} s), max |c| {r['worst']:.1e}: "
               f"{'meets' if met else 'MISSES'} the target")
+
+    print("\n== target: discovery on the 20-surface model ≤ 1 s")
+    discovery_speed(part)
+
+
+def discovery_speed(part) -> None:
+    """Discovery on ``part``'s surfaces (fitted alone, the simulated camera's systematic error
+    in the tests), against fitting the same surfaces with the relations it found."""
+    from acquisition.config import DEFAULT_CONFIG
+    from acquisition.sensor_profile import read_sensor_profile
+    from fitting.discovery import discover
+
+    systematic = read_sensor_profile(DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml")
+    model = Model(systematic=systematic)
+    for sid, points in part.points.items():
+        model.add_surface(sid, part.truth[sid].kind, points)
+    model.solve()
+    seconds, decisions = _timed(lambda: discover(model))
+    found = [r.constraint for r in model.records]
+    given = Model(systematic=systematic)
+    for sid, points in part.points.items():
+        given.add_surface(sid, part.truth[sid].kind, points)
+    given.solve()
+    fit_s, _ = _timed(lambda: given.add_constraints(found))
+    print(f"discovery {seconds:.2f} s: {len(decisions)} candidates decided, {len(found)} relations "
+          f"enforced one by one; the same relations given, one solve {fit_s:.2f} s "
+          f"(discovery ×{seconds / fit_s:.0f}): {'meets' if seconds <= 1.0 else 'MISSES'} the target")
 
 
 if __name__ == "__main__":
