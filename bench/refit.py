@@ -16,6 +16,7 @@ together — what any fan-out over these cores can reach — and the share of it
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import shutil
@@ -73,14 +74,20 @@ def empty_task_round_trip(workers: int, tasks: int = 200) -> float:
 def independent_processes(sessions: list[Path], out: Path, workers: int) -> float:
     """Wall seconds of ``workers`` plain ``refit --workers 0`` processes started together, each
     with its share of the sessions (every ``workers``-th of the largest-first order, as the
-    cluster is given them): the machine's ceiling, with no scheduler."""
+    cluster is given them) and the environment Dask's nanny gives its workers (one thread per
+    numerical library): the machine's ceiling, with no scheduler."""
+    import dask.config
+
+    importlib.import_module("distributed")       # loads its defaults: the nanny's environment
+    worker_env = {k: str(v) for k, v in
+                  dask.config.get("distributed.nanny.pre-spawn-environ").items()}
     order = sorted(sessions, key=views_bytes, reverse=True)
     start = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "acquisition.cli", "refit",
                                *map(str, order[k::workers]), "--workers", "0",
                                "--out", str(out / f"process{k}")],
                               cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              env={**os.environ, "DEPTHAI_LEVEL": "error"})
+                              env={**os.environ, **worker_env, "DEPTHAI_LEVEL": "error"})
              for k in range(workers)]
     if any(p.wait() for p in procs):
         raise SystemExit("a plain refit process failed")
