@@ -238,12 +238,6 @@ class GrblSimulator:
             self._advance(self._clock())
             return self._physical
 
-    @property
-    def state_name(self) -> str:
-        with self._lock:
-            self._advance(self._clock())
-            return self._status_state()
-
     # --- the loop -----------------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():

@@ -128,3 +128,29 @@ def test_a_refused_or_undone_relation_leaves_the_model_as_it_was():
     same_as_before()
     with pytest.raises(FitError, match="nothing to undo"):
         model.undo()
+
+
+def test_a_removed_relation_leaves_the_fit_of_the_others():
+    """``remove_constraint`` takes one relation out and re-solves: the model is the one fitted
+    with the others alone (to the solver's tolerance), and its records are the others."""
+    clouds = {"S0": _plane([0, 0, 1], 0), "S1": _plane([0, 0.05, 1], 10), "S2": _plane([1, 0, 0.02], 5)}
+
+    def fitted(relations):
+        model = Model()
+        for sid, points in clouds.items():
+            model.add_surface(sid, "plane", points)
+        for relation in relations:
+            model.add_constraint(relation, ["S0", "S1"] if relation == "parallel" else ["S0", "S2"])
+        return model
+
+    model = fitted(["parallel", "orthogonal"])
+    removed = model.remove_constraint(0)
+    assert removed.constraint.type == "parallel"
+    assert [r.constraint.type for r in model.records] == ["orthogonal"]
+    alone = fitted(["orthogonal"])
+    for sid in model.surface_ids:
+        np.testing.assert_allclose(model.surface(sid).to_vector(), alone.surface(sid).to_vector(),
+                                   atol=1e-7)
+    # and S1 is free again: the 2.9° it was tilted from S0 before the parallel came in
+    tilt = np.degrees(np.arccos(abs(np.dot(model.surface("S0").normal, model.surface("S1").normal))))
+    assert 2.5 < tilt < 3.3
