@@ -49,12 +49,6 @@ STOCK_SETTINGS: dict[int, float] = {
 # 1800 deg/min (30 °/s) top speed, 60 °/s² acceleration: a 10° move takes about 0.8 s.
 TURNTABLE_SETTINGS: dict[int, float] = {**STOCK_SETTINGS, 100: 35.556, 110: 1800.0, 120: 60.0}
 
-ERRORS = {1: "Expected command letter", 2: "Bad number format", 3: "Invalid statement",
-          5: "Setting disabled", 8: "Not idle", 9: "System GC lock", 11: "Line overflow",
-          15: "Travel exceeded", 16: "Invalid jog command", 20: "Unsupported command",
-          22: "Undefined feed rate", 26: "Invalid target"}
-
-
 @dataclass
 class FirmwareFaults:
     """Knobs for failures seen in the field.
