@@ -77,7 +77,8 @@ class ScanSession:
 
     def lock(self) -> None:
         """Hold the session for this process (an advisory lock on ``.lock``, let go when the
-        process ends, however it ends); :class:`SessionError` if another process holds it."""
+        process ends, however it ends); :class:`SessionError` if another process holds it. Temp
+        files of writes that a dead process left unfinished are removed."""
         fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -89,6 +90,11 @@ class ScanSession:
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         self._lock_fd = fd
+        # a temp file of an atomic write (".NAME.PID.tmp") found now was left by a process that
+        # died between writing it and renaming it in: the file it was for is whole or absent
+        for stale in [*self.path.glob(".*.tmp"), *self.views_dir.glob(".*.tmp")]:
+            log.info("%s: removed, left by a write that did not finish", stale.name)
+            stale.unlink(missing_ok=True)
 
     def unlock(self) -> None:
         if self._lock_fd is not None:

@@ -19,7 +19,8 @@ within the table's repeatability). With ``--model`` the sessions are modelled to
 model is compared with an unfaulted scan of the same part (largest change of a surface in σ).
 
 Prints a table by fault kind: schedules, completed, stopped with a named error (and not
-finished after the resumes), lost / doubled / corrupt views, crashes.
+finished after the resumes), lost / doubled / corrupt views, crashes, and temp files of
+unfinished writes left in the finished session (``tmp``: a resume removes those of a killed run).
 
     python bench/soak.py [--schedules 1000] [--workers 2] [--views 8] [--time-scale 20]
                          [--seed 0] [--model] [--out DIR]
@@ -284,6 +285,7 @@ def summarise(rows: list[dict], reference: dict | None) -> list[dict]:
             "doubled": sum(len(r["doubled"]) for r in mine),
             "corrupt": sum(len(r["corrupt"]) for r in mine),
             "crashes": sum(r["crashes"] for r in mine),
+            "temp_left": sum(len(r.get("leftover_tmp", [])) for r in mine),
             "worst_model_change_sigma": max((r["model_change_sigma"] for r in mine
                                              if r["model_change_sigma"] is not None), default=None)})
     return table
@@ -291,12 +293,14 @@ def summarise(rows: list[dict], reference: dict | None) -> list[dict]:
 
 def print_table(table: list[dict]) -> None:
     print(f"{'fault kind':<17} {'sched':>6} {'done':>6} {'1st ok':>6} {'named':>6} "
-          f"{'stopped':>7} {'lost':>5} {'double':>6} {'corrupt':>7} {'crash':>5} {'model σ':>8}")
+          f"{'stopped':>7} {'lost':>5} {'double':>6} {'corrupt':>7} {'crash':>5} {'tmp':>4} "
+          f"{'model σ':>8}")
     for t in table:
         sigma = "" if t["worst_model_change_sigma"] is None else f"{t['worst_model_change_sigma']:.2f}"
         print(f"{t['kind']:<17} {t['schedules']:>6} {t['completed']:>6} "
               f"{t['first_run_completed']:>6} {t['named_error_runs']:>6} {t['stopped_named']:>7} "
-              f"{t['lost']:>5} {t['doubled']:>6} {t['corrupt']:>7} {t['crashes']:>5} {sigma:>8}")
+              f"{t['lost']:>5} {t['doubled']:>6} {t['corrupt']:>7} {t['crashes']:>5} "
+              f"{t['temp_left']:>4} {sigma:>8}")
 
 
 def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 20.0,

@@ -148,3 +148,20 @@ def _check_against_truth(out, session, truth):
     sigma_z = DepthPhysics().depth_sigma_mm(300.0)
     assert np.sqrt(np.mean(dist ** 2)) < sigma_z
     assert np.percentile(dist, 95) < 2 * sigma_z
+
+
+def test_a_write_a_dead_process_left_unfinished_is_cleared_when_the_session_is_taken(tmp_path):
+    """A SIGKILL between an atomic write's temp file and its rename leaves ``.NAME.PID.tmp``;
+    the next process to hold the session removes it and keeps every whole file."""
+    session = ScanSession.create(tmp_path / "s", {}, [0.0, 90.0], {}, None)
+    session.write_view(0, _view(), 0.0, 0.0)
+    stale = [session.views_dir / ".0001.npz.4242.tmp", session.path / ".manifest.json.4242.tmp"]
+    for path in stale:
+        path.write_bytes(b"half a write")
+    again = ScanSession.open(tmp_path / "s")
+    again.lock()
+    try:
+        assert not any(path.exists() for path in stale)
+        assert again.views_done() == [0] and again.views_to_do() == [1]
+    finally:
+        again.unlock()
