@@ -186,12 +186,17 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
                 bar.update()
                 yield row
             return
+        import dask.config
         from dask.distributed import Client, LocalCluster, as_completed
 
         cluster = None
         if scheduler is None:
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                                   processes=True, dashboard_address=None)
+            # without the workers' statistical profiler: it samples every thread's stack every
+            # 10 ms, under the GIL a refit task needs, for a dashboard not served here
+            # (bench/refit.py: Dask at 0.85 of its ceiling with it, 0.89-0.95 without)
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
+                                       threads_per_worker=1, processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
             # the largest sessions first, so that the last ones to finish are short
             sizes = {s: views_bytes(s) for s in sessions}
