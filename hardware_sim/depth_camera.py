@@ -167,45 +167,34 @@ def _cast(scene, origins: np.ndarray, directions: np.ndarray):
     return hit["t_hit"].numpy().astype(float), hit["primitive_normals"].numpy().astype(float)
 
 
-def view_geometry(world: World, table_angle_deg: float, physics: DepthPhysics, k: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What every frame of one view shares, per pixel (row-major): the depth along its ray (mm,
-    inf where it meets nothing), whether it meets the scene, whether the right camera sees that
-    point too (else an occlusion hole), and the chance that its match fails at its incidence
-    (foreshortened texture: from ``grazing_start_deg`` to all beyond ``grazing_limit_deg``)."""
-    w, h = physics.size
-    scene = _scene(world.scene_in_camera(table_angle_deg))
-    rays = _rays(k, (w, h))
-    t, normals = _cast(scene, np.zeros(3), rays)   # rays have unit z: the ray parameter is the depth
-    hit = np.isfinite(t) & (t > 0)
-    right = np.array([physics.baseline_mm, 0.0, 0.0])
-    to_point = rays * np.where(hit, t, 0.0)[:, None] - right
-    dist = np.linalg.norm(to_point, axis=1)
-    t_r, _ = _cast(scene, right, to_point / np.maximum(dist, 1e-9)[:, None])
-    seen = hit & ~(t_r < dist - 0.5)
-    cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
-    incidence = np.degrees(np.arccos(np.clip(cos_inc, 0, 1)))
-    p_fail = np.clip((incidence - physics.grazing_start_deg)
-                     / (physics.grazing_limit_deg - physics.grazing_start_deg), 0, 1)
-    for array in (t, hit, seen, p_fail):
-        array.flags.writeable = False        # shared by the frames of the view
-    return t, hit, seen, p_fail
-
-
 def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
-                 k: np.ndarray, rng: np.random.Generator, ideal: bool = False,
-                 geometry: tuple | None = None) -> np.ndarray:
+                 k: np.ndarray, rng: np.random.Generator, ideal: bool = False) -> np.ndarray:
     """One depth image (h, w) uint16 in millimetres, 0 where invalid, of ``world`` at the given
     physical table angle, seen by the reference camera with intrinsics ``k``.
 
     ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm).
     The static part of the error (:func:`disparity_error`) is drawn from ``world.seed`` and the
-    angle, so frames of one view share it. ``geometry``: the view's :func:`view_geometry`, if
-    already cast for an earlier frame."""
+    angle, so frames of one view share it."""
     w, h = physics.size
-    t, hit, seen, p_fail = geometry or view_geometry(world, table_angle_deg, physics, k)
-    z = t.copy()
-    valid = hit if ideal else seen & (rng.random(len(z)) >= p_fail)
+    scene = _scene(world.scene_in_camera(table_angle_deg))
+    rays = _rays(k, (w, h))
+    t, normals = _cast(scene, np.zeros(3), rays)
+    z = t.copy()                         # rays have unit z, so the ray parameter is the depth
+    valid = np.isfinite(z) & (z > 0)
+    if not ideal:
+        # The right camera must see the point too (else: occlusion hole).
+        right = np.array([physics.baseline_mm, 0.0, 0.0])
+        points = rays * np.where(valid, z, 0.0)[:, None]
+        to_point = points - right
+        dist = np.linalg.norm(to_point, axis=1)
+        t_r, _ = _cast(scene, right, to_point / np.maximum(dist, 1e-9)[:, None])
+        valid &= ~(t_r < dist - 0.5)
+        # Grazing incidence: matches fail progressively beyond grazing_start, all beyond the limit.
+        cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
+        incidence = np.degrees(np.arccos(np.clip(cos_inc, 0, 1)))
+        p_fail = np.clip((incidence - physics.grazing_start_deg)
+                         / (physics.grazing_limit_deg - physics.grazing_start_deg), 0, 1)
+        valid &= rng.random(len(z)) >= p_fail
     z = np.where(valid, z, 0.0).reshape(h, w)
     valid = valid.reshape(h, w)
     if ideal:
@@ -369,7 +358,6 @@ class SimDepthCamera:
         self.intrinsics = _intrinsics(self.physics, self.calibration)
         self._rng = np.random.default_rng(self.seed)
         self._render_lock = threading.Lock()
-        self._geometry: tuple | None = None         # (angle, view_geometry) of the last frame
         self._stopping = threading.Event()
         self._finished = threading.Event()
         self._pipeline = None
@@ -379,15 +367,10 @@ class SimDepthCamera:
         self._link_down = threading.Event()
 
     def render(self, table_angle_deg: float, ideal: bool = False) -> np.ndarray:
-        """One depth image (uint16 mm) at the given physical angle (thread-safe); the rays are
-        cast once while the table stands at one angle (the frames of a view differ only by
-        their noise)."""
+        """One depth image (uint16 mm) at the given physical angle (thread-safe)."""
         with self._render_lock:
-            if self._geometry is None or self._geometry[0] != table_angle_deg:
-                self._geometry = (table_angle_deg, view_geometry(
-                    self.world, table_angle_deg, self.physics, self.intrinsics))
             return render_depth(self.world, table_angle_deg, self.physics, self.intrinsics,
-                                self._rng, ideal, self._geometry[1])
+                                self._rng, ideal)
 
     def start(self) -> "SimDepthCamera":
         """Open the device and start streaming; while its link is down (:meth:`disconnect`)
