@@ -16,7 +16,6 @@ import datetime
 import threading
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Callable
 
 import depthai as dai
@@ -201,7 +200,7 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
         return np.round(z).astype(np.uint16)
     fb = physics.focal_px() * physics.baseline_mm
     disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
-    noise = disparity_error(physics, (h, w), rng, _view_key(world, table_angle_deg))
+    noise = disparity_error(physics, (h, w), rng, _view_rng(world, table_angle_deg))
     steps = 2 ** physics.subpixel_bits
     disparity = np.round((disparity + noise) * steps) / steps
     valid &= (disparity > 0) & (disparity <= physics.max_disparity_px)
@@ -210,10 +209,10 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
     return np.clip(np.round(depth), 0, 65535).astype(np.uint16)
 
 
-def _view_key(world: World, table_angle_deg: float) -> tuple[int, int]:
-    """The seed of a view's static error: the same for every frame at one table angle (to
-    0.001°) on one bench."""
-    return world.seed, int(round(table_angle_deg * 1000)) % 2 ** 32
+def _view_rng(world: World, table_angle_deg: float) -> np.random.Generator:
+    """The random stream of a view's static error: the same for every frame at one table angle
+    (to 0.001°) on one bench."""
+    return np.random.default_rng([world.seed, int(round(table_angle_deg * 1000)) % 2 ** 32])
 
 
 def _unit_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> np.ndarray:
@@ -224,28 +223,16 @@ def _unit_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: floa
     return field / max(field.std(), 1e-12)
 
 
-@lru_cache(maxsize=4)
-def _static_error(physics: DepthPhysics, shape: tuple[int, int], view_key: tuple[int, int]
-                  ) -> np.ndarray:
-    """The static parts of a view's disparity error (px, before the frame's scaling): the
-    long-range part and the static share of the fine part, drawn from the view's own stream
-    (``view_key``, :func:`_view_key`) once and kept for its frames (read-only)."""
-    rng = np.random.default_rng(list(view_key))
-    long_share, static = physics.long_range_share, physics.static_share
-    out = (np.sqrt(long_share) * _unit_field(rng, shape, physics.long_range_px)
-           + np.sqrt((1 - long_share) * static) * _unit_field(rng, shape, physics.noise_correlation_px))
-    out.flags.writeable = False
-    return out
-
-
 def disparity_error(physics: DepthPhysics, shape: tuple[int, int], rng: np.random.Generator,
-                    view_key: tuple[int, int]) -> np.ndarray:
+                    static_rng: np.random.Generator) -> np.ndarray:
     """One frame's disparity error (px, shape h × w): a fine part correlated over the matching
-    window, partly static (the view's, :func:`_static_error`) and partly new each frame
+    window, partly static (``static_rng``: the view's own stream) and partly new each frame
     (``rng``), and a static long-range part; σ ``disparity_noise_px`` in all."""
-    fresh = (1 - physics.long_range_share) * (1 - physics.static_share)
-    total = (_static_error(physics, shape, view_key)
-             + np.sqrt(fresh) * _unit_field(rng, shape, physics.noise_correlation_px))
+    long_share, static = physics.long_range_share, physics.static_share
+    fine = physics.noise_correlation_px
+    total = (np.sqrt(long_share) * _unit_field(static_rng, shape, physics.long_range_px)
+             + np.sqrt((1 - long_share) * static) * _unit_field(static_rng, shape, fine)
+             + np.sqrt((1 - long_share) * (1 - static)) * _unit_field(rng, shape, fine))
     return total * physics.disparity_noise_px / max(total.std(), 1e-12)
 
 
