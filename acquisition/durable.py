@@ -19,7 +19,7 @@ from pathlib import Path
 
 from .errors import StorageError
 
-__all__ = ["atomic_write", "written_by", "write_faults"]
+__all__ = ["atomic_write", "unfinished_writes", "written_by", "write_faults"]
 
 _FIXES = {errno.ENOSPC: "the disk is full: free some space",
           errno.EDQUOT: "the disk quota is spent: free some space",
@@ -29,10 +29,21 @@ _FIXES = {errno.ENOSPC: "the disk is full: free some space",
 _fault_source: Callable[[Path], OSError | None] | None = None
 
 
+def _temp_path(path: Path) -> Path:
+    """Where :func:`atomic_write` writes ``path`` before renaming it in (``.NAME.PID.tmp``)."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def unfinished_writes(directory: Path) -> list[Path]:
+    """The temp files of :func:`atomic_write` in ``directory``: where no writer is running,
+    each was left by one that died between writing it and renaming it in."""
+    return sorted(Path(directory).glob(".*.*.tmp"))
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = _temp_path(path)
     try:
         with open(tmp, "wb") as fh:
             fault = _fault_source(path) if _fault_source is not None else None

@@ -32,7 +32,7 @@ import numpy as np
 
 from .camera import View
 from .data_files import read_json
-from .durable import atomic_write
+from .durable import atomic_write, unfinished_writes
 from .errors import SessionError
 
 __all__ = ["ScanSession", "ViewRecord", "SOFTWARE_VERSION"]
@@ -90,9 +90,9 @@ class ScanSession:
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         self._lock_fd = fd
-        # a temp file of an atomic write (".NAME.PID.tmp") found now was left by a process that
-        # died between writing it and renaming it in: the file it was for is whole or absent
-        for stale in [*self.path.glob(".*.tmp"), *self.views_dir.glob(".*.tmp")]:
+        # no other process writes here now: an atomic write's temp file was left by one that
+        # died before renaming it in (the file it was for is whole or absent)
+        for stale in [*unfinished_writes(self.path), *unfinished_writes(self.views_dir)]:
             log.info("%s: removed, left by a write that did not finish", stale.name)
             stale.unlink(missing_ok=True)
 
