@@ -32,8 +32,8 @@ def _timed(fn):
     return time.perf_counter() - start, out
 
 
-def _surfaces_only(part) -> Model:
-    model = Model()
+def _surfaces_only(part, systematic=None) -> Model:
+    model = Model(systematic=systematic)
     for sid, points in part.points.items():
         model.add_surface(sid, part.truth[sid].kind, points)
     return model
@@ -151,15 +151,11 @@ def discovery_speed(part) -> None:
     from fitting.discovery import discover
 
     systematic = read_sensor_profile(DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml")
-    model = Model(systematic=systematic)
-    for sid, points in part.points.items():
-        model.add_surface(sid, part.truth[sid].kind, points)
+    model = _surfaces_only(part, systematic)
     model.solve()
     seconds, decisions = _timed(lambda: discover(model))
     found = [r.constraint for r in model.records]
-    given = Model(systematic=systematic)
-    for sid, points in part.points.items():
-        given.add_surface(sid, part.truth[sid].kind, points)
+    given = _surfaces_only(part, systematic)
     given.solve()
     fit_s, _ = _timed(lambda: given.add_constraints(found))
     print(f"discovery {seconds:.2f} s: {len(decisions)} candidates decided, {len(found)} relations "

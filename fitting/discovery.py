@@ -248,9 +248,10 @@ def _not_far_off(model: Model, constraints, s: "_Settings"):
     model's many pairs of planes these equal distances and mirror planes, O(n⁴) and O(n³), would
     otherwise be most of discovery's tests."""
     bound = _chi2_lower_bound(model)
+    limits = {t: FAR_OFF * _chi2_quantile(s.confidence, rows)
+              for t, (_, _, _, rows) in PLANE_PAIRS.items()}
     for constraint in constraints:
-        if constraint.type in PLANE_PAIRS and \
-                bound(constraint) > FAR_OFF * _chi2_quantile(s.confidence, PLANE_PAIRS[constraint.type][3]):
+        if bound(constraint) > limits.get(constraint.type, np.inf):
             continue
         yield constraint
 
