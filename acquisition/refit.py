@@ -191,10 +191,13 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
 
         cluster = None
         if scheduler is None:
-            # without the workers' statistical profiler: it samples every thread's stack every
-            # 10 ms, under the GIL a refit task needs, for a dashboard not served here
-            # (bench/refit.py: Dask at 0.85 of its ceiling with it, 0.89-0.95 without)
-            with dask.config.set({"distributed.worker.profile.enabled": False}):
+            # a worker's event loop shares the GIL with its task: without the statistical
+            # profiler (every thread's stack sampled every 10 ms for a dashboard not served
+            # here: bench/refit.py put Dask at 0.85 of its ceiling with it, 0.89-0.95 without)
+            # and with the loop's health tick once a second instead of every 20 ms (it only
+            # logs a loop blocked for seconds; the tasks ran 3-10 % faster)
+            with dask.config.set({"distributed.worker.profile.enabled": False,
+                                  "distributed.admin.tick.interval": "1s"}):
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
                                        threads_per_worker=1, processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:

@@ -10,7 +10,12 @@ machine's own ceiling for this work: as many plain processes as workers (``scan2
 --workers 0``, no Dask), each given every other session of the largest-first order, started
 together — what any fan-out over these cores can reach — and the share of it Dask gets.
 
-    python bench/refit.py [--sessions /tmp/refit_sessions] [--count 12] [--workers 2]
+A shared machine's speed drifts by ±10 % over minutes, more than the margins measured here, so
+the three runs are made ``--rounds`` times in turn and each figure's median is printed beside the
+rounds (the target is on the median of the rounds' speed-ups: a slow spell slows both runs of a
+round alike).
+
+    python bench/refit.py [--sessions /tmp/refit_sessions] [--count 12] [--workers 2] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import importlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -94,36 +100,54 @@ def independent_processes(sessions: list[Path], out: Path, workers: int) -> floa
     return time.perf_counter() - start
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sessions", default="/tmp/refit_sessions")
-    parser.add_argument("--count", type=int, default=12)
-    parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    sessions = stored_sessions(Path(args.sessions), args.count)
+def one_round(sessions: list[Path], workers: int) -> dict:
+    """Serial, Dask and plain-process wall seconds of one refit of ``sessions``, one after
+    another, and what they say."""
     patterns = [str(s) for s in sessions]
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         serial = refit(patterns, Path(tmp) / "serial", workers=0, progress=False)
         serial_s = time.perf_counter() - start
         start = time.perf_counter()
-        parallel = refit(patterns, Path(tmp) / "dask", workers=args.workers, progress=False)
+        parallel = refit(patterns, Path(tmp) / "dask", workers=workers, progress=False)
         dask_s = time.perf_counter() - start
         models = {run: [_printed(json.loads((Path(tmp) / run / s.name / "model.json").read_text()))
                         for s in sessions] for run in ("serial", "dask")}
-        same = models["serial"] == models["dask"]
-        ceiling_s = independent_processes(sessions, Path(tmp) / "plain", args.workers)
-    failed = [r["session"] for r in serial + parallel if r["status"] != "done"]
+        ceiling_s = independent_processes(sessions, Path(tmp) / "plain", workers)
     task_s = sum(r["seconds"] for r in parallel)
-    overhead = (dask_s * args.workers - task_s) / len(sessions)
-    print(f"{len(sessions)} sessions, {args.workers} workers")
-    print(f"{'serial s':>9} {'dask s':>7} {'speed-up':>8} | {'overhead/session s':>18} "
-          f"{'empty task ms':>13} | {'plain processes s':>17} {'ceiling':>7} {'dask/ceiling':>12} "
-          f"| same models")
-    print(f"{serial_s:>9.1f} {dask_s:>7.1f} {serial_s / dask_s:>8.2f} | {overhead:>18.2f} "
-          f"{1000 * empty_task_round_trip(args.workers):>13.2f} | {ceiling_s:>17.1f} "
-          f"{serial_s / ceiling_s:>7.2f} {ceiling_s / dask_s:>12.2f} | {same}")
-    print(f"target: speed-up ≥ 1.7 {'met' if serial_s / dask_s >= 1.7 else 'MISSED'}"
+    return {"serial": serial_s, "dask": dask_s, "plain": ceiling_s,
+            "speed_up": serial_s / dask_s, "ceiling": serial_s / ceiling_s,
+            "share": ceiling_s / dask_s, "overhead": (dask_s * workers - task_s) / len(sessions),
+            "same": models["serial"] == models["dask"],
+            "failed": [r["session"] for r in serial + parallel if r["status"] != "done"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sessions", default="/tmp/refit_sessions")
+    parser.add_argument("--count", type=int, default=12)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3)
+    args = parser.parse_args()
+    sessions = stored_sessions(Path(args.sessions), args.count)
+    print(f"{len(sessions)} sessions, {args.workers} workers, {args.rounds} rounds")
+    print(f"{'round':>5} {'serial s':>9} {'dask s':>7} {'speed-up':>8} | {'overhead/session s':>18} "
+          f"| {'plain processes s':>17} {'ceiling':>7} {'dask/ceiling':>12} | same models")
+    rounds = []
+    for k in range(args.rounds):
+        r = one_round(sessions, args.workers)
+        rounds.append(r)
+        print(f"{k + 1:>5} {r['serial']:>9.1f} {r['dask']:>7.1f} {r['speed_up']:>8.2f} | "
+              f"{r['overhead']:>18.2f} | {r['plain']:>17.1f} {r['ceiling']:>7.2f} "
+              f"{r['share']:>12.2f} | {r['same']}", flush=True)
+    median = {key: statistics.median(r[key] for r in rounds)
+              for key in ("serial", "dask", "speed_up", "overhead", "plain", "ceiling", "share")}
+    print(f"{'median':>6}{median['serial']:>8.1f} {median['dask']:>7.1f} {median['speed_up']:>8.2f} | "
+          f"{median['overhead']:>18.2f} | {median['plain']:>17.1f} {median['ceiling']:>7.2f} "
+          f"{median['share']:>12.2f} | {all(r['same'] for r in rounds)}")
+    print(f"empty task round trip: {1000 * empty_task_round_trip(args.workers):.2f} ms")
+    failed = sorted({name for r in rounds for name in r["failed"]})
+    print(f"target: median speed-up ≥ 1.7 {'met' if median['speed_up'] >= 1.7 else 'MISSED'}"
           + (f"; FAILED sessions: {', '.join(failed)}" if failed else ""))
 
 
