@@ -3,6 +3,7 @@ averaging with invalid pixels masked, bad frames re-captured, a stalled stream a
 
 import numpy as np
 import pytest
+from scipy.ndimage import maximum_filter, minimum_filter
 
 from acquisition.camera import CaptureSettings, SimCamera, frame_from_imgframe
 from acquisition.errors import CameraError, CameraTimeout
@@ -23,13 +24,20 @@ def test_a_view_averages_frames_and_its_noise_drops_as_root_n():
     with _camera(CaptureSettings(frames=8, settle_s=0.0)) as cam:
         averaged = [cam.capture_view() for _ in range(2)]
 
+    # the noise of the part's faces: off its depth edges, where a frame's flying pixels (tens of
+    # mm, one pixel in hundreds) would make the spread of a few pixels' luck (2.3-3.5 over seeds)
+    depth = averaged[0].depth_mm
+    valid = depth > 0
+    span = maximum_filter(np.where(valid, depth, 0), 5) - minimum_filter(np.where(valid, depth, 1e9), 5)
+    faces = minimum_filter(valid, 5) & (span < 20.0)
+
     def spread(views):
         a, b = views[0].depth_mm, views[1].depth_mm
-        both = (a > 0) & (b > 0)
+        both = faces & (a > 0) & (b > 0)
         return np.std(a[both] - b[both]) / np.sqrt(2)
 
     ratio = spread(single) / spread(averaged)
-    assert 2.2 < ratio < 3.6                  # √8 ≈ 2.8 (1 mm rounding spoils it a little)
+    assert 2.5 < ratio < 3.2                  # √8 ≈ 2.83; 2.73-2.91 over eight camera seeds
     view = averaged[0]
     assert view.intrinsics[0, 0] == pytest.approx(440.0)
     assert len(view.sequences) == 8 and view.valid_count.max() == 8
