@@ -16,6 +16,7 @@ import datetime
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable
 
 import depthai as dai
@@ -166,41 +167,52 @@ def _cast(scene, origins: np.ndarray, directions: np.ndarray):
     return hit["t_hit"].numpy().astype(float), hit["primitive_normals"].numpy().astype(float)
 
 
+def view_geometry(world: World, table_angle_deg: float, physics: DepthPhysics, k: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What every frame of one view shares, per pixel (row-major): the depth along its ray (mm,
+    inf where it meets nothing), whether it meets the scene, whether the right camera sees that
+    point too (else an occlusion hole), and the chance that its match fails at its incidence
+    (foreshortened texture: from ``grazing_start_deg`` to all beyond ``grazing_limit_deg``)."""
+    w, h = physics.size
+    scene = _scene(world.scene_in_camera(table_angle_deg))
+    rays = _rays(k, (w, h))
+    t, normals = _cast(scene, np.zeros(3), rays)   # rays have unit z: the ray parameter is the depth
+    hit = np.isfinite(t) & (t > 0)
+    right = np.array([physics.baseline_mm, 0.0, 0.0])
+    to_point = rays * np.where(hit, t, 0.0)[:, None] - right
+    dist = np.linalg.norm(to_point, axis=1)
+    t_r, _ = _cast(scene, right, to_point / np.maximum(dist, 1e-9)[:, None])
+    seen = hit & ~(t_r < dist - 0.5)
+    cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
+    incidence = np.degrees(np.arccos(np.clip(cos_inc, 0, 1)))
+    p_fail = np.clip((incidence - physics.grazing_start_deg)
+                     / (physics.grazing_limit_deg - physics.grazing_start_deg), 0, 1)
+    for array in (t, hit, seen, p_fail):
+        array.flags.writeable = False        # shared by the frames of the view
+    return t, hit, seen, p_fail
+
+
 def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
-                 k: np.ndarray, rng: np.random.Generator, ideal: bool = False) -> np.ndarray:
+                 k: np.ndarray, rng: np.random.Generator, ideal: bool = False,
+                 geometry: tuple | None = None) -> np.ndarray:
     """One depth image (h, w) uint16 in millimetres, 0 where invalid, of ``world`` at the given
     physical table angle, seen by the reference camera with intrinsics ``k``.
 
     ``ideal`` skips noise, quantisation, holes and flying pixels (the exact depth, rounded to mm).
     The static part of the error (:func:`disparity_error`) is drawn from ``world.seed`` and the
-    angle, so frames of one view share it."""
+    angle, so frames of one view share it. ``geometry``: the view's :func:`view_geometry`, if
+    already cast for an earlier frame."""
     w, h = physics.size
-    scene = _scene(world.scene_in_camera(table_angle_deg))
-    rays = _rays(k, (w, h))
-    t, normals = _cast(scene, np.zeros(3), rays)
-    z = t.copy()                         # rays have unit z, so the ray parameter is the depth
-    valid = np.isfinite(z) & (z > 0)
-    if not ideal:
-        # The right camera must see the point too (else: occlusion hole).
-        right = np.array([physics.baseline_mm, 0.0, 0.0])
-        points = rays * np.where(valid, z, 0.0)[:, None]
-        to_point = points - right
-        dist = np.linalg.norm(to_point, axis=1)
-        t_r, _ = _cast(scene, right, to_point / np.maximum(dist, 1e-9)[:, None])
-        valid &= ~(t_r < dist - 0.5)
-        # Grazing incidence: matches fail progressively beyond grazing_start, all beyond the limit.
-        cos_inc = np.abs(np.einsum("ij,ij->i", normals, rays / np.linalg.norm(rays, axis=1)[:, None]))
-        incidence = np.degrees(np.arccos(np.clip(cos_inc, 0, 1)))
-        p_fail = np.clip((incidence - physics.grazing_start_deg)
-                         / (physics.grazing_limit_deg - physics.grazing_start_deg), 0, 1)
-        valid &= rng.random(len(z)) >= p_fail
+    t, hit, seen, p_fail = geometry or view_geometry(world, table_angle_deg, physics, k)
+    z = t.copy()
+    valid = hit if ideal else seen & (rng.random(len(z)) >= p_fail)
     z = np.where(valid, z, 0.0).reshape(h, w)
     valid = valid.reshape(h, w)
     if ideal:
         return np.round(z).astype(np.uint16)
     fb = physics.focal_px() * physics.baseline_mm
     disparity = np.where(valid, fb / np.where(valid, z, 1.0), 0.0)
-    noise = disparity_error(physics, (h, w), rng, _view_rng(world, table_angle_deg))
+    noise = disparity_error(physics, (h, w), rng, _view_key(world, table_angle_deg))
     steps = 2 ** physics.subpixel_bits
     disparity = np.round((disparity + noise) * steps) / steps
     valid &= (disparity > 0) & (disparity <= physics.max_disparity_px)
@@ -209,10 +221,10 @@ def render_depth(world: World, table_angle_deg: float, physics: DepthPhysics,
     return np.clip(np.round(depth), 0, 65535).astype(np.uint16)
 
 
-def _view_rng(world: World, table_angle_deg: float) -> np.random.Generator:
-    """The random stream of a view's static error: the same for every frame at one table angle
-    (to 0.001°) on one bench."""
-    return np.random.default_rng([world.seed, int(round(table_angle_deg * 1000)) % 2 ** 32])
+def _view_key(world: World, table_angle_deg: float) -> tuple[int, int]:
+    """The seed of a view's static error: the same for every frame at one table angle (to
+    0.001°) on one bench."""
+    return world.seed, int(round(table_angle_deg * 1000)) % 2 ** 32
 
 
 def _unit_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> np.ndarray:
@@ -223,16 +235,28 @@ def _unit_field(rng: np.random.Generator, shape: tuple[int, int], sigma_px: floa
     return field / max(field.std(), 1e-12)
 
 
-def disparity_error(physics: DepthPhysics, shape: tuple[int, int], rng: np.random.Generator,
-                    static_rng: np.random.Generator) -> np.ndarray:
-    """One frame's disparity error (px, shape h × w): a fine part correlated over the matching
-    window, partly static (``static_rng``: the view's own stream) and partly new each frame
-    (``rng``), and a static long-range part; σ ``disparity_noise_px`` in all."""
+@lru_cache(maxsize=4)
+def _static_error(physics: DepthPhysics, shape: tuple[int, int], view_key: tuple[int, int]
+                  ) -> np.ndarray:
+    """The static parts of a view's disparity error (px, before the frame's scaling): the
+    long-range part and the static share of the fine part, drawn from the view's own stream
+    (``view_key``, :func:`_view_key`) once and kept for its frames (read-only)."""
+    rng = np.random.default_rng(list(view_key))
     long_share, static = physics.long_range_share, physics.static_share
-    fine = physics.noise_correlation_px
-    total = (np.sqrt(long_share) * _unit_field(static_rng, shape, physics.long_range_px)
-             + np.sqrt((1 - long_share) * static) * _unit_field(static_rng, shape, fine)
-             + np.sqrt((1 - long_share) * (1 - static)) * _unit_field(rng, shape, fine))
+    out = (np.sqrt(long_share) * _unit_field(rng, shape, physics.long_range_px)
+           + np.sqrt((1 - long_share) * static) * _unit_field(rng, shape, physics.noise_correlation_px))
+    out.flags.writeable = False
+    return out
+
+
+def disparity_error(physics: DepthPhysics, shape: tuple[int, int], rng: np.random.Generator,
+                    view_key: tuple[int, int]) -> np.ndarray:
+    """One frame's disparity error (px, shape h × w): a fine part correlated over the matching
+    window, partly static (the view's, :func:`_static_error`) and partly new each frame
+    (``rng``), and a static long-range part; σ ``disparity_noise_px`` in all."""
+    fresh = (1 - physics.long_range_share) * (1 - physics.static_share)
+    total = (_static_error(physics, shape, view_key)
+             + np.sqrt(fresh) * _unit_field(rng, shape, physics.noise_correlation_px))
     return total * physics.disparity_noise_px / max(total.std(), 1e-12)
 
 
@@ -345,6 +369,7 @@ class SimDepthCamera:
         self.intrinsics = _intrinsics(self.physics, self.calibration)
         self._rng = np.random.default_rng(self.seed)
         self._render_lock = threading.Lock()
+        self._geometry: tuple | None = None         # (angle, view_geometry) of the last frame
         self._stopping = threading.Event()
         self._finished = threading.Event()
         self._pipeline = None
@@ -354,10 +379,15 @@ class SimDepthCamera:
         self._link_down = threading.Event()
 
     def render(self, table_angle_deg: float, ideal: bool = False) -> np.ndarray:
-        """One depth image (uint16 mm) at the given physical angle (thread-safe)."""
+        """One depth image (uint16 mm) at the given physical angle (thread-safe); the rays are
+        cast once while the table stands at one angle (the frames of a view differ only by
+        their noise)."""
         with self._render_lock:
+            if self._geometry is None or self._geometry[0] != table_angle_deg:
+                self._geometry = (table_angle_deg, view_geometry(
+                    self.world, table_angle_deg, self.physics, self.intrinsics))
             return render_depth(self.world, table_angle_deg, self.physics, self.intrinsics,
-                                self._rng, ideal)
+                                self._rng, ideal, self._geometry[1])
 
     def start(self) -> "SimDepthCamera":
         """Open the device and start streaming; while its link is down (:meth:`disconnect`)
