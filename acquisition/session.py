@@ -74,6 +74,9 @@ class ScanSession:
     def __init__(self, path: Path, manifest: dict):
         self.path, self.manifest = Path(path), manifest
         self._lock_fd: int | None = None
+        # view index -> (size, mtime) of its file when it last loaded whole: a file unchanged
+        # since is not read again to know it is done (the loop asks after every view)
+        self._loaded: dict[int, tuple[int, int]] = {}
 
     def lock(self) -> None:
         """Hold the session for this process (an advisory lock on ``.lock``, let go when the
@@ -178,6 +181,7 @@ class ScanSession:
     def load_view(self, index: int) -> ViewRecord:
         target = self.view_path(index)
         try:
+            stat = target.stat()
             with np.load(target, allow_pickle=False) as data:
                 missing = _VIEW_KEYS - set(data.files)
                 if missing:
@@ -189,8 +193,10 @@ class ScanSession:
                 view = View(depth, data["valid_count"], data["intrinsics"],
                             data["sequences"].tolist(), data["timestamps_s"].tolist(),
                             int(data["rejected_frames"]))
-                return ViewRecord(index, view, float(data["commanded_deg"]),
-                                  float(data["reported_deg"]), float(data["captured_at"]))
+                record = ViewRecord(index, view, float(data["commanded_deg"]),
+                                    float(data["reported_deg"]), float(data["captured_at"]))
+            self._loaded[index] = (stat.st_size, stat.st_mtime_ns)
+            return record
         except SessionError:
             raise
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
@@ -198,14 +204,18 @@ class ScanSession:
                                "that view again") from exc
 
     def views_done(self) -> list[int]:
-        """Indices of the views whose record on disk is complete and readable."""
+        """Indices of the views whose record on disk is complete and readable (a file is read
+        again only if its size or modification time changed since it last loaded)."""
         done = []
         for path in sorted(self.views_dir.glob("[0-9][0-9][0-9][0-9].npz")):
+            index = int(path.stem)
             try:
-                self.load_view(int(path.stem))
-            except SessionError:
+                stat = path.stat()
+                if self._loaded.get(index) != (stat.st_size, stat.st_mtime_ns):
+                    self.load_view(index)
+            except (OSError, SessionError):
                 continue
-            done.append(int(path.stem))
+            done.append(index)
         return done
 
     def set_aside_damaged(self) -> list[int]:

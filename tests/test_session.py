@@ -46,6 +46,12 @@ def test_damaged_files_are_named(tmp_path):
     assert session.views_done() == [0]                 # the damaged view is to be captured again
     with pytest.raises(SessionError, match="0001.npz is damaged"):
         session.load_view(1)
+    # a view known whole, then cut short in place (a pulled disk, another program): not done
+    whole = session.view_path(0).read_bytes()
+    session.view_path(0).write_bytes(whole[: len(whole) // 2])
+    assert session.views_done() == []
+    session.view_path(0).write_bytes(whole)
+    assert session.views_done() == [0]
     # a damaged manifest: the session goes on from its copy; both damaged, it is named
     (tmp_path / "s" / "manifest.json").write_text("{not json")
     assert ScanSession.open(tmp_path / "s").manifest["plan"]["angles_deg"] == [0.0, 10.0]
