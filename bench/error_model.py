@@ -47,7 +47,7 @@ from fitting.unit_vectors import tangent_basis
 from fitting.discovery import discover
 from hardware_sim.labelled_clouds import labelled_cloud, labelled_model
 from hardware_sim.parts import PART_LIBRARY
-from hardware_sim.evaluate import near_miss_line, near_miss_scores, score_session
+from hardware_sim.evaluate import calibration_errors, near_miss_line, near_miss_scores, score_session
 from hardware_sim.truth import relation_value, transform_surface, truth_primitive
 
 SIM_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml"
@@ -214,6 +214,7 @@ def main() -> None:
     print(f"sensor profile: {systematic.source if systematic else 'none (statistical only)'}")
     print(f"{'cloud':<22} {'n':>4} | {'total: rms  max|z| >5':>22} | {'statistical: rms max|z| >5':>27}")
     near = Counter()
+    axes: list[dict] = []          # each scan's turntable calibration against the true axis
     pooled = {"labelled clouds": {p: [] for p in PARTS_OF_STD}, "scans": {p: [] for p in PARTS_OF_STD}}
 
     def show(label: str, zs: dict, kind: str) -> None:
@@ -236,10 +237,23 @@ def main() -> None:
             for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
                 model, truth, relations, score = session_model(directory)
                 show(directory.name, z_scores(model, truth, relations), "scans")
+                manifest = json.loads((directory / "manifest.json").read_text())
+                axis = calibration_errors(manifest["calibration"],
+                                          json.loads((directory / "sim_truth.json").read_text()))
+                axes.append(axis)
+                print(f"{'':<22} turntable axis ({manifest.get('calibration_source', '?')}): "
+                      f"{axis['direction_deg']:.3f}° off ({axis['direction_sigmas']:.1f} σ), its "
+                      f"point {axis['position_mm']:.3f} mm off ({axis['position_sigmas']:.1f} σ)")
                 for miss in near_miss_scores(model, score["part"], score["mapping"]):
                     print(f"{'':<22} {near_miss_line(miss)}")
                     near[("resolvable" if miss["resolvable"] else "unresolved")
                          + (", enforced" if miss["enforced"] else "")] += 1
+    if axes:
+        for what, key in (("direction", "direction_sigmas"), ("point", "position_sigmas")):
+            ratio = np.array([a[key] for a in axes])
+            print(f"turntable axis {what} over {len(axes)} scans: error / its std RMS "
+                  f"{np.sqrt(np.nanmean(ratio ** 2)):.2f} (√2 = 1.41 if the std is right: a 2-D "
+                  f"error), max {np.nanmax(ratio):.1f}")
     if near:
         print("near-misses in the scans: " + ", ".join(f"{n} {k}" for k, n in sorted(near.items())))
     everything = {p: pooled["labelled clouds"][p] + pooled["scans"][p] for p in PARTS_OF_STD}

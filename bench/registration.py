@@ -25,7 +25,7 @@ from acquisition.config import load_config  # noqa: E402
 from acquisition.registration import register_views  # noqa: E402
 from acquisition.scan import capture  # noqa: E402
 from acquisition.session import ScanSession  # noqa: E402
-from hardware_sim.evaluate import cloud_to_mesh, pose_errors  # noqa: E402
+from hardware_sim.evaluate import calibration_errors, cloud_to_mesh, pose_errors  # noqa: E402
 from hardware_sim.parts import load_part  # noqa: E402
 
 
@@ -111,16 +111,13 @@ def main() -> None:
         start = time.perf_counter()
         graph = pose_errors(_icp_pose_graph(records, cal, config.registration), truth)
         t_graph = time.perf_counter() - start
-        true_c2t = np.asarray(truth["camera_to_part_at_zero"])
-    t2c = np.linalg.inv(true_c2t)
-    a_true, p_true = t2c[:3, 2], t2c[:3, 3]
-    a, p = np.asarray(cal.axis_direction_camera), np.asarray(cal.axis_point_camera)
-    d = p - p_true
+    axis = calibration_errors(cal.__dict__, truth)
     n = len(records)
     print(f"part {args.part}, {n} views, capture {t_capture / n:.2f} s/view")
-    print(f"calibration: axis error {np.degrees(np.arccos(min(1, abs(a @ a_true)))):.3f}° "
-          f"(target 0.1°), position error {np.linalg.norm(d - (d @ a_true) * a_true):.3f} mm "
-          f"(target 0.2 mm), angle scale {cal.angle_scale:.4f} (true 1), {t_cal:.1f} s")
+    print(f"calibration: axis error {axis['direction_deg']:.3f}° (target 0.1°; "
+          f"{axis['direction_sigmas']:.1f} σ), position error {axis['position_mm']:.3f} mm "
+          f"(target 0.2 mm; {axis['position_sigmas']:.1f} σ), angle scale {cal.angle_scale:.4f} "
+          f"(true 1), {t_cal:.1f} s")
     for name, e, t in (("turntable bundle adjustment", ours, t_reg),
                        ("ICP + open3d pose graph from it", graph, t_graph),
                        ("baseline: ICP alone from identity", base, t_base)):

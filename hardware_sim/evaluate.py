@@ -20,7 +20,8 @@ from .truth import relation_value, transform_surface, truth_primitive
 from .world import rz
 
 __all__ = ["pose_errors", "cloud_to_mesh", "match_segments", "relation_residual", "relation_scores",
-           "relation_rows", "near_miss_scores", "score_session", "worst_dimension_errors", "RESOLVED_SIGMAS"]
+           "relation_rows", "near_miss_scores", "calibration_errors", "score_session",
+           "worst_dimension_errors", "RESOLVED_SIGMAS"]
 
 RESOLVED_SIGMAS = 5.0     # a near-miss this many total σ away is one the station resolves
 
@@ -52,6 +53,28 @@ def pose_errors(registration: dict, truth: dict) -> dict:
         cam_centre = np.linalg.inv(r) @ np.r_[centre, 1.0]
         trans.append(float(np.linalg.norm(err[:3, :3] @ cam_centre[:3] + err[:3, 3] - cam_centre[:3])))
     return {"rotation_deg": np.array(rot), "translation_mm": np.array(trans), "alignment": g}
+
+
+def calibration_errors(calibration: dict, truth: dict) -> dict:
+    """A turntable calibration (``axis_direction_camera``, ``axis_point_camera``, camera frame,
+    mm; with ``axis_std_deg`` and ``point_std_mm`` if it reports them) against the sim's true
+    axis: the direction's error (deg), the distance of its point off the true axis (mm) and
+    that offset in the camera frame, and both errors over the calibration's own std (both are
+    2-D errors, of RMS √2 σ when the std is right; NaN without a std)."""
+    table_to_camera = np.linalg.inv(np.asarray(truth["camera_to_part_at_zero"], float))
+    true_axis, true_point = table_to_camera[:3, 2], table_to_camera[:3, 3]
+    axis = np.asarray(calibration["axis_direction_camera"], float)
+    d = np.asarray(calibration["axis_point_camera"], float) - true_point
+    offset = d - (d @ true_axis) * true_axis
+    direction_deg = float(np.degrees(np.arccos(min(1.0, abs(float(axis @ true_axis))))))
+    position_mm = float(np.linalg.norm(offset))
+    def sigmas(error: float, key: str) -> float:
+        std = float(calibration.get(key) or 0.0)
+        return error / std if std > 0 else float("nan")
+
+    return {"direction_deg": direction_deg, "position_mm": position_mm, "offset_camera_mm": offset,
+            "direction_sigmas": sigmas(direction_deg, "axis_std_deg"),
+            "position_sigmas": sigmas(position_mm, "point_std_mm")}
 
 
 def cloud_to_mesh(points_part: np.ndarray, part: Part, part_to_platter: np.ndarray,
