@@ -11,6 +11,7 @@ from .calibration import TurntableCalibration, calibrate
 from .config import StationConfig, load_config
 from .devices import open_devices
 from .session import ViewRecord
+from .station import camera_view_shift_mm
 
 __all__ = ["run_calibration"]
 
@@ -34,6 +35,7 @@ def run_calibration(config_path: str | None = None, part: str | None = None,
     config = load_config(config_path)
     records = capture_sweep(config, part, progress)
     result = calibrate(records, icp_distance_mm=config.registration.icp_distance_mm * 1.5,
-                       min_correction_deg=config.registration.min_correction_deg)
+                       min_correction_deg=config.registration.min_correction_deg,
+                       view_shift_mm=camera_view_shift_mm(config))
     result.save(config.calibration_path)
     return result

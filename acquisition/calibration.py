@@ -39,7 +39,10 @@ class TurntableCalibration:
     """camera_to_table: 4×4 camera → turntable frame (origin on the axis at the platter top, z up
     the axis, the camera on the table's −y side); axis in camera coordinates; angle_scale
     (measured/commanded rotation); standard deviations of the axis direction (deg) and of its
-    position across the axis (mm)."""
+    position across the axis (mm): totals of the adjustment's (its covariance times
+    ``error_inflation``) and of the camera's systematic error per view carried through it
+    (``axis_std_systematic_deg``, ``point_std_systematic_mm``; zero where no sensor profile was
+    given)."""
 
     camera_to_table: list
     axis_direction_camera: list
@@ -52,6 +55,8 @@ class TurntableCalibration:
     scale_std: float = 0.0
     angle_scale_measured: float = 1.0
     error_inflation: float = 1.0
+    axis_std_systematic_deg: float = 0.0
+    point_std_systematic_mm: float = 0.0
 
     def matrix(self) -> np.ndarray:
         return np.asarray(self.camera_to_table, dtype=float)
@@ -143,8 +148,16 @@ def prepare_calibration(records: list[ViewRecord], clean: list[np.ndarray],
 def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
               min_height_mm: float = 2.0, min_correction_deg: float = 0.25,
               clean: list[np.ndarray] | None = None,
-              cache: CalibrationCache | None = None) -> TurntableCalibration:
+              cache: CalibrationCache | None = None,
+              view_shift_mm: float = 0.0) -> TurntableCalibration:
     """Estimate the turntable axis from views of a rigid object at their commanded angles.
+
+    ``view_shift_mm``: the camera's systematic error per view along its optical axis (a sensor
+    profile's ``surface_mm``), what averaging a view's frames and points leaves — the static,
+    long-range part of stereo depth error moves all that one view sees —, carried through the
+    adjustment into the axis' standard deviations. (Its tilts are left out: the axis direction
+    was within its std already, 0.1-2.2 σ over 18 simulated scans, and a whole view's tilt is
+    smaller than one surface's.)
 
     The angle scale is measured too, but the table's own (1: the firmware's steps per degree) is
     kept unless the measured one differs by more than its error can explain and turns some view
@@ -169,12 +182,16 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
                            "(e.g. 24 over a turn) of a larger object")
     axis, point = _axis_from(start, normal)
     # ... then the turntable bundle adjustment over all overlapping pairs.
-    fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0)
+    fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0, view_shift_mm=view_shift_mm)
     # How far the views' angles scatter about the table's sets the errors' true size.
     inflation = angle_error_inflation(adjust_turntable(clouds, angles_cmd, fit.axis, fit.point,
                                                        scale=fit.scale, per_view=True,
                                                        offset_prior_deg=30.0))
-    scale_std = inflation * fit.scale_std
+    systematic = (np.sqrt(np.maximum(np.diag(fit.systematic), 0.0)) if fit.systematic is not None
+                  else np.zeros(5))
+    axis_sys_deg = float(np.degrees(np.hypot(*systematic[:2]) / np.sqrt(2)))
+    point_sys_mm = float(np.hypot(*systematic[2:4]) / np.sqrt(2))
+    scale_std = float(np.hypot(inflation * fit.scale_std, systematic[4]))
     half_turn_error_deg = abs(fit.scale - 1.0) * 180.0
     scale = fit.scale if (abs(fit.scale - 1.0) > correction_threshold(len(records)) * scale_std
                           and half_turn_error_deg > min_correction_deg) else 1.0
@@ -183,9 +200,11 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
     return TurntableCalibration(
         camera_to_table=table_frame(axis, origin).tolist(), axis_direction_camera=axis.tolist(),
         axis_point_camera=origin.tolist(), angle_scale=direction * scale,
-        axis_std_deg=inflation * fit.axis_std_deg, point_std_mm=inflation * fit.point_std_mm,
+        axis_std_deg=float(np.hypot(inflation * fit.axis_std_deg, axis_sys_deg)),
+        point_std_mm=float(np.hypot(inflation * fit.point_std_mm, point_sys_mm)),
         views=len(records), icp_rmse_mm=fit.rms_mm, scale_std=scale_std,
-        angle_scale_measured=direction * fit.scale, error_inflation=inflation)
+        angle_scale_measured=direction * fit.scale, error_inflation=inflation,
+        axis_std_systematic_deg=axis_sys_deg, point_std_systematic_mm=point_sys_mm)
 
 
 def _wrap(angle_deg: float) -> float:

@@ -27,8 +27,8 @@ from .errors import SessionError, StorageError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
-from .station import (config_systematic, deliver, merged_as_stored, model_cloud, next_views,
-                      worst_uncertainty)
+from .station import (camera_view_shift_mm, config_systematic, deliver, merged_as_stored,
+                      model_cloud, next_views, worst_uncertainty)
 
 __all__ = ["run_scan", "run_batch", "register_session", "registered", "loaded_views",
            "self_calibration"]
@@ -429,7 +429,7 @@ def self_calibration(records: list, clean: list, config: StationConfig,
     """The turntable axis from a scan's own views (no station calibration); ``cache``: what
     :func:`~acquisition.calibration.prepare_calibration` did with them already."""
     return calibrate(records, min_correction_deg=config.registration.min_correction_deg,
-                     clean=clean, cache=cache)
+                     clean=clean, cache=cache, view_shift_mm=camera_view_shift_mm(config))
 
 
 def registered(records: list, clean: list, calibration: TurntableCalibration,

@@ -31,8 +31,9 @@ from .data_files import read_json
 from .durable import atomic_write
 from .session import ScanSession
 
-__all__ = ["Merged", "model_cloud", "station_systematic", "config_systematic", "worst_uncertainty", "next_views",
-           "deliver", "merged_as_stored", "read_merged", "rewrite_report"]
+__all__ = ["Merged", "model_cloud", "station_systematic", "camera_view_shift_mm",
+           "config_systematic", "worst_uncertainty", "next_views", "deliver", "merged_as_stored",
+           "read_merged", "rewrite_report"]
 
 
 @dataclass
@@ -68,6 +69,13 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
                    view_std_deg={int(v): float(e) for v, e in zip(views, angle_std_deg)},
                    source="the station: turntable calibration and per-view registration"
                           + (f"; the camera's {sensor.source}" if sensor.source else ""))
+
+
+def camera_view_shift_mm(config: StationConfig) -> float:
+    """The camera's systematic error per view along its optical axis, for the turntable
+    calibration: its sensor profile's ``surface_mm`` (0 without a profile)."""
+    path = config.sensor_profile_path
+    return read_sensor_profile(path).surface_mm if path else 0.0
 
 
 def config_systematic(config: StationConfig, registration: dict, calibration: dict) -> Systematic:

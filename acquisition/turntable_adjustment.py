@@ -75,13 +75,15 @@ class AdjustmentResult:
     scale_std: float
     rms_mm: float
     residuals: int
+    systematic: np.ndarray | None = None
 
 
 def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.ndarray,
                      point: np.ndarray, scale: float = 1.0, per_view: bool = False,
                      max_turn_deg: float = 45.0, distance_mm: float = 1.0,
                      iterations: int = 8, offset_prior_deg: float = 0.05,
-                     held: np.ndarray | None = None) -> AdjustmentResult:
+                     held: np.ndarray | None = None,
+                     view_shift_mm: float = 0.0) -> AdjustmentResult:
     """Fit the axis and the angle scale (``per_view=False``, calibration) or each view's angle
     offset (``per_view=True``, registration; the scale is then held) to all view pairs turned by
     at most ``max_turn_deg`` relative to each other.
@@ -91,7 +93,9 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
     with clear evidence (missed steps) move as far as the data say. ``held`` (per view; with
     ``per_view``): the offsets of views already settled, NaN for the views to fit: the axis and
     the settled views stay, only the pairs that involve a view to fit count (a re-scan adds
-    views to a registered scan)."""
+    views to a registered scan). ``view_shift_mm`` (calibration only): the std of each view's
+    systematic shift along its camera's optical axis, whose covariance through the fit is
+    returned as ``systematic`` (the fit's parameters: axis tangent 2, point tangent 2, scale)."""
     angles = np.asarray(angles_deg, float)
     n = len(clouds)
     free = np.ones(n, bool) if held is None else np.isnan(held)
@@ -146,14 +150,33 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         std = np.sqrt(np.maximum(np.diag(np.linalg.pinv(normal)), 0.0) * float(np.mean((r0 * w) ** 2)))
         if np.all(np.abs(step) <= 0.1 * std + 1e-12):
             break
-    cov = np.linalg.pinv(info) * float(np.mean((r0 * w) ** 2))
+    inverse = np.linalg.pinv(info)
+    cov = inverse * float(np.mean((r0 * w) ** 2))
+    systematic = None
+    if view_shift_mm and not per_view:
+        b = jac.T @ (_view_shift_columns(terms, matches, poses, n) * w[:, None])
+        systematic = view_shift_mm ** 2 * inverse @ b @ b.T @ inverse
     return AdjustmentResult(
         axis=axis, point=point, scale=scale, offsets_deg=offsets,
         offsets_std_deg=np.sqrt(np.maximum(np.diag(cov)[4:], 0)) if per_view else np.zeros(n),
         axis_std_deg=float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0) / 2))),
         point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
         scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,
-        rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0))
+        rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0), systematic=systematic)
+
+
+def _view_shift_columns(terms, matches, poses, n: int) -> np.ndarray:
+    """∂r/∂(each view's shift along its camera's optical axis ĉ) for each pair's rows: the
+    static, long-range part of a stereo camera's depth error moves what one view sees as a
+    whole. For r = n_i·(X_j − X_i): ∂r/∂τ_j = n_i·ĉ_j, ∂r/∂τ_i = −n_i·ĉ_i."""
+    cols = np.zeros((sum(len(t[0]) for t in terms), n))
+    row = 0
+    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
+        rows = slice(row, row + len(xi))
+        cols[rows, j] += ni @ poses[j][:3, 2]
+        cols[rows, i] -= ni @ poses[i][:3, 2]
+        row += len(xi)
+    return cols
 
 
 def _shared_columns(jac: np.ndarray, terms, matches, state, turns_deg, angles_deg) -> None:

@@ -73,6 +73,53 @@ def test_the_adjustment_jacobian_matches_central_differences(per_view):
     np.testing.assert_allclose(jac, numeric, atol=1e-6 * np.abs(numeric).max())
 
 
+def test_each_views_systematic_shift_is_carried_into_the_axis():
+    """The camera's error per view (a shift along its optical axis: the static, long-range
+    part of stereo depth error) through the turntable adjustment: over 40 draws of it on
+    twelve views of a block, the axis point's scatter is the covariance the adjustment
+    predicts for it."""
+    from acquisition import turntable_adjustment as ta
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    axis = np.array([0.01, -0.88, -0.47]) / np.linalg.norm([0.01, -0.88, -0.47])
+    point = np.array([0.0, 5.0, 320.0])
+    # a 50 × 40 × 20 block's four sides and top around the axis (table frame: z up the axis)
+    sides = []
+    for normal, centre, u, v in [((1, 0, 0), (25, 0, 10), (0, 1, 0), (0, 0, 1)),
+                                 ((-1, 0, 0), (-25, 0, 10), (0, 1, 0), (0, 0, 1)),
+                                 ((0, 1, 0), (0, 20, 10), (1, 0, 0), (0, 0, 1)),
+                                 ((0, -1, 0), (0, -20, 10), (1, 0, 0), (0, 0, 1)),
+                                 ((0, 0, 1), (0, 0, 20), (1, 0, 0), (0, 1, 0))]:
+        a, b = rng.uniform(-1, 1, (2, 600))
+        sides.append((np.asarray(centre) + np.outer(a, u) * 18 + np.outer(b, v) * 9,
+                      np.tile(normal, (600, 1)).astype(float)))
+    table = np.vstack([p for p, _ in sides]), np.vstack([n for _, n in sides])
+    to_camera = np.eye(4)                      # table frame → camera frame: z up onto the axis
+    to_camera[:3, :3] = Rotation.align_vectors([axis], [[0.0, 0.0, 1.0]])[0].as_matrix()
+    to_camera[:3, 3] = point
+    angles = np.arange(12) * 30.0
+    views = []
+    for angle in angles:
+        pose = ta.axis_turn(axis, point, angle) @ to_camera        # the view's camera frame
+        views.append((table[0] @ pose[:3, :3].T + pose[:3, 3], table[1] @ pose[:3, :3].T))
+    shift_mm = 0.1
+    scatter, predicted = [], None
+    for _ in range(40):
+        clouds = [ta.ViewCloud(points + [0.0, 0.0, rng.normal(0, shift_mm)], normals,
+                               np.arange(0, 3000, 3)) for points, normals in views]
+        fit = ta.adjust_turntable(clouds, angles, axis, point, view_shift_mm=shift_mm)
+        off = fit.point - point
+        scatter.append(ta.tangent_basis(axis).T @ (off - (off @ axis) * axis))
+        predicted = fit.systematic[2:4, 2:4]
+    observed = np.cov(np.array(scatter).T)
+    # 40 draws of a 2-D scatter: its variance known to ±16 %, so within 0.6-1.5 (1.10-1.41 over
+    # three seeds: the linearisation, its correspondences held, falls ~10 % short in std)
+    assert 0.6 < np.trace(observed) / np.trace(predicted) < 1.5
+    # and it matters: several times the adjustment's own covariance of these noise-free views
+    assert np.trace(predicted) > 4 * fit.point_std_mm ** 2
+
+
 @pytest.mark.parametrize("part,flagged", [("stepped_block", True), ("chamfered_block", False)])
 def test_a_first_sweep_too_sparse_for_the_part_is_flagged(tmp_path, part, flagged):
     """Eight views 45° apart pin the chamfered block's table angles to ~0.05°, and the stepped
