@@ -121,20 +121,17 @@ def _check_against_truth(out, session, truth):
     """The scan's self-calibration and registration against the simulator's ground truth."""
     import open3d as o3d
     from hardware_sim.depth_camera import DepthPhysics
-    from hardware_sim.evaluate import cloud_to_mesh, pose_errors
+    from hardware_sim.evaluate import calibration_errors, cloud_to_mesh, pose_errors
     from hardware_sim.parts import load_part
 
-    table_to_camera = np.linalg.inv(np.asarray(truth["camera_to_part_at_zero"]))
-    a_true, p_true = table_to_camera[:3, 2], table_to_camera[:3, 3]
     cal = session.manifest["calibration"]
-    a, p = np.asarray(cal["axis_direction_camera"]), np.asarray(cal["axis_point_camera"])
+    axis = calibration_errors(cal, truth)
     # within 3.5 of the reported σ (per component; a 2-D error beyond it: 0.2 %), and within
     # what the station needs of 24 views
-    axis_error = np.degrees(np.arccos(min(1.0, a @ a_true)))
-    assert axis_error < 3.5 * cal["axis_std_deg"] and axis_error < 0.1
-    off = p - p_true
-    point_error = np.linalg.norm(off - (off @ a_true) * a_true)
-    assert point_error < 3.5 * cal["point_std_mm"] and point_error < 0.2
+    assert axis["direction_deg"] < 3.5 * cal["axis_std_deg"] and axis["direction_deg"] < 0.1
+    assert axis["position_mm"] < 3.5 * cal["point_std_mm"] and axis["position_mm"] < 0.2
+    # the camera's own error per view (the station's sensor profile) is part of that σ
+    assert 0.0 < cal["point_std_systematic_mm"] <= cal["point_std_mm"]
     assert cal["angle_scale"] == 1.0            # the sim table turns as commanded: scale held
     registration = json.loads((out / "registration.json").read_text())
     assert all(v["correction_deg"] < 1e-9 for v in registration["views"])   # nor any view moved
