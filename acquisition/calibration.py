@@ -28,7 +28,7 @@ from .errors import StationError
 from .durable import atomic_write
 from .session import ViewRecord
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
-                                   correction_threshold, view_cloud)
+                                   correction_threshold, shared_stds, view_cloud)
 
 __all__ = ["TurntableCalibration", "CalibrationCache", "calibrate", "prepare_calibration",
            "load_calibration", "table_frame"]
@@ -187,11 +187,9 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
     inflation = angle_error_inflation(adjust_turntable(clouds, angles_cmd, fit.axis, fit.point,
                                                        scale=fit.scale, per_view=True,
                                                        offset_prior_deg=30.0))
-    systematic = (np.sqrt(np.maximum(np.diag(fit.systematic), 0.0)) if fit.systematic is not None
-                  else np.zeros(5))
-    axis_sys_deg = float(np.degrees(np.hypot(*systematic[:2]) / np.sqrt(2)))
-    point_sys_mm = float(np.hypot(*systematic[2:4]) / np.sqrt(2))
-    scale_std = float(np.hypot(inflation * fit.scale_std, systematic[4]))
+    axis_sys_deg, point_sys_mm, scale_sys = (shared_stds(fit.systematic)
+                                             if fit.systematic is not None else (0.0, 0.0, 0.0))
+    scale_std = float(np.hypot(inflation * fit.scale_std, scale_sys))
     half_turn_error_deg = abs(fit.scale - 1.0) * 180.0
     scale = fit.scale if (abs(fit.scale - 1.0) > correction_threshold(len(records)) * scale_std
                           and half_turn_error_deg > min_correction_deg) else 1.0

@@ -71,19 +71,24 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
                           + (f"; the camera's {sensor.source}" if sensor.source else ""))
 
 
+def _camera_profile(config: StationConfig) -> Systematic | None:
+    """The camera's sensor profile (``[camera] sensor_profile``), None if the config has none."""
+    path = config.sensor_profile_path
+    return read_sensor_profile(path) if path else None
+
+
 def camera_view_shift_mm(config: StationConfig) -> float:
     """The camera's systematic error per view along its optical axis, for the turntable
     calibration: its sensor profile's ``surface_mm`` (0 without a profile)."""
-    path = config.sensor_profile_path
-    return read_sensor_profile(path).surface_mm if path else 0.0
+    sensor = _camera_profile(config)
+    return sensor.surface_mm if sensor else 0.0
 
 
 def config_systematic(config: StationConfig, registration: dict, calibration: dict) -> Systematic:
     """:func:`station_systematic` of a session modelled with ``config``: its table's
     repeatability and its camera's sensor profile (``[camera] sensor_profile``)."""
-    path = config.sensor_profile_path
     return station_systematic(registration, calibration, config.turntable.repeatability_deg,
-                              read_sensor_profile(path) if path else None)
+                              _camera_profile(config))
 
 
 def model_cloud(merged: Merged, config: StationConfig,

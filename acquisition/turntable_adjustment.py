@@ -25,7 +25,7 @@ from fitting.unit_vectors import tangent_basis
 from .clouds import transform
 
 __all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn",
-           "angle_error_inflation", "correction_threshold"]
+           "angle_error_inflation", "correction_threshold", "shared_stds"]
 
 
 @dataclass
@@ -156,13 +156,22 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
     if view_shift_mm and not per_view:
         b = jac.T @ (_view_shift_columns(terms, matches, poses, n) * w[:, None])
         systematic = view_shift_mm ** 2 * inverse @ b @ b.T @ inverse
+    axis_std, point_std, scale_std = shared_stds(cov)
     return AdjustmentResult(
         axis=axis, point=point, scale=scale, offsets_deg=offsets,
         offsets_std_deg=np.sqrt(np.maximum(np.diag(cov)[4:], 0)) if per_view else np.zeros(n),
-        axis_std_deg=float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0) / 2))),
-        point_std_mm=float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
-        scale_std=float(np.sqrt(max(cov[4, 4], 0))) if not per_view else 0.0,
+        axis_std_deg=axis_std, point_std_mm=point_std,
+        scale_std=scale_std if not per_view else 0.0,
         rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0), systematic=systematic)
+
+
+def shared_stds(cov: np.ndarray) -> tuple[float, float, float]:
+    """Standard deviations of a covariance of the adjustment's parameters: the axis direction
+    (deg) and the axis point across the axis (mm), each per component of its 2-D tangent
+    (the root mean of the two variances), and the angle scale (its fifth parameter)."""
+    return (float(np.degrees(np.sqrt(max(cov[0, 0] + cov[1, 1], 0) / 2))),
+            float(np.sqrt(max(cov[2, 2] + cov[3, 3], 0) / 2)),
+            float(np.sqrt(max(cov[4, 4], 0))))
 
 
 def _view_shift_columns(terms, matches, poses, n: int) -> np.ndarray:

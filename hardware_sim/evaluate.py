@@ -66,8 +66,10 @@ def calibration_errors(calibration: dict, truth: dict) -> dict:
     axis = np.asarray(calibration["axis_direction_camera"], float)
     d = np.asarray(calibration["axis_point_camera"], float) - true_point
     offset = d - (d @ true_axis) * true_axis
-    direction_deg = float(np.degrees(np.arccos(min(1.0, abs(float(axis @ true_axis))))))
+    # signed: a calibration points its axis up the table, as the truth's is
+    direction_deg = float(np.degrees(np.arccos(np.clip(float(axis @ true_axis), -1.0, 1.0))))
     position_mm = float(np.linalg.norm(offset))
+
     def sigmas(error: float, key: str) -> float:
         std = float(calibration.get(key) or 0.0)
         return error / std if std > 0 else float("nan")
