@@ -42,15 +42,12 @@ from .errors import FitError
 from .initial import estimate_normals, quick_fit
 from .model import Model
 from .primitives import PRIMITIVES
-from .type_selection import choose, fit_types, one_explains_both, simplest_close
+from .type_selection import PREFERENCE, choose, fit_types, one_explains_both, simplest_close
 
 __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment"]
 
 _KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
-_SIMPLER = {"plane": 0, "sphere": 1, "cylinder": 2, "cone": 3}
-
-
 @dataclass
 class SegmentationSettings:
     """Knobs of :func:`segment` (mm, degrees).
@@ -346,9 +343,9 @@ class _Segmenter:
                 self.kill(seed)
                 continue
             best = max(sc for sc, _, _ in local)
-            # the simplest type that explains nearly as much as the best
+            # the preferred type that explains nearly as much as the best
             sc, kind, theta = min((c for c in local if c[0] >= 0.9 * best),
-                                  key=lambda c: _SIMPLER[c[1]])
+                                  key=lambda c: PREFERENCE.index(c[1]))
             candidates.append((sc, int(seed), kind, theta, local))
         candidates.sort(key=lambda c: -c[0])
         for sc, seed, kind, theta, local in candidates:
@@ -366,7 +363,7 @@ class _Segmenter:
                 self.kill(seed)
                 continue
             # among the types whose grown support is nearly the largest, the tightest fit, unless
-            # a type it degenerates to is within 10 % of its spread (then that simpler one)
+            # a type preferred to it is within 10 % of its spread (then the most preferred such)
             most = max(len(g[2]) for g in grown)
             close = {g[0]: g for g in grown if len(g[2]) >= 0.9 * most}
             spreads = {kind: self.spread(*g[:3]) for kind, g in close.items()}

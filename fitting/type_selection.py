@@ -6,12 +6,22 @@ samples the patch's residuals are worth (:mod:`fitting.noise_correlation`, measu
 residuals of the tightest candidate, which leaves only the noise). Counting every point as
 independent lets a flexible type (a near-flat cone, a huge sphere, a cylinder of a kilometre's
 radius) win on a plane's correlated ripple: real depth sensors bend a plane by more than their
-pixel noise over tens of millimetres. Two guards refuse more, never admit:
+pixel noise over tens of millimetres. Three guards refuse more, never admit:
 
+* facing: a type whose normals disagree with the points' own normals by more than 45° at the
+  median is another surface (a plane laid through the thin ring of a bore's band fits its
+  points within the band's height, with its normal across theirs);
 * curvature within reach: a curved type whose radius of curvature at its points is more than
   ``MAX_RADIUS_RATIO`` times the patch's footprint is a plane that bent to the noise;
-* a real gain: a type is chosen over a simpler one it degenerates to only if it lowers the RMS
-  distance enough. Against a cylinder (a cone's limit) by ``min_gain`` (10 %). Against a plane
+* a real gain: a type is chosen over one preferred to it (:data:`PREFERENCE`: the plane, the
+  cylinder, the cone, the sphere, in how often a machined part holds them) only if it lowers
+  the RMS distance enough. Against a curved type by ``min_gain`` (10 %): a cone tends to a
+  cylinder at half-angle 0, and over a short extent each curved type mimics the others (a
+  sphere of a cylinder's radius matches a band of it to within the band's sagitta ``h²/2r``:
+  the 3 mm of a bore seen below a countersink; a sphere touching a countersink's cone along its
+  middle, the cone's short slant), where the sphere's fewer parameters would otherwise win the
+  criterion. On the real scans a bowl's sphere lowers a cylinder's or cone's RMS 1.7-2.8
+  times. Against a plane
   (every curved type's limit) by a factor ``PLANE_GAIN``: on a real sensor a flat face keeps
   smooth bends of a few times its remaining noise (sensor distortion, a cardboard face bulging
   by 2-4 mm), and a curved fit removes them. Its RMS ratio to the plane measures the bend it
@@ -33,27 +43,34 @@ from .noise_correlation import CELLS_ACROSS, effective_samples, patch_cell_mm
 from .primitives import PRIMITIVES
 
 __all__ = ["TypeFit", "select_type", "fit_types", "choose", "simplest_close", "one_explains_both",
-           "KINDS"]
+           "KINDS", "PREFERENCE"]
 
 KINDS = ("plane", "sphere", "cylinder", "cone")
 # A curved type whose radius of curvature is more than this many times the patch's footprint
 # bends less than a sensor's own distortion over it: a box face fitted as a cylinder of 0.9 m.
 MAX_RADIUS_RATIO = 3.0
 PLANE_GAIN = 3.2
+MIN_FACING = np.cos(np.radians(45.0))
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of their inliers
-# The simpler types each type tends to in a limit (infinite radius, half-angle to 90° or 0°).
-LIMITS = {"plane": (), "sphere": ("plane",), "cylinder": ("plane",), "cone": ("plane", "cylinder")}
+# The order types are preferred in where the data cannot tell them apart: the plane (every
+# curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
+# machined part, and the cone's limit), the cone (countersinks, chamfers, drafts), the sphere.
+PREFERENCE = ("plane", "cylinder", "cone", "sphere")
 
 
 @dataclass
 class TypeFit:
     """One type fitted alone to a patch: its residuals over its inliers (mm), the inlier points
-    (n, 3, mm), and its radius of curvature at the points (mm; inf for a plane)."""
+    (n, 3, mm), its radius of curvature at the points (mm; inf for a plane), the median
+    ``|cos|`` of the angle between its normals and the points' own (1 without normals), and
+    which of the patch's points are its inliers (bool, one per point given)."""
 
     kind: str
     residuals: np.ndarray
     points: np.ndarray
     curvature_radius: float
+    facing: float = 1.0
+    kept: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -102,43 +119,56 @@ def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
             continue
         keep = model.inliers("patch")
         inliers = points[keep]
+        facing = 1.0
+        if normals is not None:
+            theta = model.surface("patch").to_vector()
+            cos = np.einsum("ij,ij->i", PRIMITIVES[kind].normals(theta, inliers), normals[keep])
+            facing = float(np.median(np.abs(cos)))
         out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers,
-                            _curvature_radius(model, kind, inliers))
+                            _curvature_radius(model, kind, inliers), facing, keep)
     return out
 
 
 def simplest_close(rms: dict[str, float], min_gain: float = 0.1) -> str:
-    """The type of the smallest RMS in ``rms`` (mm per type), unless a type it degenerates to
-    (:data:`LIMITS`) is within ``min_gain`` of it (a plane: within ``PLANE_GAIN`` times): then
-    the simplest such type."""
+    """The type of the smallest RMS in ``rms`` (mm per type), unless a type preferred to it
+    (:data:`PREFERENCE`) is within ``min_gain`` of it (a plane: within ``PLANE_GAIN`` times):
+    then the most preferred such type."""
     best = min(rms, key=rms.get)
-    simpler = [k for k in rms if k in LIMITS[best]
-               and rms[k] <= (PLANE_GAIN if k == "plane" else 1 + min_gain) * rms[best]]
-    return min(simpler, key=lambda k: (PRIMITIVES[k].dof, rms[k])) if simpler else best
+    close = [k for k in rms if _preferred(k, best)
+             and rms[k] <= (PLANE_GAIN if k == "plane" else 1 + min_gain) * rms[best]]
+    return min(close, key=PREFERENCE.index) if close else best
+
+
+def _preferred(kind: str, to: str) -> bool:
+    return PREFERENCE.index(kind) < PREFERENCE.index(to)
 
 
 def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
     """The type of the lowest BIC at the patch's effective number of samples, among the types
-    whose curvature is within reach, unless a type it degenerates to is within ``min_gain`` of
-    its RMS (then the simplest such type). See the module docstring."""
+    whose curvature is within reach and whose normals face the points' own, unless a type
+    preferred to it is within ``min_gain`` of its RMS (then the most preferred such type). See
+    the module docstring."""
     if not fits:
         raise FitError("no surface type fits these points")
     tightest = min(fits.values(), key=lambda f: f.rms)
     n_eff = effective_samples(tightest.points, tightest.residuals)
     footprint = patch_cell_mm(tightest.points) * CELLS_ACROSS
-    within = {k: f for k, f in fits.items()
-              if k == "plane" or f.curvature_radius <= MAX_RADIUS_RATIO * footprint} or fits
+    within = {k: f for k, f in fits.items() if f.facing >= MIN_FACING
+              and (k == "plane" or f.curvature_radius <= MAX_RADIUS_RATIO * footprint)} or fits
     best = min(within, key=lambda k: within[k].bic(n_eff))
-    return simplest_close({k: f.rms for k, f in within.items() if k == best or k in LIMITS[best]},
+    return simplest_close({k: f.rms for k, f in within.items() if k == best or _preferred(k, best)},
                           min_gain)
 
 
 def one_explains_both(joint: TypeFit, a: TypeFit, b: TypeFit) -> bool:
-    """Whether one surface (``joint``, fitted to the union of two patches) explains them as well
-    as two (``a``, ``b``, the same type): it keeps nearly all of their inliers (a robust fit
-    that trims one patch away explains only the other) and its BIC is no higher, both counted at
-    the effective samples of the two separate fits (the tighter model leaves only the noise)."""
-    if joint.n < JOINT_INLIERS * (a.n + b.n):
+    """Whether one surface (``joint``, fitted to the points of patch ``a`` then those of ``b``)
+    explains them as well as two (``a``, ``b``, the same type): it keeps nearly all of each
+    one's inliers (a robust fit that trims a small patch away explains only the large one: a
+    table's plane would swallow the boxes' faces on it) and its BIC is no higher, both counted
+    at the effective samples of the two separate fits (the tighter model leaves only the
+    noise)."""
+    na = len(a.kept)
+    if joint.kept[:na].sum() < JOINT_INLIERS * a.n or joint.kept[na:].sum() < JOINT_INLIERS * b.n:
         return False
     residuals = np.concatenate([a.residuals, b.residuals])
     n_eff = (effective_samples(a.points, a.residuals) + effective_samples(b.points, b.residuals))

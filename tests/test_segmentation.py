@@ -6,7 +6,7 @@ import pytest
 
 from fitting import FitError
 from fitting.segmentation import segment
-from fitting.type_selection import select_type
+from fitting.type_selection import fit_types, one_explains_both, select_type
 from hardware_sim.evaluate import match_segments
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.surface_samples import sample_cylinder, sample_plane, sample_sphere
@@ -67,6 +67,37 @@ def test_plane_stays_a_plane_and_a_quarter_bore_stays_one_cylinder():
     seg = segment(bore)
     assert [p.kind for p in seg.patches] == ["cylinder"]
     assert seg.patches[0].primitive.radius == pytest.approx(4.0, abs=0.05)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_bores_short_band_is_a_cylinder_and_a_bowl_a_sphere(seed):
+    """The 2.5 mm of a bore (r 6) seen below a countersink: a sphere of its radius matches the
+    band to its sagitta and a flat ring to its height; neither may take a cylinder's place. A
+    bowl (r 75, a Kinect-class 2 mm of noise) is a sphere: it beats a cylinder by far."""
+    rng = np.random.default_rng(seed)
+    band, _, inward = sample_cylinder(rng, [0, 0, 0], [0, 0, 1], 6.0, 200, length=2.5,
+                                      sigma=0.25, inward=True)
+    assert select_type(band, inward) == "cylinder"
+    assert select_type(band, inward, candidates=("sphere", "cylinder", "cone")) == "cylinder"
+    bowl, _, outward = sample_sphere(rng, [0, 0, 80], 75.0, 3000, axis=(0, 0, -1),
+                                     max_polar=1.2, sigma=2.0)
+    assert select_type(bowl, -outward) == "sphere"
+
+
+def test_a_large_plane_does_not_swallow_a_small_face_its_fit_trims_away():
+    """A table's 50 000 points and a box face of 300 standing on it: a plane fitted to both
+    trims the face away and keeps 99.4 % of all the points, but few of the face's: two
+    surfaces. Two halves of one plane are one."""
+    rng = np.random.default_rng(3)
+    table = sample_plane(rng, [0, 0, 1], 0.0, 50_000, centre=[0, 0, 0], size=(400, 400), sigma=1.0)[0]
+    face = sample_plane(rng, [1, 0, 0], 100.0, 300, centre=[100, 0, 40], size=(80, 80), sigma=1.0)[0]
+
+    def fit(points):
+        return fit_types(points, None, ("plane",))["plane"]
+
+    assert not one_explains_both(fit(np.vstack([table, face])), fit(table), fit(face))
+    left, right = table[table[:, 0] < 0], table[table[:, 0] >= 0]
+    assert one_explains_both(fit(np.vstack([left, right])), fit(left), fit(right))
 
 
 def test_adjacency_of_two_faces_of_a_box_is_their_edge():
