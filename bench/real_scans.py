@@ -6,13 +6,22 @@ is known of it:
 
 * tabletop scenes with per-object labels (mOSD, ``learn*.pcd``: Kinect-class): the table plane
   (fitted to the table's labelled points) found within 1° and 3 mm; each object separated from
-  it (share of its points not on the table's surface ≥ 0.95); in the box scenes every surface
-  on an object a plane; in the can scenes (learn33 and up) each object's sides a cylinder with
-  its axis orthogonal to the table (within 3°);
+  it (share of its points not on the table's surface ≥ 0.95); then by what the object is, read
+  from the scene's own colour image (:data:`LYING`, :data:`BOWLS`): a box every surface a
+  plane (the box scenes, learn0-32); a tin, cup or pot standing on the table a cylinder with its
+  axis orthogonal to the table (within 3°; the can scenes, learn33 and up); one lying on its
+  side a cylinder with its axis along the table (within 3°); a bowl a sphere whose radius is
+  within 20 % of half the bowl's width;
 * the stereo mug scene: the table (its largest RANSAC plane) within 1° and 3 mm, the mug's side a
   cylinder orthogonal to it;
 * RealSense box crops (``caixa*.ply``) and the milk carton: their three largest faces planes,
   their raw angles beside the enforced 90° relations.
+
+Each cloud is fitted as its sensor's user would fit it (:func:`sensor_profile`): the
+Kinect-class clouds with that sensor's profile (``config/sensors/kinect_class.toml``, whose
+angle figure this bench measures on the boxes' faces: printed after the table), so that
+discovery tests a relation against the sensor's total error; ``--no-profiles`` fits all with
+statistical error bars only.
 
 Beside them, in the same run: open3d's ``segment_plane`` loop (planes only: how many planes, the
 table), a RANSAC cylinder from ``pyransac3d`` on each can (radius, axis to the table), and the
@@ -20,7 +29,7 @@ error structure of the real organized scans and of the simulated OAK-D by one es
 (:mod:`acquisition.depth_noise`). Seconds per stage and per 10⁵ points; the targets: every known
 face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10⁵ in ≤ 20 s.
 
-    python bench/real_scans.py [DIR] [--only NAME ...]
+    python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles]
 """
 
 from __future__ import annotations
@@ -32,14 +41,30 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from acquisition.config import DEFAULT_CONFIG
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
+from acquisition.sensor_profile import read_sensor_profile
 from fitting.reconstruction import reconstruct
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
 from hardware_sim.world import World, WorldSettings
 
 KINECT_FOCAL_PX, KINECT_BASELINE_MM = 575.0, 75.0
+# Objects that are not what their scene holds most of, per scene and label (object 2 is labels
+# 30-39), as the scans' colour images show them: a tin or crisps tube lying on its side, and
+# white hemispherical bowls (upside down in learn37).
+LYING = {"learn32": {3}, "learn34": {2}, "learn37": {2}}
+BOWLS = {"learn33": {4}, "learn34": {4}, "learn35": {4}, "learn36": {3}, "learn37": {3}}
 SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
+KINECT_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "kinect_class.toml"
+
+
+def sensor_profile(path: Path):
+    """The systematic errors a user of the cloud's sensor gives ``fit``: the Kinect-class profile
+    for the mOSD scenes and the milk carton; none (statistical only) for the RealSense crops and
+    the stereo mug, whose sensors no independent scan here measures."""
+    kinect = path.stem.startswith("learn") or path.stem == "milk"
+    return read_sensor_profile(KINECT_PROFILE) if kinect else None
 
 
 def load(path: Path) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:
@@ -119,20 +144,21 @@ def open3d_planes(points: np.ndarray, distance: float, min_points: int = 500) ->
     return out
 
 
-def check(path: Path, baselines: bool = True) -> dict:
+def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
     """Fit one real cloud and check it against what is known (see the module docstring); with
-    ``baselines``, run open3d's plane loop and pyransac3d's cylinder beside it."""
+    ``baselines``, run open3d's plane loop and pyransac3d's cylinder beside it; with
+    ``profiles``, fit with the cloud's sensor profile (:func:`sensor_profile`)."""
     points, labels, shape = load(path)
     valid = np.isfinite(points).all(axis=1)
     xyz = points[valid]
     lab = labels[valid] if labels is not None else None
     start = time.perf_counter()
-    rec = reconstruct(xyz)
+    rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None)
     total = time.perf_counter() - start
     kinds = [rec.model.kind(sid) for sid in rec.model.surface_ids]
     row = {"cloud": path.name, "points": len(xyz), "seconds": total, "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
-           "checks": [], "baseline": []}
+           "checks": [], "baseline": [], "bowl_spheres": 0, "box_angles": []}
     checks, sigma = row["checks"], rec.segmentation.noise_mm
     if baselines:
         start = time.perf_counter()
@@ -168,16 +194,30 @@ def check(path: Path, baselines: bool = True) -> dict:
                            apart >= 0.95))
             surfaces = _object_surfaces(rec, members)
             types = [rec.model.kind(s) for s in surfaces]
-            if not cans:
-                checks.append((f"object {obj}: {len(surfaces)} surfaces, {', '.join(types) or 'none'}",
+            listed = ", ".join(types) or "no surface"
+            if obj in BOWLS.get(path.stem, ()):
+                half_width = np.ptp(xyz[members][:, 0]) / 2       # across the camera's view
+                radii = [rec.model.surface(s).radius for s in surfaces
+                         if rec.model.kind(s) == "sphere"]
+                row["bowl_spheres"] += len(radii)
+                checks.append((f"object {obj} (a bowl, half width {half_width:.0f} mm): {listed}; "
+                               + ", ".join(f"sphere r {r:.1f} mm" for r in radii),
+                               any(abs(r / half_width - 1) <= 0.2 for r in radii)))
+                continue
+            lying = obj in LYING.get(path.stem, ())
+            if not (cans or lying):
+                checks.append((f"object {obj}: {len(surfaces)} surfaces, {listed}",
                                bool(types) and set(types) == {"plane"}))
+                faces = [n for s, n in zip(surfaces, _raw_normals(xyz, rec, surfaces))
+                         if rec.model.kind(s) == "plane"]
+                row["box_angles"] += _square_misses([normal] + faces)
                 continue
             cylinders = [s for s in surfaces if rec.model.kind(s) == "cylinder"]
             tilt = [plane_angle_deg(rec.model.surface(s).axis_direction, normal) for s in cylinders]
             text = ", ".join(f"{s} r {rec.model.surface(s).radius:.1f} mm, axis {t:.1f}° off "
                              "the table's normal" for s, t in zip(cylinders, tilt))
-            checks.append((f"object {obj}: {', '.join(types) or 'no surface'}; {text}",
-                           any(t <= 3.0 for t in tilt)))
+            checks.append((f"object {obj}{' (lying)' if lying else ''}: {listed}; {text}",
+                           any(abs(t - (90.0 if lying else 0.0)) <= 3.0 for t in tilt)))
             baseline = ransac_cylinder(xyz[members], 2 * sigma) if baselines else None
             if baseline is not None:
                 axis, radius = baseline
@@ -203,6 +243,20 @@ def check(path: Path, baselines: bool = True) -> dict:
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
+
+
+def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
+    """How far (degrees) each pair of a box's faces and its table is from square, and in how
+    many directions a tilt of one face moves it: 1 for faces at 90° (only the tilt towards the
+    other face), 2 for parallel ones. Pairs more than 15° from both are left out (not two faces
+    of one box)."""
+    out = []
+    for a in range(len(normals)):
+        for b in range(a + 1, len(normals)):
+            angle = plane_angle_deg(normals[a], normals[b])
+            if min(angle, 90.0 - angle) <= 15.0:
+                out.append((min(angle, 90.0 - angle), 1 if angle > 45.0 else 2))
+    return out
 
 
 def _raw_normals(xyz, rec, sids) -> list[np.ndarray]:
@@ -255,6 +309,8 @@ def main() -> None:
     parser.add_argument("directory", nargs="?", default=str(SHIPPED),
                         help="folder of real scans (PLY/PCD, metres); searched recursively")
     parser.add_argument("--only", nargs="*", help="cloud file names to run")
+    parser.add_argument("--no-profiles", action="store_true",
+                        help="fit every cloud with statistical error bars only")
     args = parser.parse_args()
     directory = Path(args.directory)
     paths = sorted(p for p in directory.rglob("*") if p.suffix in (".pcd", ".ply")
@@ -263,7 +319,7 @@ def main() -> None:
           f"{'fit s':>6} {'disc s':>6} {'total':>6} {'s/1e5':>6} | checks")
     rows = []
     for path in paths:
-        row = check(path)
+        row = check(path, profiles=not args.no_profiles)
         rows.append(row)
         t, st = row["types"], row["stages"]
         print(f"{row['cloud']:<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
@@ -276,10 +332,21 @@ def main() -> None:
         for text in row["baseline"]:
             print(f"{'':<8}base {text}")
     checks = [ok for r in rows for _, ok in r["checks"]]
-    curved = sum(r["types"]["sphere"] + r["types"]["cone"] for r in rows)
+    curved = sum(r["types"]["sphere"] + r["types"]["cone"] - r["bowl_spheres"] for r in rows)
+    bowls = sum(r["bowl_spheres"] for r in rows)
+    misses = np.array([m for r in rows for m in r["box_angles"]])
     slow = [r["cloud"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
     print(f"\n{len(rows)} clouds: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
-          f"{curved}; over 10 s per 10⁵ points: {', '.join(slow) or 'none'}")
+          f"{curved} (besides {bowls} spheres on bowls); over 10 s per 10⁵ points: "
+          f"{', '.join(slow) or 'none'}")
+    if len(misses):
+        # each face tilts by surface_deg about each axis: a pair's miss has a variance of
+        # 2·surface_deg² per direction that moves it
+        miss, directions = misses.T
+        per_surface = float(np.sqrt(np.sum(miss ** 2) / (2 * np.sum(directions))))
+        print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
+              f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
+              f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
     print(f"\n{'error structure':<34} {'depth':>6} {'σ_z mm':>7} {'σ_d px':>7} {'corr 1':>6} "
           f"{'5':>5} {'20':>5} {'40':>5} {'len px':>6} {'fine':>5} {'step px':>7} {'flying':>6} "
           f"{'holes':>6}")

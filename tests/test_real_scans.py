@@ -1,7 +1,8 @@
 """Segmentation, type choice and discovery on real sensor scans (tests/data/real: Kinect-class
 tabletop frames with per-object labels, a RealSense box crop, a milk carton), against what is
 known of them: the table plane from its labelled points, objects apart from it, box faces
-planes, can sides cylinders standing on the table. The same checks as bench/real_scans.py."""
+planes, can sides cylinders standing on the table, a bowl a sphere, a carton's faces square
+within the Kinect-class sensor's profile. The same checks as bench/real_scans.py."""
 
 from pathlib import Path
 
@@ -22,18 +23,25 @@ def test_boxes_on_a_kinect_table_are_planes_apart_from_the_table():
     assert row["types"]["sphere"] == row["types"]["cone"] == row["types"]["cylinder"] == 0
 
 
-def test_cans_on_a_kinect_table_are_cylinders_standing_on_it():
+def test_a_box_lying_on_another_keeps_its_faces():
+    """The lower box of a stack: a plane fitted to the table and one of its faces trims the
+    face away, and must not take it in (it once left the box no surface at all)."""
+    row = check(REAL / "learn17.pcd", baselines=False)
+    assert row["passed"], row["checks"]
+    lower = next(text for text, _ in row["checks"] if text.startswith("object 2: ")
+                 and "off the table" not in text)
+    assert int(lower.split()[2]) >= 2, lower                     # faces found, all planes
+
+
+def test_cans_on_a_kinect_table_are_cylinders_standing_on_it_and_the_bowl_a_sphere():
     row = check(REAL / "learn33.pcd", baselines=False)
     checks = dict(row["checks"])
-    table = next(text for text in checks if text.startswith("table plane"))
-    assert checks[table], table
+    assert row["passed"], row["checks"]
     apart = [ok for text, ok in checks.items() if "points off the table" in text]
-    assert len(apart) == 5 and all(apart)
-    # objects 2, 3, 5, 6 are cans and jars; object 4 is a white hemispherical bowl (spheres)
-    for obj in (2, 3, 5, 6):
-        text = next(t for t in checks
-                    if t.startswith(f"object {obj}:") and "points off the table" not in t)
-        assert checks[text], text
+    assert len(apart) == 5
+    # objects 2, 3, 5, 6: a tin, a pot, two cups; object 4 a white hemispherical bowl
+    assert sum(text.startswith("object 4 (a bowl") for text in checks) == 1
+    assert sum("off the table's normal" in text for text in checks) == 4
 
 
 @pytest.mark.parametrize("name", ["caixa2.ply", "milk.pcd"])
@@ -42,6 +50,17 @@ def test_box_and_carton_faces_are_planes(name):
     checks = dict(row["checks"])
     assert checks["three largest faces: plane, plane, plane"]
     assert row["types"]["sphere"] == row["types"]["cone"] == 0
+
+
+def test_a_cartons_faces_are_square_within_its_sensors_profile_and_not_without():
+    """The milk carton's faces, each fitted alone, are 2.0° and 1.9° off square: within the
+    Kinect-class profile's 1.4° per face the data do not reject 90°, and it is enforced; with
+    statistical error bars only they do, and it is not."""
+    with_profile = check(REAL / "milk.pcd", baselines=False)
+    assert with_profile["passed"], with_profile["checks"]
+    assert sum("orthogonal enforced" in text for text, _ in with_profile["checks"]) == 2
+    without = check(REAL / "milk.pcd", baselines=False, profiles=False)
+    assert not any("orthogonal enforced" in text for text, _ in without["checks"])
 
 
 def test_fit_writes_labels_and_a_report_for_a_real_cloud(tmp_path):
