@@ -15,7 +15,7 @@ from .discovery import Decision, DiscoverySettings, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
-from .type_selection import select_type
+from .type_selection import PREFERENCE, select_type
 
 if TYPE_CHECKING:
     from .segmentation import Segmentation, SegmentationSettings
@@ -48,6 +48,16 @@ class Reconstruction:
                                    "unassigned_points": int((self.labels < 0).sum()),
                                    "notes": seg.notes}
         return out
+
+
+def _settled_type(kind: str, points: np.ndarray, normals: np.ndarray | None) -> str:
+    """A segmented patch's type decided again on all its points (mm) among the curved types
+    preferred to it: segmentation decides on a subsample of the cloud, and a cup's side that
+    was a cone there (0.83 against a cylinder's 0.94 mm RMS on 405 points) is a cylinder on its
+    1153 (0.926 against 0.930). A plane, and the choice between a plane and a curved type, stay
+    segmentation's, which weighs the points' normals."""
+    curved = PREFERENCE[1:PREFERENCE.index(kind) + 1]
+    return select_type(points, normals, candidates=curved) if len(curved) > 1 else kind
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
@@ -108,7 +118,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         nrm = None if normals is None else normals[mask]
         if progress:
             progress(f"fitting {sid}")
-        kind = surface_types.get(sid) or known.get(sid) or select_type(pts, nrm)
+        kind = surface_types.get(sid) or (_settled_type(known[sid], pts, nrm) if sid in known
+                                          else select_type(pts, nrm))
         model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask],
                           None if view_weights is None else view_weights[mask])
     if constraints:

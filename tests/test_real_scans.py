@@ -42,6 +42,10 @@ def test_cans_on_a_kinect_table_are_cylinders_standing_on_it_and_the_bowl_a_sphe
     # objects 2, 3, 5, 6: a tin, a pot, two cups; object 4 a white hemispherical bowl
     assert sum(text.startswith("object 4 (a bowl") for text in checks) == 1
     assert sum("off the table's normal" in text for text in checks) == 4
+    # nothing there is a cone: a cup's side that was one on segmentation's subsample (0.83
+    # against 0.94 mm on 405 points) is a cylinder on all its points
+    assert row["types"]["cone"] == 0
+    assert row["types"]["sphere"] == row["bowl_spheres"] >= 1
 
 
 @pytest.mark.parametrize("name", ["caixa2.ply", "milk.pcd"])
