@@ -16,7 +16,9 @@ mount misalignment and part placement), each scanned by the command line, its mo
 the session's files (merged cloud with labels, the relations of model.json, the station's
 systematic errors from its calibration, registration and the camera's profile) and scored the
 same way against the truth moved into the part frame; on parts designed with near-misses, each
-near-miss between found surfaces with its miss, σ and whether the model enforced it.
+near-miss between found surfaces with its miss, σ and whether the model enforced it. A scan
+whose command fails (a self-calibration the views cannot support) is a line with its error, and
+the count of them is printed; it is not scored.
 
 A quantity a relation holds exactly (std 0) is left out when it is right (its z says nothing
 about the error bars) and counts as |z| = ∞ when it was snapped to a wrong value. Printed per part and pooled: the RMS of z, the largest |z|, with
@@ -179,16 +181,19 @@ def session_model(directory: Path) -> tuple[Model, dict, list[dict], dict]:
 
 def run_scans(count: int, parts: list[str], views: int, workdir: Path):
     """``count`` simulated scans by the command line, parts in turn, bench seed 100 + k; yields
-    each session directory as it is done."""
+    each session directory as it is done, and the command's error line where it failed (else
+    None)."""
     for k in range(count):
         part = parts[k % len(parts)]
         config = write_config_variant(workdir / f"scan{k}.toml",
                                       {"views": views, "max_views": views, "seed": 100 + k})
         directory = workdir / f"scan{k}-{part}"
-        subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
-                        "--part", part, "--out", str(directory)], check=True,
-                       env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True)
-        yield directory
+        done = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config",
+                               str(config), "--part", part, "--out", str(directory)],
+                              env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True,
+                              text=True)
+        lines = done.stderr.strip().splitlines() or ["(no message)"]
+        yield directory, (lines[-1] if done.returncode else None)
 
 
 def _summary(zs: list[float]) -> str:
@@ -215,6 +220,7 @@ def main() -> None:
     print(f"{'cloud':<22} {'n':>4} | {'total: rms  max|z| >5':>22} | {'statistical: rms max|z| >5':>27}")
     near = Counter()
     axes: list[dict] = []          # each scan's turntable calibration against the true axis
+    failed: list[str] = []         # scans whose command failed (their error printed)
     pooled = {"labelled clouds": {p: [] for p in PARTS_OF_STD}, "scans": {p: [] for p in PARTS_OF_STD}}
 
     def show(label: str, zs: dict, kind: str) -> None:
@@ -234,7 +240,11 @@ def main() -> None:
                                                  cloud.part.relations), "labelled clouds")
     if args.scans:
         with tempfile.TemporaryDirectory() as tmp:
-            for directory in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
+            for directory, error in run_scans(args.scans, args.parts, args.scan_views, Path(tmp)):
+                if error:
+                    failed.append(directory.name)
+                    print(f"{directory.name:<22} failed: {error}")
+                    continue
                 model, truth, relations, score = session_model(directory)
                 show(directory.name, z_scores(model, truth, relations), "scans")
                 manifest = json.loads((directory / "manifest.json").read_text())
@@ -248,6 +258,8 @@ def main() -> None:
                     print(f"{'':<22} {near_miss_line(miss)}")
                     near[("resolvable" if miss["resolvable"] else "unresolved")
                          + (", enforced" if miss["enforced"] else "")] += 1
+    if failed:
+        print(f"scans that failed (not scored): {len(failed)} of {args.scans}: {', '.join(failed)}")
     if axes:
         for what, key in (("direction", "direction_sigmas"), ("point", "position_sigmas")):
             ratio = np.array([a[key] for a in axes])
