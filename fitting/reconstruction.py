@@ -15,7 +15,7 @@ from .discovery import Decision, DiscoverySettings, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
-from .type_selection import PREFERENCE, select_type
+from .type_selection import select_type
 
 if TYPE_CHECKING:
     from .segmentation import Segmentation, SegmentationSettings
@@ -51,13 +51,13 @@ class Reconstruction:
 
 
 def _settled_type(kind: str, points: np.ndarray, normals: np.ndarray | None) -> str:
-    """A segmented patch's type decided again on all its points (mm) among the curved types
-    preferred to it: segmentation decides on a subsample of the cloud, and a cup's side that
-    was a cone there (0.83 against a cylinder's 0.94 mm RMS on 405 points) is a cylinder on its
-    1153 (0.926 against 0.930). A plane, and the choice between a plane and a curved type, stay
-    segmentation's, which weighs the points' normals."""
-    curved = PREFERENCE[1:PREFERENCE.index(kind) + 1]
-    return select_type(points, normals, candidates=curved) if len(curved) > 1 else kind
+    """A segmented cone decided again on all its points (mm) against the cylinder it tends to at
+    half-angle 0: segmentation decides on a subsample of the cloud, and a cup's side that was a
+    cone there (0.83 against a cylinder's 0.94 mm RMS on 405 points) is a cylinder of 0.926
+    against a cone of 0.930 on its 1153. Other types stay segmentation's: a sphere has no curved
+    limit (re-deciding a bowl's sphere against a cone turned a bowl into one), and the choice
+    between a plane and a curved type weighs the points' normals."""
+    return select_type(points, normals, candidates=("cylinder", "cone")) if kind == "cone" else kind
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
