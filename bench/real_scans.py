@@ -27,7 +27,9 @@ Beside them, in the same run: open3d's ``segment_plane`` loop (planes only: how 
 table), a RANSAC cylinder from ``pyransac3d`` on each can (radius, axis to the table), and the
 error structure of the real organized scans and of the simulated OAK-D by one estimator
 (:mod:`acquisition.depth_noise`). Seconds per stage and per 10⁵ points; the targets: every known
-face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10⁵ in ≤ 20 s.
+face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10⁵ in ≤ 20 s. The
+summary counts the wrong curved types: spheres and cones anywhere but the spheres of bowls, and
+cylinders on bowls.
 
     python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles]
 """
@@ -158,7 +160,8 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
     kinds = [rec.model.kind(sid) for sid in rec.model.surface_ids]
     row = {"cloud": path.name, "points": len(xyz), "seconds": total, "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
-           "checks": [], "baseline": [], "bowl_spheres": 0, "box_angles": []}
+           "checks": [], "baseline": [], "bowl_spheres": 0,
+           "bowl_cylinders": 0, "box_angles": []}
     checks, sigma = row["checks"], rec.segmentation.noise_mm
     if baselines:
         start = time.perf_counter()
@@ -200,6 +203,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
                 radii = [rec.model.surface(s).radius for s in surfaces
                          if rec.model.kind(s) == "sphere"]
                 row["bowl_spheres"] += len(radii)
+                row["bowl_cylinders"] += types.count("cylinder")
                 checks.append((f"object {obj} (a bowl, half width {half_width:.0f} mm): {listed}; "
                                + ", ".join(f"sphere r {r:.1f} mm" for r in radii),
                                any(abs(r / half_width - 1) <= 0.2 for r in radii)))
@@ -334,11 +338,12 @@ def main() -> None:
     checks = [ok for r in rows for _, ok in r["checks"]]
     curved = sum(r["types"]["sphere"] + r["types"]["cone"] - r["bowl_spheres"] for r in rows)
     bowls = sum(r["bowl_spheres"] for r in rows)
+    bowl_cylinders = sum(r["bowl_cylinders"] for r in rows)
     misses = np.array([m for r in rows for m in r["box_angles"]])
     slow = [r["cloud"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
     print(f"\n{len(rows)} clouds: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
-          f"{curved} (besides {bowls} spheres on bowls); over 10 s per 10⁵ points: "
-          f"{', '.join(slow) or 'none'}")
+          f"{curved} (besides {bowls} spheres on bowls), cylinders on bowls {bowl_cylinders} "
+          f"(wrong types both); over 10 s per 10⁵ points: {', '.join(slow) or 'none'}")
     if len(misses):
         # each face tilts by surface_deg about each axis: a pair's miss has a variance of
         # 2·surface_deg² per direction that moves it
