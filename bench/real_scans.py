@@ -212,9 +212,8 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
             if not (cans or lying):
                 checks.append((f"object {obj}: {len(surfaces)} surfaces, {listed}",
                                bool(types) and set(types) == {"plane"}))
-                faces = [n for s, n in zip(surfaces, _raw_normals(xyz, rec, surfaces))
-                         if rec.model.kind(s) == "plane"]
-                row["box_angles"] += _square_misses([normal] + faces)
+                planes = [s for s in surfaces if rec.model.kind(s) == "plane"]
+                row["box_angles"] += _square_misses([normal] + _raw_normals(xyz, rec, planes))
                 continue
             cylinders = [s for s in surfaces if rec.model.kind(s) == "cylinder"]
             tilt = [plane_angle_deg(rec.model.surface(s).axis_direction, normal) for s in cylinders]

@@ -48,6 +48,8 @@ __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segmen
 
 _KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
+
+
 @dataclass
 class SegmentationSettings:
     """Knobs of :func:`segment` (mm, degrees).

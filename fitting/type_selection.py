@@ -21,10 +21,9 @@ pixel noise over tens of millimetres. Three guards refuse more, never admit:
   the 3 mm of a bore seen below a countersink; a sphere touching a countersink's cone along its
   middle, the cone's short slant), where the sphere's fewer parameters would otherwise win the
   criterion. On the real scans a bowl's sphere lowers a cylinder's or cone's RMS 1.7-2.8
-  times. Against a plane
-  (every curved type's limit) by a factor ``PLANE_GAIN``: on a real sensor a flat face keeps
-  smooth bends of a few times its remaining noise (sensor distortion, a cardboard face bulging
-  by 2-4 mm), and a curved fit removes them. Its RMS ratio to the plane measures the bend it
+  times. Against a plane (every curved type's limit) by a factor ``PLANE_GAIN``: on a real
+  sensor a flat face keeps smooth bends of a few times its remaining noise (sensor distortion,
+  a cardboard face bulging by 2-4 mm), and a curved fit removes them. Its RMS ratio to the plane measures the bend it
   explains, the sagitta ``s ≈ √(rms_plane² − rms²) / 0.3`` over the patch (a parabolic bend
   about its chord has an RMS of 0.3 s); at ``PLANE_GAIN`` = 3.2 the bend must be ten times the
   remaining RMS. Measured on real scans: box and carton faces bend by 1-4.5× their remaining
@@ -51,7 +50,7 @@ KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_RADIUS_RATIO = 3.0
 PLANE_GAIN = 3.2
 MIN_FACING = np.cos(np.radians(45.0))
-JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of their inliers
+JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
 # The order types are preferred in where the data cannot tell them apart: the plane (every
 # curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
 # machined part, and the cone's limit), the cone (countersinks, chamfers, drafts), the sphere.
