@@ -44,7 +44,9 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--sensor", metavar="FILE.toml",
                      help="sensor profile: the sensor's systematic error per surface "
                           "([systematic] surface_mm, surface_deg, depth_scale), added to the "
-                          "statistical error in every std and test")
+                          "statistical error in every std and test; optionally a correction "
+                          "of the cloud ([calibration] lateral_scale: x, y × it, for a cloud "
+                          "deprojected with another focal length than its camera's)")
     fit.add_argument("--systematic-mm", type=float, metavar="MM",
                      help="systematic error of a surface's position (1σ, mm; over the profile's)")
     fit.add_argument("--systematic-deg", type=float, metavar="DEG",
@@ -118,14 +120,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "fit":
             from .fit_command import run_fit
-            from .sensor_profile import fit_systematic
+            from .sensor_profile import fit_systematic, read_lateral_scale
 
             result = run_fit(args.cloud, args.labels, args.constraints, args.out, args.units,
                              args.solver, discover=not args.no_discover,
                              progress="quiet" if args.quiet else None,
                              labels_out=args.labels_out, report=args.report,
                              systematic=fit_systematic(args.sensor, args.systematic_mm,
-                                                       args.systematic_deg))
+                                                       args.systematic_deg),
+                             lateral_scale=read_lateral_scale(args.sensor))
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")

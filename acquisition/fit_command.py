@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from fitting.reconstruction import Reconstruction, reconstruct
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
 from .progress import StageProgress
 from .durable import atomic_write
+from .sensor_profile import rescaled_laterally
 
 __all__ = ["run_fit"]
 
@@ -22,7 +24,8 @@ __all__ = ["run_fit"]
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             units: str | None = None, solver: str = "slsqp", discover: bool = True,
             progress: str | None = None, labels_out: str | None = None,
-            report: str | None = None, systematic: Systematic | None = None) -> dict:
+            report: str | None = None, systematic: Systematic | None = None,
+            lateral_scale: float = 1.0) -> dict:
     """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
     ``labels``: a .npy with one integer per point of the file (−1: unassigned); "none": segment
@@ -34,11 +37,16 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply); ``report``: an HTML
     report of the fit (surfaces, deviation map, residuals, relations); ``systematic``: the
     sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for statistical error
-    bars only."""
+    bars only; ``lateral_scale``: the profile's deprojection correction, x and y × it before
+    fitting (:func:`acquisition.sensor_profile.rescaled_laterally`; the model, labelled cloud
+    and report are in the corrected frame)."""
     with StageProgress("fit", progress) as stages:
         stages.stage(f"reading {Path(cloud).name}")
         start = time.perf_counter()
         data = read_cloud(cloud, units)
+        if lateral_scale != 1.0:
+            data = replace(data, **dict(zip(("points", "normals"), rescaled_laterally(
+                data.points, data.normals, lateral_scale))))
         read_seconds = time.perf_counter() - start
         point_labels = _labels(labels, data, stages)
         spec = read_constraint_file(constraints) if constraints else None
@@ -48,7 +56,8 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
                              solver=solver, progress=stages.stage, systematic=systematic)
         stages.stage(f"writing {Path(out).name}")
         model = write_model(result, out, read_seconds,
-                            {"file": str(cloud), "points": len(data.points), "units": data.units})
+                            {"file": str(cloud), "points": len(data.points), "units": data.units,
+                             "lateral_scale": lateral_scale})
         if labels_out:
             stages.stage(f"writing {Path(labels_out).name}")
             write_labels(labels_out, data, result.labels)

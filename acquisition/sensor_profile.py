@@ -10,8 +10,17 @@ its error model comes from the user: a TOML profile (``--sensor FILE``) and/or t
     surface_mm = 1.5                         # a surface's position (mm, per axis)
     surface_deg = 2.0                        # its direction (degrees, about each axis)
     depth_scale = 0.002                      # relative scale of all lengths
+    [calibration]                            # optional: a correction of the cloud itself
+    lateral_scale = 0.89                     # x, y (camera frame) × this before fitting
 
 See :class:`fitting.error_model.Systematic` for what each figure moves. Millimetres, degrees.
+
+``lateral_scale`` mends a cloud deprojected with another pinhole than its camera's: a point at
+pixel offset u from the principal point and depth z lies at x = u·z/f, so a cloud made with a
+focal length f_used instead of the camera's f has every x and y too large by f/f_used against
+z (angles between faces come out wrong by degrees: 90° corners read 83-87° at 10 %). The
+cloud must be in the camera's frame (the camera at the origin, z along its optical axis), as a
+sensor's own cloud is; lateral_scale = f_used / f.
 """
 
 from __future__ import annotations
@@ -19,17 +28,64 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
+import numpy as np
+
 from fitting import FitError, Systematic
 
-__all__ = ["read_sensor_profile", "fit_systematic"]
+__all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "fit_systematic"]
 
 _KEYS = {"surface_mm", "surface_deg", "depth_scale"}
+_CALIBRATION_KEYS = {"lateral_scale"}
 MAX_PROFILE_BYTES = 64 * 1024
 
 
 def read_sensor_profile(path: str | Path) -> Systematic:
     """The systematic errors of a sensor profile TOML (see the module docstring)."""
     path = Path(path)
+    doc = _read_profile(path)
+    values = doc["systematic"]
+    extra = set(values) - _KEYS
+    if extra:
+        raise FitError(f"sensor profile {path}: unknown key(s) {', '.join(sorted(extra))} in "
+                       f"[systematic]; keys: {', '.join(sorted(_KEYS))}")
+    name = str(doc.get("sensor", {}).get("name", path.stem))
+    return _systematic(values, f"sensor profile {path.name} ({name})", str(path))
+
+
+def read_lateral_scale(path: str | Path | None) -> float:
+    """A sensor profile's ``[calibration] lateral_scale`` (see the module docstring); 1.0 when
+    there is no profile or it has none."""
+    if path is None:
+        return 1.0
+    values = _read_profile(Path(path)).get("calibration", {})
+    extra = set(values) - _CALIBRATION_KEYS
+    if extra:
+        raise FitError(f"sensor profile {path}: unknown key(s) {', '.join(sorted(extra))} in "
+                       f"[calibration]; keys: {', '.join(sorted(_CALIBRATION_KEYS))}")
+    try:
+        scale = float(values.get("lateral_scale", 1.0))
+    except (TypeError, ValueError):
+        scale = float("nan")
+    if not 0.5 <= scale <= 2.0:
+        raise FitError(f"sensor profile {path}: [calibration] lateral_scale must be a number "
+                       f"between 0.5 and 2 (the ratio of two focal lengths), not "
+                       f"{values.get('lateral_scale')!r}")
+    return scale
+
+
+def rescaled_laterally(points: np.ndarray, normals: np.ndarray | None,
+                       scale: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (n, 3, camera frame) with x and y multiplied by ``scale``, and their unit normals
+    (n, 3) carried through the same map (a linear map A moves normals by A⁻ᵀ)."""
+    points = points * np.array([scale, scale, 1.0])
+    if normals is None:
+        return points, None
+    normals = normals * np.array([1.0 / scale, 1.0 / scale, 1.0])
+    return points, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def _read_profile(path: Path) -> dict:
+    """A sensor profile's TOML document, its size and sections checked."""
     try:
         if path.stat().st_size > MAX_PROFILE_BYTES:
             raise FitError(f"sensor profile {path} is larger than {MAX_PROFILE_BYTES} bytes: "
@@ -40,17 +96,12 @@ def read_sensor_profile(path: str | Path) -> Systematic:
                        "--sensor, or the figures with --systematic-mm / --systematic-deg")
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise FitError(f"sensor profile {path}: not valid TOML ({exc})")
-    unknown = set(doc) - {"sensor", "systematic"}
+    unknown = set(doc) - {"sensor", "systematic", "calibration"}
     if unknown or "systematic" not in doc:
-        raise FitError(f"sensor profile {path}: expected sections [sensor] and [systematic]"
+        raise FitError(f"sensor profile {path}: expected sections [sensor] and [systematic] "
+                       "(and optionally [calibration])"
                        + (f", not {', '.join(sorted(unknown))}" if unknown else ""))
-    values = doc["systematic"]
-    extra = set(values) - _KEYS
-    if extra:
-        raise FitError(f"sensor profile {path}: unknown key(s) {', '.join(sorted(extra))} in "
-                       f"[systematic]; keys: {', '.join(sorted(_KEYS))}")
-    name = str(doc.get("sensor", {}).get("name", path.stem))
-    return _systematic(values, f"sensor profile {path.name} ({name})", str(path))
+    return doc
 
 
 def fit_systematic(sensor: str | None, systematic_mm: float | None,

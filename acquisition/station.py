@@ -26,9 +26,10 @@ from fitting.segmentation import SegmentationSettings
 from .clouds import rz
 from .config import StationConfig, load_config
 from .registration import write_merged_ply
-from .sensor_profile import read_sensor_profile
+from .sensor_profile import read_lateral_scale, read_sensor_profile
 from .data_files import read_json
 from .durable import atomic_write
+from .errors import ConfigError
 from .session import ScanSession
 
 __all__ = ["Merged", "model_cloud", "station_systematic", "camera_view_shift_mm",
@@ -74,6 +75,10 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
 def _camera_profile(config: StationConfig) -> Systematic | None:
     """The camera's sensor profile (``[camera] sensor_profile``), None if the config has none."""
     path = config.sensor_profile_path
+    if path and read_lateral_scale(path) != 1.0:
+        raise ConfigError(f"sensor profile {path}: [calibration] lateral_scale is for clouds "
+                          "fitted with 'scan2model fit'; a scan deprojects with the camera's own "
+                          "calibration, so remove it from the station's profile")
     return read_sensor_profile(path) if path else None
 
 

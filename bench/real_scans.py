@@ -17,6 +17,13 @@ is known of it:
 * RealSense box crops (``caixa*.ply``) and the milk carton: their three largest faces planes,
   their raw angles beside the enforced 90° relations.
 
+The RealSense crops lie on the pixel rays of a 525 px pinhole (open3d's PrimeSense default, not
+a RealSense's intrinsics) and their box corners read 81-87°: they look deprojected with another
+focal length than their camera's. A table after the results shows it (:func:`deprojection`):
+the angles of each crop's largest faces as given and with x, y rescaled against depth (a
+sensor profile's ``[calibration] lateral_scale``) by the scale that squares the *other* crops
+best (leave one out) and by its own.
+
 Each cloud is fitted as its sensor's user would fit it (:func:`sensor_profile`): the
 Kinect-class clouds with that sensor's profile (``config/sensors/kinect_class.toml``, whose
 angle figure this bench measures on the boxes' faces: printed after the table), so that
@@ -59,6 +66,7 @@ LYING = {"learn32": {3}, "learn34": {2}, "learn37": {2}}
 BOWLS = {"learn33": {4}, "learn34": {4}, "learn35": {4}, "learn36": {3}, "learn37": {3}}
 SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 KINECT_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "kinect_class.toml"
+LATERAL_SCALES = np.round(np.arange(0.80, 1.05 + 1e-9, 0.0025), 4)
 
 
 def sensor_profile(path: Path):
@@ -161,7 +169,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
     row = {"cloud": path.name, "points": len(xyz), "seconds": total, "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
            "checks": [], "baseline": [], "bowl_spheres": 0,
-           "bowl_cylinders": 0, "box_angles": []}
+           "bowl_cylinders": 0, "box_angles": [], "faces": []}
     checks, sigma = row["checks"], rec.segmentation.noise_mm
     if baselines:
         start = time.perf_counter()
@@ -229,6 +237,8 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
     else:
         largest = sorted(rec.model.surface_ids, key=lambda s: -int(rec.model.inliers(s).sum()))[:3]
         types = [rec.model.kind(s) for s in largest]
+        row["faces"] = [xyz[rec.labels == int(s[1:])] for s, t in zip(largest, types)
+                        if t == "plane"]
         checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
         enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
                     if c.constraint.type == "orthogonal"}
@@ -259,6 +269,32 @@ def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
             angle = plane_angle_deg(normals[a], normals[b])
             if min(angle, 90.0 - angle) <= 15.0:
                 out.append((min(angle, 90.0 - angle), 1 if angle > 45.0 else 2))
+    return out
+
+
+def deprojection(rows: list[dict], paths: list[Path]) -> list[dict]:
+    """Per RealSense crop (rows of :func:`check` with their paths): the focal length (px) of the
+    pinhole its points' rays lie on (one over the median step between distinct x/z), and the
+    misses from square of its largest planar faces (:func:`_square_misses`, each face fitted
+    alone) as given, at the lateral scale (of :data:`LATERAL_SCALES`) that squares the other
+    crops' faces best (least sum of absolute misses; leave one out), and at its own."""
+    crops = {r["cloud"]: (r["faces"], load(p)[0]) for r, p in zip(rows, paths)
+             if p.stem.startswith("caixa") and len(r["faces"]) >= 2}
+    misses = {name: [_square_misses([robust_plane(f * [a, a, 1.0])[0] for f in faces])
+                     for a in LATERAL_SCALES] for name, (faces, _) in crops.items()}
+    cost = {name: np.array([sum(abs(m) for m, _ in at) for at in by_scale])
+            for name, by_scale in misses.items()}
+    out = []
+    for name, (faces, points) in crops.items():
+        others = sum(c for other, c in cost.items() if other != name)
+        loo, own = int(np.argmin(others)), int(np.argmin(cost[name]))
+        given = int(np.flatnonzero(LATERAL_SCALES == 1.0)[0])
+        steps = np.diff(np.unique(np.round(points[:, 0] / points[:, 2], 6)))
+        out.append({"cloud": name, "focal_px": float(1.0 / np.median(steps)),
+                    "loo_scale": float(LATERAL_SCALES[loo]),
+                    "own_scale": float(LATERAL_SCALES[own]),
+                    **{key: [m for m, _ in misses[name][i]]
+                       for key, i in (("given", given), ("loo", loo), ("own", own))}})
     return out
 
 
@@ -351,6 +387,16 @@ def main() -> None:
         print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
+    table = deprojection(rows, paths)
+    if table:
+        print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
+              "degrees: as given; at the other crops' best scale; at the crop's own")
+        for t in table:
+            print(f"{t['cloud']:<24} {t['focal_px']:>10.1f} | "
+                  + "; ".join(f"{label} {' '.join(f'{m:.1f}' for m in t[key])}"
+                              for label, key in (("as given", "given"),
+                                                 (f"× {t['loo_scale']:.4f}", "loo"),
+                                                 (f"× {t['own_scale']:.4f}", "own"))))
     print(f"\n{'error structure':<34} {'depth':>6} {'σ_z mm':>7} {'σ_d px':>7} {'corr 1':>6} "
           f"{'5':>5} {'20':>5} {'40':>5} {'len px':>6} {'fine':>5} {'step px':>7} {'flying':>6} "
           f"{'holes':>6}")

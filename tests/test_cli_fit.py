@@ -95,6 +95,8 @@ def test_labels_from_npy_and_penalty_solver(tmp_path):
     ("--sensor", '[sensor]\nname = "x"\n', "expected sections [sensor] and [systematic]"),
     ("--sensor", '[systematic]\nsurface_mm = -1\n', "finite standard deviation"),
     ("--sensor", '[systematic\n', "not valid TOML"),
+    ("--sensor", '[systematic]\n[calibration]\nlateral_scale = 9\n', "between 0.5 and 2"),
+    ("--sensor", '[systematic]\n[calibration]\nfocal = 1\n', "unknown key(s) focal"),
 ])
 def test_bad_constraint_and_sensor_files_give_one_clear_line(tmp_path, capsys, option, toml, message):
     path = tmp_path / "c.toml"
@@ -102,6 +104,69 @@ def test_bad_constraint_and_sensor_files_give_one_clear_line(tmp_path, capsys, o
     assert main(["fit", str(CLOUD), option, str(path), "--out", str(tmp_path / "m.json")]) == 2
     err = capsys.readouterr().err
     assert message in err.strip().splitlines()[-1] and "Traceback" not in err
+
+
+def _cube_corner(tmp_path, stretch: float):
+    """Three faces of a 300 mm cube seen corner-on at 1.5 m (camera frame, 0.3 mm depth noise),
+    its x and y × ``stretch`` as a cloud deprojected with a focal length ``stretch`` times too
+    short has them; written as an .xyz (mm)."""
+    rng = np.random.default_rng(3)
+    axis = np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0)        # the corner's diagonal to the camera
+    rotation = np.linalg.svd(np.outer(axis, [0, 0, -1.0]))  # a rotation taking +z to -axis...
+    rotation = rotation[0] @ rotation[2]                    # ...as U·Vᵀ of their outer product
+    grid = np.stack(np.meshgrid(*[np.arange(2, 300, 4.0)] * 2), -1).reshape(-1, 2)
+    faces = [np.insert(grid, k, 300.0, axis=1) for k in range(3)]   # the faces x, y, z = 300
+    points = np.vstack(faces) - 150.0
+    points = points @ rotation.T + [0.0, 0.0, 1500.0]
+    points[:, 2] += rng.normal(0.0, 0.3, len(points))
+    points[:, :2] *= stretch
+    np.savetxt(tmp_path / "corner.xyz", points)
+    return tmp_path / "corner.xyz"
+
+
+def test_a_profiles_lateral_scale_mends_a_cloud_deprojected_with_the_wrong_focal(tmp_path):
+    """A cube's corner deprojected with a focal length 10 % short reads 3-6° off square and its
+    faces are not made orthogonal; with the profile's lateral_scale (0.9) they are 90° again and
+    all three relations are enforced, in the cloud's corrected frame (recorded)."""
+    cloud = _cube_corner(tmp_path, 1 / 0.9)
+    profile = tmp_path / "sensor.toml"
+    profile.write_text('[sensor]\nname = "t"\n[systematic]\nsurface_deg = 0.2\n'
+                       '[calibration]\nlateral_scale = 0.9\n')
+    plain = tmp_path / "plain.toml"
+    plain.write_text('[sensor]\nname = "t"\n[systematic]\nsurface_deg = 0.2\n')
+    models = {}
+    for name, sensor in (("mended", profile), ("as given", plain)):
+        out = tmp_path / f"{name}.json"
+        assert main(["fit", str(cloud), "--sensor", str(sensor), "--out", str(out),
+                     "--quiet"]) == 0
+        models[name] = json.loads(out.read_text())
+    for name, model in models.items():
+        planes = [s for s in model["surfaces"] if s["type"] == "plane" and s["inliers"] > 1000]
+        assert len(planes) == 3, name
+        raw = [np.degrees(np.arccos(abs(np.dot(a["normal"], b["normal"]))))
+               for i, a in enumerate(planes) for b in planes[i + 1:]]
+        orthogonal = [c for c in model["constraints"] if c["type"] == "orthogonal"]
+        if name == "mended":
+            assert model["cloud"]["lateral_scale"] == 0.9
+            assert len(orthogonal) == 3 and np.allclose(raw, 90.0, atol=1e-4)
+        else:
+            assert model["cloud"]["lateral_scale"] == 1.0
+            assert not orthogonal and min(abs(np.array(raw) - 90.0)) > 2.0
+
+
+def test_lateral_rescaling_carries_normals_with_the_points():
+    from acquisition.sensor_profile import rescaled_laterally
+
+    rng = np.random.default_rng(0)
+    normal = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    basis = np.linalg.svd(normal[None])[2][1:]            # two directions in the plane
+    points = rng.normal(size=(50, 2)) @ basis * 100 + [0, 0, 1000.0]
+    moved, normals = rescaled_laterally(points, np.tile(normal, (50, 1)), 0.85)
+    np.testing.assert_allclose(moved[:, 2], points[:, 2])
+    np.testing.assert_allclose(moved[:, :2], points[:, :2] * 0.85)
+    centred = moved - moved.mean(axis=0)
+    np.testing.assert_allclose(centred @ normals[0], 0.0, atol=1e-9)   # still the plane's normal
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
 
 
 def test_missing_cloud_noise_only_cloud_and_short_labels(tmp_path, capsys):

@@ -195,6 +195,22 @@ def test_fit_takes_a_sensor_profile_or_says_statistical_only(tmp_path, capsys):
         assert t["std_statistical"]["location_mm"] == pytest.approx(s["std"]["location_mm"])
 
 
+def test_a_station_refuses_a_profile_that_would_rescale_its_clouds(tmp_path):
+    """A scan deprojects with the camera's own calibration: a profile's lateral_scale (meant for
+    ``fit`` of a cloud made elsewhere) would be ignored there, so the station says so."""
+    from acquisition.config import load_config, write_config_variant
+    from acquisition.errors import ConfigError
+    from acquisition.station import camera_view_shift_mm
+
+    profile = tmp_path / "sensor.toml"
+    profile.write_text('[sensor]\nname = "x"\n[systematic]\nsurface_mm = 0.05\n'
+                       '[calibration]\nlateral_scale = 0.9\n')
+    config = load_config(write_config_variant(tmp_path / "station.toml",
+                                              {"sensor_profile": f'"{profile.as_posix()}"'}))
+    with pytest.raises(ConfigError, match="lateral_scale is for clouds fitted with"):
+        camera_view_shift_mm(config)
+
+
 def test_a_merged_point_carries_its_share_of_the_views_sensor_error():
     """Points that each average four views carry half of one view's sensor error (1/√4): the
     sensor's systematic std of a surface made of them is half that of single-view points."""
