@@ -79,12 +79,14 @@ def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
     if not keep.any():
         raise FitError(f"{path}: every point has NaN or infinite coordinates")
     unit = units or declared or "mm"
-    points = points[keep] * UNIT_SCALE[unit]
+    if not keep.all():           # (a copy of 10⁶ points costs more than the test)
+        points, normals, labels = (None if a is None else a[keep] for a in (points, normals, labels))
+    if UNIT_SCALE[unit] != 1.0:
+        points = points * UNIT_SCALE[unit]
     if units is None and declared is None:
         _check_millimetres(path, points)
     source = "given" if units else ("from the file" if declared else "assumed")
-    return Cloud(points, None if normals is None else normals[keep],
-                 None if labels is None else labels[keep], keep, f"{unit} ({source})")
+    return Cloud(points, normals, labels, keep, f"{unit} ({source})")
 
 
 def _read_open3d(path: Path):
@@ -159,11 +161,12 @@ def _check_millimetres(path: Path, points: np.ndarray) -> None:
     points closer than MIN_SPACING_MM (a cloud in metres read as millimetres)."""
     from scipy.spatial import cKDTree
 
-    extent = float(np.linalg.norm(np.ptp(points, axis=0)))
+    extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     spacing = 0.0
     if extent >= MIN_EXTENT_MM and len(points) > 1:
         # the points around one of them, at the cloud's full density: their median spacing
-        near = np.sum((points - points[len(points) // 2]) ** 2, axis=1)
+        offset = points - points[len(points) // 2]
+        near = np.einsum("ij,ij->i", offset, offset)
         local = points[np.argpartition(near, min(2000, len(points) - 1))[:2000]]
         distances = cKDTree(local).query(local, k=2)[0][:, 1]
         spacing = float(np.median(distances[distances > 0])) if (distances > 0).any() else 0.0

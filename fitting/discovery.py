@@ -442,18 +442,12 @@ def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
     and a sum over other points would not compare). Raises FitError if they cannot be
     enforced."""
     noise = model.surface_noise()
-    points = {sid: model.inliers(sid).copy() for sid in model.surface_ids}
-    before = _rss(model, points)
+    before = model.inlier_square_sums()
     records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                      for c in constraints])
-    after = _rss(model, points)
-    return records, sum((after[sid] - before[sid]) / max(noise[sid][0] * noise[sid][1], 1e-300)
-                        for sid in points)
-
-
-def _rss(model: Model, points: dict[str, np.ndarray]) -> dict[str, float]:
-    """Each surface's residual sum of squares over the given points."""
-    return {sid: float(np.sum(model.residuals(sid)[keep] ** 2)) for sid, keep in points.items()}
+    after = model.square_sums_over(before)
+    return records, sum((after[sid] - before[sid][1]) / max(noise[sid][0] * noise[sid][1], 1e-300)
+                        for sid in before)
 
 
 def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:

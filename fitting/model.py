@@ -25,7 +25,7 @@ from .error_model import SAMPLE_POINTS, SurfaceSample, Systematic, systematic_co
 from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
 from .noise_correlation import correlation_inflation, patch_cell_mm
-from .primitives import PRIMITIVES, Primitive, to_fields
+from .primitives import PRIMITIVES, Plane, Primitive, to_fields
 from .solver import (MIN_SCALE_MM, Problem, SolveReport, objective_scale, solve_exact,
                      solve_penalty)
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
@@ -87,9 +87,20 @@ class _Surface:
         """Σ r² (mm²) of the inliers at the current parameters, computed once per state."""
         cached = self.square_sum
         if cached is None or cached[1] is not self.inliers or not np.array_equal(cached[0], self.theta):
-            r = self.kind.distance(self.theta, self.points[self.inliers])
-            cached = self.square_sum = (self.theta.copy(), self.inliers, float(r @ r))
+            cached = self.square_sum = (self.theta.copy(), self.inliers,
+                                        self.square_sum_of(self.inliers))
         return cached[2]
+
+    def square_sum_of(self, keep: np.ndarray) -> float:
+        """Σ r² (mm²) of the points ``keep`` (an inlier mask, now or before) at the current
+        parameters: for a plane and the inliers it was reduced for, from the reduction (a
+        plane's Σ r² is a quadratic form in its points' moments: exact, and no pass over the
+        points), else from the points."""
+        if self.kind is Plane and self.reduced is not None and self.reduced[0] is keep:
+            rows = self.reduced[1].rows(self.theta)
+            return float(rows @ rows)
+        r = self.kind.distance(self.theta, self.points[keep])
+        return float(r @ r)
 
 
 class Model:
@@ -337,6 +348,17 @@ class Model:
     def inliers(self, sid: str) -> np.ndarray:
         return self._surfaces[sid].inliers.copy()
 
+    def inlier_square_sums(self) -> dict[str, tuple[np.ndarray, float]]:
+        """Each surface's inlier mask and Σ r² (mm²) over it at the current parameters: a
+        snapshot to measure a later solve's rise on the same points (:meth:`square_sums_over`;
+        the masks are the model's own, replaced by a solve, never changed)."""
+        return {sid: (s.inliers, s.inlier_square_sum()) for sid, s in self._surfaces.items()}
+
+    def square_sums_over(self, snapshot: dict[str, tuple[np.ndarray, float]]) -> dict[str, float]:
+        """Each surface's Σ r² (mm²) at the current parameters over the inliers of an
+        :meth:`inlier_square_sums` snapshot."""
+        return {sid: self._surfaces[sid].square_sum_of(keep) for sid, (keep, _) in snapshot.items()}
+
     def rms(self) -> float:
         """RMS distance (mm) of every inlier point to its surface."""
         if not self._surfaces:
@@ -457,7 +479,7 @@ class Model:
         """What a solve changes: the relation count, each surface's parameters and inliers, the
         records' residuals and notes, and the solution's chart and covariance."""
         return (len(self.records),
-                {sid: (s.theta.copy(), s.inliers.copy()) for sid, s in self._surfaces.items()},
+                {sid: (s.theta.copy(), s.inliers) for sid, s in self._surfaces.items()},
                 [(r.residual, r.note) for r in self.records],
                 self._solved, self._covariance, self.last_report)
 
@@ -465,7 +487,9 @@ class Model:
         count, surfaces, records, self._solved, self._covariance, self.last_report = state
         del self.records[count:]
         for sid, (theta, inliers) in surfaces.items():
-            self._surfaces[sid].theta, self._surfaces[sid].inliers = theta.copy(), inliers.copy()
+            # an inlier mask is replaced, never changed: the same array comes back, and with
+            # it what was reduced and summed over it
+            self._surfaces[sid].theta, self._surfaces[sid].inliers = theta.copy(), inliers
         for record, (residual, note) in zip(self.records, records):
             record.residual, record.note = residual, note
         if self._solved is not None:
