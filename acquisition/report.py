@@ -29,8 +29,10 @@ _MAX_POINTS = 40_000
 
 
 def _png(fig) -> str:
+    """The figure as an inline PNG. Figures are laid out as they are made (``layout=
+    "constrained"``): a "tight" bounding box would draw each one once more to find it."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
 
@@ -42,7 +44,7 @@ def _sample(n: int) -> np.ndarray:
 def _surfaces_figure(points, labels, ids):
     pick = _sample(len(points))
     p, lab = points[pick], labels[pick]
-    fig = plt.figure(figsize=(11, 5))
+    fig = plt.figure(figsize=(11, 5), layout="constrained")
     cmap = plt.get_cmap("tab20")
     for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
@@ -55,14 +57,14 @@ def _surfaces_figure(points, labels, ids):
         ax.set_xlabel("x mm")
         ax.set_ylabel("y mm")
         ax.set_zlabel("z mm")
-    fig.legend(loc="center right", markerscale=12, fontsize=8)
+    fig.legend(loc="outside right center", markerscale=12, fontsize=8)
     fig.suptitle("surfaces found (grey: unassigned)")
     return _png(fig)
 
 
 def _deviation_figure(points, deviation):
     pick = _sample(len(points))
-    fig = plt.figure(figsize=(11, 5))
+    fig = plt.figure(figsize=(11, 5), layout="constrained")
     lim = max(float(np.percentile(np.abs(deviation), 99)), 1e-6)
     for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
@@ -77,7 +79,8 @@ def _deviation_figure(points, deviation):
 def _histograms(deviation, labels, ids):
     cols = min(4, max(len(ids), 1))
     rows = int(np.ceil(len(ids) / cols)) or 1
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), squeeze=False,
+                             layout="constrained")
     for ax in axes.ravel():
         ax.set_visible(False)
     for i, sid in enumerate(ids):
@@ -87,14 +90,13 @@ def _histograms(deviation, labels, ids):
         ax.hist(r, bins=60, color="steelblue")
         ax.set_title(f"{sid}: rms {np.sqrt(np.mean(r ** 2)):.3f} mm", fontsize=9)
         ax.set_xlabel("mm", fontsize=8)
-    fig.tight_layout()
     return _png(fig)
 
 
 def _coverage_figure(view_index, labels, ids, angles):
     views = sorted(set(int(v) for v in view_index))
     counts = np.array([[np.sum((view_index == v) & (labels == i)) for v in views] for i in range(len(ids))])
-    fig, ax = plt.subplots(figsize=(11, 3.5))
+    fig, ax = plt.subplots(figsize=(11, 3.5), layout="constrained")
     bottom = np.zeros(len(views))
     cmap = plt.get_cmap("tab20")
     for i, sid in enumerate(ids):
