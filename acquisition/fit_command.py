@@ -16,7 +16,7 @@ from fitting.reconstruction import Reconstruction, reconstruct
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
 from .progress import StageProgress
 from .durable import atomic_write
-from .sensor_profile import rescaled_laterally
+from .sensor_profile import pinhole_focal_px, rescaled_laterally
 
 __all__ = ["run_fit"]
 
@@ -39,11 +39,19 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for statistical error
     bars only; ``lateral_scale``: the profile's deprojection correction, x and y × it before
     fitting (:func:`acquisition.sensor_profile.rescaled_laterally`; the model, labelled cloud
-    and report are in the corrected frame)."""
+    and report are in the corrected frame). A cloud on the pixel rays of a pinhole at the origin
+    (:func:`acquisition.sensor_profile.pinhole_focal_px`) has its focal length noted and
+    recorded (``cloud.pinhole_focal_px``)."""
     with StageProgress("fit", progress) as stages:
         stages.stage(f"reading {Path(cloud).name}")
         start = time.perf_counter()
         data = read_cloud(cloud, units)
+        focal = pinhole_focal_px(data.points)
+        if focal is not None and lateral_scale == 1.0:
+            stages.note(f"the points lie on the pixel rays of a {focal:.1f} px pinhole at the "
+                        "origin (a depth image deprojected with that focal length); if it is "
+                        "not your camera's, a sensor profile's [calibration] lateral_scale = "
+                        f"{focal:.1f} / (its focal length in px) mends the cloud")
         if lateral_scale != 1.0:
             data = replace(data, **dict(zip(("points", "normals"), rescaled_laterally(
                 data.points, data.normals, lateral_scale))))
@@ -57,7 +65,7 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
         stages.stage(f"writing {Path(out).name}")
         model = write_model(result, out, read_seconds,
                             {"file": str(cloud), "points": len(data.points), "units": data.units,
-                             "lateral_scale": lateral_scale})
+                             "lateral_scale": lateral_scale, "pinhole_focal_px": focal})
         if labels_out:
             stages.stage(f"writing {Path(labels_out).name}")
             write_labels(labels_out, data, result.labels)

@@ -32,11 +32,13 @@ import numpy as np
 
 from fitting import FitError, Systematic
 
-__all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "fit_systematic"]
+__all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "pinhole_focal_px",
+           "fit_systematic"]
 
 _KEYS = {"surface_mm", "surface_deg", "depth_scale"}
 _CALIBRATION_KEYS = {"lateral_scale"}
 MAX_PROFILE_BYTES = 64 * 1024
+MIN_FOCAL_PX, MAX_FOCAL_PX = 50.0, 20_000.0     # a depth camera's focal length, pixels
 
 
 def read_sensor_profile(path: str | Path) -> Systematic:
@@ -82,6 +84,31 @@ def rescaled_laterally(points: np.ndarray, normals: np.ndarray | None,
         return points, None
     normals = normals * np.array([1.0 / scale, 1.0 / scale, 1.0])
     return points, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def pinhole_focal_px(points: np.ndarray, sample: int = 20_000) -> float | None:
+    """The focal length (px) of the pinhole at the origin whose pixel rays the points (n, 3,
+    camera frame) lie on, as a depth image deprojected with it has them: one over the step
+    between the distinct x/z (and y/z) of the points, found the same along both axes, holding
+    for nearly every step, and within a depth camera's focal lengths (``MIN_FOCAL_PX`` to
+    ``MAX_FOCAL_PX``). None when the points show no such grid (a registered or resampled
+    cloud, one in another frame). ``sample``: points looked at (evenly spread)."""
+    pick = points[np.linspace(0, len(points) - 1, min(sample, len(points))).astype(int)]
+    pick = pick[np.isfinite(pick).all(axis=1) & (np.abs(pick[:, 2]) > 1e-9)]
+    steps = []
+    for axis in (0, 1):
+        rays = np.unique(np.round(pick[:, axis] / pick[:, 2], 7))
+        gaps = np.diff(rays)
+        if len(gaps) < 20:
+            return None
+        step = float(np.median(gaps))
+        if not 1 / MAX_FOCAL_PX <= step <= 1 / MIN_FOCAL_PX or \
+                np.mean(np.abs(gaps / step - np.round(gaps / step)) < 0.05) < 0.95:
+            return None
+        steps.append(step)
+    if abs(steps[0] / steps[1] - 1.0) > 0.01:
+        return None
+    return float(2.0 / (steps[0] + steps[1]))
 
 
 def _read_profile(path: Path) -> dict:

@@ -52,7 +52,7 @@ import open3d as o3d
 
 from acquisition.config import DEFAULT_CONFIG
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
-from acquisition.sensor_profile import read_sensor_profile
+from acquisition.sensor_profile import pinhole_focal_px, read_sensor_profile
 from fitting.reconstruction import reconstruct
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
@@ -274,7 +274,7 @@ def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
 
 def deprojection(rows: list[dict], paths: list[Path]) -> list[dict]:
     """Per RealSense crop (rows of :func:`check` with their paths): the focal length (px) of the
-    pinhole its points' rays lie on (one over the median step between distinct x/z), and the
+    pinhole its points' rays lie on (:func:`acquisition.sensor_profile.pinhole_focal_px`), and the
     misses from square of its largest planar faces (:func:`_square_misses`, each face fitted
     alone) as given, at the lateral scale (of :data:`LATERAL_SCALES`) that squares the other
     crops' faces best (least sum of absolute misses; leave one out), and at its own."""
@@ -289,8 +289,7 @@ def deprojection(rows: list[dict], paths: list[Path]) -> list[dict]:
         others = sum(c for other, c in cost.items() if other != name)
         loo, own = int(np.argmin(others)), int(np.argmin(cost[name]))
         given = int(np.flatnonzero(LATERAL_SCALES == 1.0)[0])
-        steps = np.diff(np.unique(np.round(points[:, 0] / points[:, 2], 6)))
-        out.append({"cloud": name, "focal_px": float(1.0 / np.median(steps)),
+        out.append({"cloud": name, "focal_px": pinhole_focal_px(points),
                     "loo_scale": float(LATERAL_SCALES[loo]),
                     "own_scale": float(LATERAL_SCALES[own]),
                     **{key: [m for m, _ in misses[name][i]]
@@ -392,7 +391,7 @@ def main() -> None:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
               "degrees: as given; at the other crops' best scale; at the crop's own")
         for t in table:
-            print(f"{t['cloud']:<24} {t['focal_px']:>10.1f} | "
+            print(f"{t['cloud']:<24} {t['focal_px'] or float('nan'):>10.1f} | "
                   + "; ".join(f"{label} {' '.join(f'{m:.1f}' for m in t[key])}"
                               for label, key in (("as given", "given"),
                                                  (f"× {t['loo_scale']:.4f}", "loo"),

@@ -154,6 +154,26 @@ def test_a_profiles_lateral_scale_mends_a_cloud_deprojected_with_the_wrong_focal
             assert not orthogonal and min(abs(np.array(raw) - 90.0)) > 2.0
 
 
+def test_fit_notes_the_pinhole_a_depth_image_was_deprojected_with(tmp_path, capsys):
+    """A depth image (a floor and a box's slanted face, 0.5 mm noise) deprojected with a
+    600 px pinhole: ``fit`` finds that focal length from the points' rays, says how to mend a
+    wrong one and records it; points off a grid (the cube corner's samples) show none."""
+    from acquisition.sensor_profile import pinhole_focal_px
+
+    rng = np.random.default_rng(5)
+    v, u = np.mgrid[0:120, 0:160] - np.array([59.5, 79.5])[:, None, None]
+    depth = 900.0 + 0.8 * u + 0.3 * v + rng.normal(0.0, 0.5, u.shape)     # mm, a tilted plane
+    depth[:, 100:] = 900.0 + 0.8 * 20.5 + 0.3 * v[:, 100:] - 1.5 * (u[:, 100:] - 20.5)
+    points = np.column_stack([(u * depth).ravel() / 600.0, (v * depth).ravel() / 600.0,
+                              depth.ravel()])
+    np.savetxt(tmp_path / "frame.xyz", points)
+    out = tmp_path / "m.json"
+    assert main(["fit", str(tmp_path / "frame.xyz"), "--out", str(out)]) == 0
+    assert "pixel rays of a 600.0 px pinhole" in capsys.readouterr().err
+    assert json.loads(out.read_text())["cloud"]["pinhole_focal_px"] == pytest.approx(600.0, abs=0.1)
+    assert pinhole_focal_px(np.loadtxt(_cube_corner(tmp_path, 1.0))) is None
+
+
 def test_lateral_rescaling_carries_normals_with_the_points():
     from acquisition.sensor_profile import rescaled_laterally
 
