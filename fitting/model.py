@@ -67,6 +67,7 @@ class _Surface:
     kappa2: tuple[int, float] | None = None   # (inlier count it was measured on, κ²)
     reduced: tuple[np.ndarray, SurfaceData] | None = None   # (inlier array, its reduction)
     square_sum: tuple[np.ndarray, np.ndarray, float] | None = None   # (theta, inliers, Σ r²)
+    distances: tuple[np.ndarray, np.ndarray] | None = None   # (theta, every point's distance)
     centroid: tuple[np.ndarray, np.ndarray] | None = None            # (inliers, their centroid)
 
     def data(self) -> SurfaceData:
@@ -99,8 +100,17 @@ class _Surface:
         if self.kind is Plane and self.reduced is not None and self.reduced[0] is keep:
             rows = self.reduced[1].rows(self.theta)
             return float(rows @ rows)
-        r = self.kind.distance(self.theta, self.points[keep])
+        r = self.all_distances()[keep]
         return float(r @ r)
+
+    def all_distances(self) -> np.ndarray:
+        """Signed distances (mm) of all the surface's points at the current parameters,
+        computed once per state (a solve's trim and the sums after it share them); read-only."""
+        if self.distances is None or not np.array_equal(self.distances[0], self.theta):
+            r = self.kind.distance(self.theta, self.points)
+            r.flags.writeable = False
+            self.distances = (self.theta.copy(), r)
+        return self.distances[1]
 
 
 class Model:
@@ -245,7 +255,7 @@ class Model:
         if self.trim_sigma is None:
             return False
         s = self._surfaces[sid]
-        r = np.abs(s.kind.distance(s.theta, s.points))
+        r = np.abs(s.all_distances())
         scale = max(1.4826 * np.median(r[s.inliers]), MIN_SCALE_MM)
         inliers = r <= self.trim_sigma * scale
         if inliers.sum() < max(s.kind.dof + 1, 0.5 * len(r)):
@@ -338,8 +348,7 @@ class Model:
 
     def residuals(self, sid: str) -> np.ndarray:
         """Signed distances (mm) of all of the surface's points (inliers and trimmed)."""
-        s = self._surfaces[sid]
-        return s.kind.distance(s.theta, s.points)
+        return self._surfaces[sid].all_distances().copy()
 
     def points(self, sid: str) -> np.ndarray:
         """The surface's points (n, 3, mm) in the frame of the input."""
