@@ -68,6 +68,7 @@ class _Surface:
     reduced: tuple[np.ndarray, SurfaceData] | None = None   # (inlier array, its reduction)
     square_sum: tuple[np.ndarray, np.ndarray, float] | None = None   # (theta, inliers, Σ r²)
     distances: tuple[np.ndarray, np.ndarray] | None = None   # (theta, every point's distance)
+    sampled: tuple[np.ndarray, int, np.ndarray] | None = None   # (inliers, count, a sample)
     centroid: tuple[np.ndarray, np.ndarray] | None = None            # (inliers, their centroid)
 
     def data(self) -> SurfaceData:
@@ -102,6 +103,16 @@ class _Surface:
             return float(rows @ rows)
         r = self.all_distances()[keep]
         return float(r @ r)
+
+    def sample(self) -> tuple[int, np.ndarray]:
+        """The inlier count and at most ``SAMPLE_POINTS`` of the inliers' indices (a fixed random
+        draw) for the systematic propagation, drawn once per inlier set."""
+        if self.sampled is None or self.sampled[0] is not self.inliers:
+            index = np.flatnonzero(self.inliers)
+            take = index if len(index) <= SAMPLE_POINTS else \
+                np.random.default_rng(0).choice(index, SAMPLE_POINTS, replace=False)
+            self.sampled = (self.inliers, len(index), take)
+        return self.sampled[1], self.sampled[2]
 
     def all_distances(self) -> np.ndarray:
         """Signed distances (mm) of all the surface's points at the current parameters,
@@ -435,15 +446,13 @@ class Model:
         charts = problem.chart_jacobians(np.zeros(problem.dof))
         out = []
         for i, (sid, s) in enumerate(self._surfaces.items()):
-            index = np.flatnonzero(s.inliers)
-            take = index if len(index) <= SAMPLE_POINTS else \
-                np.random.default_rng(0).choice(index, SAMPLE_POINTS, replace=False)
+            count, take = s.sample()
             local, theta = s.points[take], problem.theta0[i]
             out.append(SurfaceSample(local + self.origin, s.kind.normals(theta, local),
                                      s.kind.jacobian(theta, local) @ charts[i],
                                      None if s.views is None else s.views[take],
                                      None if s.view_weights is None else s.view_weights[take],
-                                     len(index) / len(take),
+                                     count / len(take),
                                      slice(problem.offsets[i], problem.offsets[i + 1]),
                                      s.kind.kind != "plane"))
         return out
