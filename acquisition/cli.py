@@ -8,9 +8,14 @@ import argparse
 import os
 import sys
 
-from fitting import FitError
+# The fitter's matrices are small (tens of parameters): a second BLAS thread costs more in
+# hand-offs than it gives (discovery on a 20-surface model 3.7 → 3.2 s on two cores). Set
+# before numpy loads OpenBLAS; a user's own OPENBLAS_NUM_THREADS wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from .errors import StationError
+from fitting import FitError  # noqa: E402
+
+from .errors import StationError  # noqa: E402
 
 __all__ = ["main"]
 
