@@ -52,7 +52,7 @@ import open3d as o3d
 
 from acquisition.config import DEFAULT_CONFIG
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
-from acquisition.sensor_profile import pinhole_focal_px, read_sensor_profile
+from acquisition.sensor_profile import pinhole_focal_px, read_sensor_profile, rescaled_laterally
 from fitting.reconstruction import reconstruct
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
@@ -239,6 +239,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
         types = [rec.model.kind(s) for s in largest]
         row["faces"] = [xyz[rec.labels == int(s[1:])] for s, t in zip(largest, types)
                         if t == "plane"]
+        row["pinhole_px"] = pinhole_focal_px(xyz)
         checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
         enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
                     if c.constraint.type == "orthogonal"}
@@ -272,24 +273,24 @@ def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
     return out
 
 
-def deprojection(rows: list[dict], paths: list[Path]) -> list[dict]:
-    """Per RealSense crop (rows of :func:`check` with their paths): the focal length (px) of the
-    pinhole its points' rays lie on (:func:`acquisition.sensor_profile.pinhole_focal_px`), and the
-    misses from square of its largest planar faces (:func:`_square_misses`, each face fitted
-    alone) as given, at the lateral scale (of :data:`LATERAL_SCALES`) that squares the other
-    crops' faces best (least sum of absolute misses; leave one out), and at its own."""
-    crops = {r["cloud"]: (r["faces"], load(p)[0]) for r, p in zip(rows, paths)
-             if p.stem.startswith("caixa") and len(r["faces"]) >= 2}
-    misses = {name: [_square_misses([robust_plane(f * [a, a, 1.0])[0] for f in faces])
-                     for a in LATERAL_SCALES] for name, (faces, _) in crops.items()}
+def deprojection(rows: list[dict]) -> list[dict]:
+    """Per RealSense crop (rows of :func:`check`): the focal length (px) of the pinhole its
+    points' rays lie on (``pinhole_px``, :func:`acquisition.sensor_profile.pinhole_focal_px`),
+    and the misses from square of its largest planar faces (:func:`_square_misses`, each face
+    fitted alone) as given, at the lateral scale (of :data:`LATERAL_SCALES`) that squares the
+    other crops' faces best (least sum of absolute misses; leave one out), and at its own."""
+    crops = {r["cloud"]: r for r in rows if r["cloud"].startswith("caixa") and len(r["faces"]) >= 2}
+    misses = {name: [_square_misses([robust_plane(rescaled_laterally(f, None, a)[0])[0]
+                                     for f in r["faces"]]) for a in LATERAL_SCALES]
+              for name, r in crops.items()}
     cost = {name: np.array([sum(abs(m) for m, _ in at) for at in by_scale])
             for name, by_scale in misses.items()}
+    given = int(np.flatnonzero(LATERAL_SCALES == 1.0)[0])
     out = []
-    for name, (faces, points) in crops.items():
+    for name, r in crops.items():
         others = sum(c for other, c in cost.items() if other != name)
         loo, own = int(np.argmin(others)), int(np.argmin(cost[name]))
-        given = int(np.flatnonzero(LATERAL_SCALES == 1.0)[0])
-        out.append({"cloud": name, "focal_px": pinhole_focal_px(points),
+        out.append({"cloud": name, "focal_px": r["pinhole_px"],
                     "loo_scale": float(LATERAL_SCALES[loo]),
                     "own_scale": float(LATERAL_SCALES[own]),
                     **{key: [m for m, _ in misses[name][i]]
@@ -386,7 +387,7 @@ def main() -> None:
         print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
-    table = deprojection(rows, paths)
+    table = deprojection(rows)
     if table:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
               "degrees: as given; at the other crops' best scale; at the crop's own")
