@@ -9,7 +9,7 @@ reduction to sufficient statistics and ≤ 0.25 s with it, ≥ 10× faster than 
 the cost after the reduction (the iterations) does not grow with the point count.
 
 Last, relation discovery on the same 20-surface model (target ≤ 1 s): its seconds, candidates
-tested, relations enforced (each a re-solve), and against the fit of the same surfaces given the
+tested, relations enforced, and against the fit of the same surfaces given the
 relations it found (one ``add_constraints``), in this process.
 """
 
@@ -159,7 +159,7 @@ def discovery_speed(part) -> None:
     given.solve()
     fit_s, _ = _timed(lambda: given.add_constraints(found))
     print(f"discovery {seconds:.2f} s: {len(decisions)} candidates decided, {len(found)} relations "
-          f"enforced one by one; the same relations given, one solve {fit_s:.2f} s "
+          f"enforced; the same relations given, one solve {fit_s:.2f} s "
           f"(discovery ×{seconds / fit_s:.0f}): {'meets' if seconds <= 1.0 else 'MISSES'} the target")
 
 

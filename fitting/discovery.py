@@ -24,15 +24,22 @@ the data cannot resolve the tolerance, a relation they do not reject is enforced
 rule out the next round value (a step away). Any accepted relation whose data cannot rule out a
 designed near-miss (``near_miss_deg``, ``near_miss_mm``: a 0.5° draft, a bore 0.1 mm off) is
 recorded as unresolved — consistent with both the exact relation and the near-miss — so that a
-reader knows the data did not decide. A candidate that already holds to 1e-8 (implied by the
-relations before it) is not added. Accepted candidates are added one at a
-time: within a stage the plainer relation first (parallel and orthogonal before a round angle:
-two angles of 30° and 60° to two orthogonal faces imply orthogonality only to second order, a
-degenerate intersection the solver should not be asked to find), then the most certain (smallest
-χ² per row) first. Every decision is returned with its statistic and reason, except for the
-equal distances and mirror planes whose pairs of planes alone show that their first test would
-refuse them (:func:`_not_far_off`), which are not proposed. Units: millimetres
-and degrees in the settings and records.
+reader knows the data did not decide. A candidate that already holds to 1e-6 (mm, or the sine
+of an angle: implied by the relations before it, far below anything a scan resolves) is not
+added. Candidates are decided one at a time: within a stage the plainer relation first (parallel
+and orthogonal before a round angle: two angles of 30° and 60° to two orthogonal faces imply
+orthogonality only to second order, a degenerate intersection the solver should not be asked to
+find), then the most certain (smallest χ² per row) first, each tested at the solution the
+relations accepted before it give. Within a stage that solution is followed to first order (the
+constrained solution's projection and both covariances updated by each accepted relation's rows,
+no re-solve), the stage's accepted relations are enforced in one solve, and each must pass the
+likelihood-ratio test on its share of that solve's fit rise; a candidate the stage's accepted
+relations imply in whole or in part (a first-order test of it would be second-order noise) is
+decided after that solve, at its solution. If the solve fails or rejects one of them, the stage
+is decided again one relation and one solve at a time. Every decision is returned with its
+statistic and reason, except for the equal distances and mirror planes whose pairs of planes
+alone show that their first test would refuse them (:func:`_not_far_off`), which are not
+proposed. Units: millimetres and degrees in the settings and records.
 """
 
 from __future__ import annotations
@@ -62,7 +69,7 @@ STAGES = {
     "equality": ("equal_radius", "equal_distance"),
     "dimension": ("radius", "half_angle", "distance"),
 }
-IMPLIED = 1e-8        # a relation whose residual is this small already holds
+IMPLIED = 1e-6        # a relation whose residual is this small already holds (mm, or a sine)
 
 
 @dataclass
@@ -144,6 +151,7 @@ class _Test:
     implied: bool
     sigma_angle_deg: dict
     sigma_mm: dict
+    residual: np.ndarray      # the rows tested (natural units)
 
 
 def discover(model: Model, settings: DiscoverySettings | None = None,
@@ -162,18 +170,158 @@ def discover(model: Model, settings: DiscoverySettings | None = None,
         if progress:
             progress(stage)
         proposed = _not_far_off(model, _candidates(model, supported, types, settings), settings)
-        candidates = [((types.index(constraint.type), test.chi2 / max(test.dof, 1)), constraint, test)
-                      for constraint, test in _tested(model, proposed, settings)]
-        candidates.sort(key=lambda c: c[0])
-        for _, constraint, first in candidates:
-            if first.chi2 > FAR_OFF * _chi2_quantile(settings.confidence, first.dof):
-                # ten times the deviation the test admits: relations added meanwhile shrink the
-                # covariance and move the surfaces by their σ, they cannot bring it within
-                decisions.append(_decision(constraint, False, _verdict(constraint, first, settings)[1],
-                                           first, stage))
-            else:
-                decisions.append(_decide(model, constraint, settings, stage))
+        candidates = sorted(_tested(model, proposed, settings),
+                            key=lambda c: (types.index(c[0].type), c[1].chi2 / max(c[1].dof, 1)))
+        decisions += _stage(model, candidates, settings, stage)
     return decisions
+
+
+def _far_off(constraint: Constraint, first: "_Test", s: "_Settings", stage: str) -> Decision | None:
+    """The refusal of a candidate whose first χ² is :data:`FAR_OFF` times its quantile, or None:
+    ten times the deviation the test admits, which relations added meanwhile (they shrink the
+    covariance and move the surfaces by their σ) cannot bring within it."""
+    if first.chi2 <= FAR_OFF * _chi2_quantile(s.confidence, first.dof):
+        return None
+    return _decision(constraint, False, _verdict(constraint, first, s)[1], first, stage)
+
+
+def _stage(model: Model, candidates: list, s: "_Settings", stage: str) -> list[Decision]:
+    """One stage's candidates ((constraint, first test, its rows) at the stage's start, in the
+    order taken), decided as one at a time would, with one solve for the stage: each is tested
+    at the solution the relations accepted before it would give, to first order
+    (:class:`_Linear`), and the accepted ones are enforced together (:func:`_enforce_batch`).
+    A candidate those relations imply, in whole or in part (its rows' variance all but gone: a
+    first-order test would be second-order noise), is decided after the solve, at its solution,
+    one at a time (:func:`_decide`). If the batch's solve fails, or its fit rejects a relation,
+    nothing of it is kept and the stage is decided one relation and one solve at a time."""
+    linear, decisions, batch, deferred = _Linear.at(model), [], [], []
+    for constraint, first, rows in candidates:
+        refused = _far_off(constraint, first, s, stage)
+        if refused is not None:
+            decisions.append(refused)
+            continue
+        test = first
+        if batch and not first.implied:
+            if linear.collapses(rows[2]):
+                deferred.append(constraint)
+                continue
+            test = _test_from(linear.residual(rows[0], rows[2]), rows[1],
+                              *linear.covariances(rows[2]))
+        accepted, reason = _verdict(constraint, test, s)
+        if accepted:
+            batch.append((constraint, test, reason, linear.enforce(test.residual, rows[2]),
+                          len(decisions)))
+        decisions.append(_decision(constraint, accepted, reason, test, stage))
+    if batch and not _enforce_batch(model, batch, decisions, s, stage):
+        return _one_at_a_time(model, candidates, s, stage)
+    return decisions + [_decide(model, constraint, s, stage) for constraint in deferred]
+
+
+def _one_at_a_time(model: Model, candidates: list, s: "_Settings", stage: str) -> list[Decision]:
+    """A stage's candidates (as :func:`_stage` takes them) decided with a test at the current
+    solution and a solve for each accepted one."""
+    return [_far_off(constraint, first, s, stage) or _decide(model, constraint, s, stage)
+            for constraint, first, _ in candidates]
+
+
+def _enforce_batch(model: Model, batch: list, decisions: list[Decision], s: "_Settings",
+                   stage: str) -> bool:
+    """Enforce a stage's accepted relations (constraint, linearised test, reason, linearised fit
+    rise, index of its decision) in one solve; each is kept if its share of the solve's fit rise
+    (the rise split as the linearised rises are) passes the likelihood-ratio test it would have
+    met alone (:func:`_decide`), and all of them if their sum passes it on all their rows.
+    Returns False, with the model as it was, if the solve fails or any of them is rejected."""
+    try:
+        records, rise = _enforce(model, [constraint for constraint, *_ in batch])
+    except FitError:
+        return False
+    tests = [test for _, test, *_ in batch]
+    if _likelihood_ratio(rise, tests) > _chi2_quantile(s.confidence, sum(t.dof for t in tests)):
+        model.undo()
+        return False
+    predicted = sum(max(linear_rise, 0.0) for *_, linear_rise, _ in batch)
+    shares = [rise * max(linear_rise, 0.0) / predicted if predicted > 0 else rise / len(batch)
+              for *_, linear_rise, _ in batch]
+    ratios = [_likelihood_ratio(share, [test]) for share, test in zip(shares, tests)]
+    if any(lr > _chi2_quantile(s.confidence, test.dof) for lr, test in zip(ratios, tests)):
+        model.undo()
+        return False
+    for record, (constraint, test, reason, _, index), share, lr in zip(records, batch, shares,
+                                                                      ratios):
+        unresolved = _unresolved(test, s)
+        _record_test(record, test, share, lr, unresolved, stage)
+        decisions[index] = _decision(constraint, True, "; ".join([reason] + unresolved), test,
+                                     stage)
+    return True
+
+
+@dataclass
+class _Linear:
+    """The model's solution moved, to first order, by the relations enforced since its last
+    solve (:meth:`Model.linearisation`, in its tangent coordinates): the move δ, the projection
+    P and both covariances through the added relations (each added ``J δ = −r`` maps them by
+    ``A = I − K J``, ``K = P Jᵀ (J P Jᵀ)⁺``), and what the fit's rise is made of."""
+
+    start: np.ndarray          # P at the solve
+    projection: np.ndarray
+    statistical: np.ndarray
+    systematic: np.ndarray
+    delta: np.ndarray
+    information: list
+    gradient: np.ndarray
+    slices: list
+    weights: list              # 1 / (κ² σ²) per surface, as the fit's rise counts it
+
+    @classmethod
+    def at(cls, model: Model) -> "_Linear":
+        projection, information, gradient = model.linearisation()
+        problem, stat = model.tangent_covariance(part="statistical")
+        _, sys = model.tangent_covariance(part="systematic")
+        noise = model.surface_noise()
+        offsets = problem.offsets
+        return cls(projection, projection, stat, sys, np.zeros(len(gradient)), information,
+                   gradient, [slice(offsets[i], offsets[i + 1]) for i in range(len(information))],
+                   [1.0 / max(noise[sid][0] * noise[sid][1], 1e-300) for sid in model.surface_ids])
+
+    def residual(self, r: np.ndarray, jac: np.ndarray) -> np.ndarray:
+        """A candidate's rows (``r``, ``jac`` at the solve) after the move."""
+        return r + jac @ self.delta
+
+    def covariances(self, jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The statistical and systematic covariance of a candidate's rows after the move."""
+        return jac @ self.statistical @ jac.T, jac @ self.systematic @ jac.T
+
+    def collapses(self, jac: np.ndarray, left: float = 1e-2) -> bool:
+        """Whether the relations added since the solve take away all but ``left`` of the
+        variance of some combination of a candidate's rows that had variance at the solve:
+        they imply it, or nearly, to first order, and its residual there is of second order."""
+        before = jac @ self.start @ jac.T
+        values, vectors = np.linalg.eigh(0.5 * (before + before.T))
+        keep = values > 1e-10 * max(values.max(initial=0.0), 1e-300)
+        if not keep.any():
+            return False
+        white = vectors[:, keep] / np.sqrt(values[keep])
+        after = white.T @ jac @ self.projection @ jac.T @ white
+        return bool(np.linalg.eigvalsh(0.5 * (after + after.T)).min() < left)
+
+    def enforce(self, r: np.ndarray, jac: np.ndarray) -> float:
+        """Add the rows ``jac δ = −r`` (after the move); returns the fit's rise they cause,
+        ``Σ_s (Δ Σ r²)_s / (κ_s² σ_s²)``, to second order."""
+        p = self.projection
+        gain = p @ jac.T @ np.linalg.pinv(jac @ p @ jac.T, rcond=1e-10, hermitian=True)
+        step = -gain @ r
+        a = np.eye(len(p)) - gain @ jac
+        before = self._fit(self.delta)
+        self.delta = self.delta + step
+        self.projection = 0.5 * ((p - gain @ jac @ p) + (p - gain @ jac @ p).T)
+        self.statistical = a @ self.statistical @ a.T
+        self.systematic = a @ self.systematic @ a.T
+        return self._fit(self.delta) - before
+
+    def _fit(self, delta: np.ndarray) -> float:
+        """``Σ_s (2 g_sᵀδ_s + δ_sᵀ I_s δ_s) / (κ_s² σ_s²)``: the fit's change at ``delta``."""
+        return float(sum(w * (2 * self.gradient[sl] @ delta[sl] + delta[sl] @ info @ delta[sl])
+                         for sl, info, w in zip(self.slices, self.information, self.weights)))
 
 
 @dataclass
@@ -232,14 +380,18 @@ def _already(model: Model, c: Constraint) -> bool:
 
 
 def _tested(model: Model, constraints, s: "_Settings"):
-    """(constraint, its test) for those not already in the model and testable at all."""
+    """(constraint, its test, its rows: residual, units, tangent Jacobian) for those not
+    already in the model and testable at all, at the current solution."""
+    _, stat = model.tangent_covariance(part="statistical")
+    _, sys = model.tangent_covariance(part="systematic")
     for constraint in constraints:
         if _already(model, constraint):
             continue
         try:
-            yield constraint, _test(model, constraint, s)
+            r, units, jac = model.constraint_rows(constraint)
         except FitError:
             continue
+        yield constraint, _test_from(r, units, jac @ stat @ jac.T, jac @ sys @ jac.T), (r, units, jac)
 
 
 def _not_far_off(model: Model, constraints, s: "_Settings"):
@@ -370,7 +522,7 @@ def _likelihood_ratio(rise: float, tests: list["_Test"]) -> float:
 
 
 def _decide(model: Model, constraint: Constraint, s: "_Settings", stage: str) -> Decision:
-    test = _test(model, constraint, s)       # at the current solution (earlier additions moved it)
+    test = _test(model, constraint)       # at the current solution (earlier additions moved it)
     accepted, reason = _verdict(constraint, test, s)
     if not accepted:
         return _decision(constraint, False, reason, test, stage)
@@ -398,7 +550,7 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
     does not hold (a solve failure, or a rejected fit), nothing is added and discovery proposes
     them one by one as before."""
     admitted, decisions = [], []
-    for constraint, test in _tested(model, carried, s):
+    for constraint, test, _ in _tested(model, carried, s):
         accepted, reason = _verdict(constraint, test, s, tolerances=False)
         if accepted:
             admitted.append((constraint, test, reason))
@@ -450,8 +602,14 @@ def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
                         for sid in before)
 
 
-def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
-    r, units, stat, sys = model.constraint_test(constraint)
+def _test(model: Model, constraint: Constraint) -> _Test:
+    """A candidate's linearised test at the model's current solution."""
+    return _test_from(*model.constraint_test(constraint))
+
+
+def _test_from(r: np.ndarray, units: list[str], stat: np.ndarray, sys: np.ndarray) -> _Test:
+    """The test of residual rows ``r`` (their ``units``) of statistical and systematic
+    covariances ``stat``, ``sys``."""
     angle = np.array([u == "angle" for u in units])
     stat, sys = 0.5 * (stat + stat.T), 0.5 * (sys + sys.T)
     total = stat + sys
@@ -462,7 +620,8 @@ def _test(model: Model, constraint: Constraint, s: "_Settings") -> _Test:
                  {part: _sigma_along(r[angle], cov[np.ix_(angle, angle)], np.degrees(1.0))
                   for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))},
                  {part: _sigma_along(r[~angle], cov[np.ix_(~angle, ~angle)], 1.0)
-                  for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))})
+                  for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))},
+                 r)
 
 
 def _chi2(r: np.ndarray, cov: np.ndarray, ridge: float | None = None) -> float:

@@ -435,7 +435,7 @@ class Model:
             sys, floor = ((np.zeros_like(stat),) * 2 if self.systematic.empty else
                           systematic_covariance(self._samples(problem), proj, self.systematic))
             self._covariance = {"statistical": stat, "systematic": sys, "total": stat + sys,
-                                "floor": floor}
+                                "floor": floor, "projection": proj, "information": blocks}
         if part not in COVARIANCE_PARTS:
             raise FitError(f"unknown covariance part {part!r}; choose one of "
                            f"{', '.join(COVARIANCE_PARTS)}")
@@ -463,25 +463,39 @@ class Model:
         (natural units: mm, or cosines/sines), their units, and their covariance (m, m) from the
         parameters' statistical and systematic covariances — what a χ² test of the relation
         needs."""
-        constraint = self._make(constraint)
-        problem, stat = self.tangent_covariance(part="statistical")
+        r, units, jac = self.constraint_rows(constraint)
+        _, stat = self.tangent_covariance(part="statistical")
         _, sys = self.tangent_covariance(part="systematic")
+        return r, units, jac @ stat @ jac.T, jac @ sys @ jac.T
+
+    def constraint_rows(self, constraint: Constraint) -> tuple[np.ndarray, list[str], np.ndarray]:
+        """A relation not (yet) in the model, at the current solution: its residual rows
+        (natural units), their units, and their Jacobian (m, dof) in the solution's tangent
+        coordinates (those of :meth:`tangent_covariance` and :meth:`linearisation`)."""
+        constraint = self._make(constraint)
+        problem = self._solution_problem()
         index = [self.surface_ids.index(sid) for sid in constraint.surfaces]
         kinds = [problem.kinds[i] for i in index]
         thetas = [problem.theta0[i] for i in index]
         constraint.prepare(kinds, thetas, [problem.bases[i] for i in index])
         r, blocks, units = constraint.evaluate(thetas)
-        # the rows' tangent Jacobian on the columns of the relation's own surfaces only
-        own = list(dict.fromkeys(index))
-        cols = np.concatenate([np.arange(problem.offsets[i], problem.offsets[i + 1]) for i in own])
-        start = dict(zip(own, np.cumsum([0] + [problem.kinds[i].dof for i in own])))
-        jac = np.zeros((len(r), len(cols)))
+        jac = np.zeros((len(r), problem.dof))
         for i, block in zip(index, blocks):
             kind = problem.kinds[i]
             chart = kind.retract_jacobian(problem.theta0[i], problem.bases[i], np.zeros(kind.dof))
-            jac[:, start[i]:start[i] + kind.dof] += block @ chart
-        sub = np.ix_(cols, cols)
-        return np.asarray(r, float), list(units), jac @ stat[sub] @ jac.T, jac @ sys[sub] @ jac.T
+            jac[:, problem.offsets[i]:problem.offsets[i + 1]] += block @ chart
+        return np.asarray(r, float), list(units), jac
+
+    def linearisation(self) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+        """The fit at the current solution, to second order in the tangent coordinates δ of
+        :meth:`constraint_rows`: the projection P (dof, dof) of the constrained solution
+        (:func:`fitting.uncertainty.projection`; relations ``J δ = −r`` added to the model move
+        it by ``δ = −P Jᵀ (J P Jᵀ)⁺ r``), each surface's information ``J_sᵀJ_s`` and half
+        gradient ``J_sᵀ r_s`` (mm units): its Σ r² becomes ``Σ r² + 2 gᵀδ_s + δ_sᵀ I δ_s``."""
+        problem, _ = self.tangent_covariance(part="statistical")
+        _, gradient, _ = problem.data_terms(np.zeros(problem.dof))
+        return (self._covariance["projection"], self._covariance["information"],
+                0.5 * problem.objective_scale * gradient)
 
     def undo(self) -> list[ConstraintRecord]:
         """Take back the last :meth:`add_constraints`: its relations leave, and every surface

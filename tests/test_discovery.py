@@ -10,11 +10,11 @@ from hardware_sim.surface_samples import sample_cylinder, sample_plane
 SIGMA = 0.1
 
 
-def _model(rng, tilt_deg=2.0):
+def _model(rng, tilt_deg=2.0, systematic=None):
     """A plate 20 mm thick (S0 top, S1 bottom), a side face square to it (S2), a face tilted
     ``tilt_deg`` from square (S3) and a bore of radius 6 square to the plate (S4)."""
     t = np.radians(tilt_deg)
-    model = Model()
+    model = Model(systematic=systematic)
     model.add_surface("S0", "plane", sample_plane(rng, [0, 0, 1], 20.0, 3000, size=(60, 60), sigma=SIGMA)[0])
     model.add_surface("S1", "plane", sample_plane(rng, [0, 0, -1], 0.0, 3000, size=(60, 60), sigma=SIGMA)[0])
     model.add_surface("S2", "plane", sample_plane(rng, [1, 0, 0], 30.0, 2000, centre=[30, 0, 10],
@@ -140,13 +140,77 @@ def test_a_plane_relation_not_proposed_is_one_its_first_test_refuses_as_far_off(
     every = list(_candidates(model, model.surface_ids, ("symmetric", "equal_distance"), settings))
     bound = _chi2_lower_bound(model)
     for constraint in every:
-        first = _test(model, constraint, settings).chi2
+        first = _test(model, constraint).chi2
         assert bound(constraint) <= first * (1 + 1e-9), constraint
     kept = list(_not_far_off(model, every, settings))
     assert len(kept) < len(every) / 2
     limit = FAR_OFF * _chi2_quantile(settings.confidence, 5)
-    assert all(_test(model, c, settings).chi2 > limit for c in every if c not in kept)
+    assert all(_test(model, c).chi2 > limit for c in every if c not in kept)
     designed = {("equal_distance", frozenset({frozenset({"P0", "P1"}), frozenset({"P2", "P3"})})),
                 ("symmetric", frozenset({frozenset({"P0", "P4"}), frozenset({"P2"})}))}
     assert designed <= {(c.type, frozenset({frozenset(c.surfaces[:2]), frozenset(c.surfaces[2:])}))
                         for c in kept}
+
+
+def test_a_relation_followed_to_first_order_tests_the_next_as_its_solve_would():
+    """Within a stage discovery follows the solution to first order (no solve per relation):
+    after parallel(S0, S1) added so, the test of orthogonal(S0, S2) is the one at the model
+    re-solved with it (χ² and σ to second order: 1e-3 of them), with and without a systematic
+    error model; and distance(S0, S1), whose parallel rows the first relation now implies, is
+    seen to be (it is decided after the stage's solve)."""
+    from fitting.constraints import Constraint
+    from fitting.discovery import _Linear, _test, _test_from
+    from fitting.error_model import Systematic
+
+    for seed, systematic in ((1, None), (2, Systematic(surface_mm=0.02, surface_deg=0.05,
+                                                       depth_scale=1e-3))):
+        model = _model(np.random.default_rng(seed), systematic=systematic)
+        first, then = Constraint("parallel", ("S0", "S1")), Constraint("orthogonal", ("S0", "S2"))
+        linear = _Linear.at(model)
+        r, _, jac = model.constraint_rows(first)
+        linear.enforce(r, jac)
+        r, units, jac = model.constraint_rows(then)
+        followed = _test_from(linear.residual(r, jac), units, *linear.covariances(jac))
+        assert not linear.collapses(jac)
+        assert linear.collapses(model.constraint_rows(Constraint("distance", ("S0", "S1"), 20.0))[2])
+        model.add_constraints([first])
+        solved = _test(model, then)
+        assert abs(followed.chi2 - solved.chi2) <= 1e-3 * solved.chi2
+        for part in ("total", "statistical", "systematic"):
+            assert abs(followed.sigma_angle_deg[part] - solved.sigma_angle_deg[part]) <= \
+                1e-3 * solved.sigma_angle_deg["total"]
+
+
+def test_a_stage_enforced_in_one_solve_ends_where_a_solve_per_relation_does(monkeypatch):
+    """Two plates with bores, the simulated camera's systematic errors: discovery with a solve
+    per stage and with a solve per accepted relation accept as many relations and end at the
+    same parameters (to 1e-3 of their std), the first with fewer solves than relations."""
+    import fitting.discovery as discovery
+    from acquisition.config import DEFAULT_CONFIG
+    from acquisition.sensor_profile import read_sensor_profile
+    from hardware_sim.synthetic_parts import plate_array, random_pose
+
+    systematic = read_sensor_profile(DEFAULT_CONFIG.parent / "sensors" / "sim_oak_d.toml")
+
+    def plates():
+        rng = np.random.default_rng(1)
+        part = plate_array(rng, 2, n=5000, pose=random_pose(rng))
+        model = Model(systematic=systematic)
+        for sid, points in part.points.items():
+            model.add_surface(sid, part.truth[sid].kind, points)
+        model.solve()
+        solves = []
+        add = model.add_constraints
+        model.add_constraints = lambda constraints: solves.append(len(constraints)) or add(constraints)
+        return model, solves
+
+    batched, solves = plates()
+    accepted = sum(d.accepted for d in discover(batched))
+    each, _ = plates()
+    monkeypatch.setattr(discovery, "_stage", discovery._one_at_a_time)
+    assert sum(d.accepted for d in discover(each)) == accepted >= 15
+    assert len(solves) < accepted
+    std = batched.parameter_std()
+    for sid in batched.surface_ids:
+        change = np.abs(batched.surface(sid).to_vector() - each.surface(sid).to_vector())
+        assert np.all(change <= 1e-3 * std[sid]), sid
