@@ -45,7 +45,7 @@ proposed. Units: millimetres and degrees in the settings and records.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.special import chdtrc, chdtri
@@ -69,6 +69,8 @@ STAGES = {
     "equality": ("equal_radius", "equal_distance"),
     "dimension": ("radius", "half_angle", "distance"),
 }
+CLOSE = 0.8           # a likelihood ratio, to second order, past this share of its quantile is
+# left to the re-solved fit (within a stage: :func:`_stage`)
 IMPLIED = 1e-6        # a relation whose residual is this small already holds (mm, or a sine)
 
 
@@ -191,8 +193,9 @@ def _stage(model: Model, candidates: list, s: "_Settings", stage: str) -> list[D
     at the solution the relations accepted before it would give, to first order
     (:class:`_Linear`), and the accepted ones are enforced together (:func:`_enforce_batch`).
     A candidate those relations imply, in whole or in part (its rows' variance all but gone: a
-    first-order test would be second-order noise), is decided after the solve, at its solution,
-    one at a time (:func:`_decide`). If the batch's solve fails, or its fit rejects a relation,
+    first-order test would be second-order noise), or whose fit rise, to second order, puts its
+    likelihood ratio past :data:`CLOSE` of its quantile (the re-solved fit may reject it), is
+    decided after the solve, at its solution, one at a time (:func:`_decide`). If the batch's solve fails, or its fit rejects a relation,
     nothing of it is kept and the stage is decided one relation and one solve at a time."""
     linear, decisions, batch, deferred = _Linear.at(model), [], [], []
     for constraint, first, rows in candidates:
@@ -209,8 +212,12 @@ def _stage(model: Model, candidates: list, s: "_Settings", stage: str) -> list[D
                               *linear.covariances(rows[2]))
         accepted, reason = _verdict(constraint, test, s)
         if accepted:
-            batch.append((constraint, test, reason, linear.enforce(test.residual, rows[2]),
-                          len(decisions)))
+            after, rise = linear.with_rows(test.residual, rows[2])
+            if _likelihood_ratio(rise, [test]) > CLOSE * _chi2_quantile(s.confidence, test.dof):
+                deferred.append(constraint)     # the re-solved fit may reject it: see it do so
+                continue
+            linear = after
+            batch.append((constraint, test, reason, rise, len(decisions)))
         decisions.append(_decision(constraint, accepted, reason, test, stage))
     if batch and not _enforce_batch(model, batch, decisions, s, stage):
         return _one_at_a_time(model, candidates, s, stage)
@@ -304,23 +311,23 @@ class _Linear:
         after = white.T @ jac @ self.projection @ jac.T @ white
         return bool(np.linalg.eigvalsh(0.5 * (after + after.T)).min() < left)
 
-    def enforce(self, r: np.ndarray, jac: np.ndarray) -> float:
-        """Add the rows ``jac δ = −r`` (after the move); returns the fit's rise they cause,
-        ``Σ_s (Δ Σ r²)_s / (κ_s² σ_s²)``, to second order."""
+    def with_rows(self, r: np.ndarray, jac: np.ndarray) -> tuple["_Linear", float]:
+        """The move with the rows ``jac δ = −r`` (after the move) added, and the fit's rise they
+        cause, ``Σ_s (Δ Σ r²)_s / (κ_s² σ_s²)``, to second order."""
         p = self.projection
         gain = p @ jac.T @ np.linalg.pinv(jac @ p @ jac.T, rcond=1e-10, hermitian=True)
-        step = -gain @ r
         a = np.eye(len(p)) - gain @ jac
-        before = self._fit(self.delta)
-        self.delta = self.delta + step
-        self.projection = 0.5 * ((p - gain @ jac @ p) + (p - gain @ jac @ p).T)
-        self.statistical = a @ self.statistical @ a.T
-        self.systematic = a @ self.systematic @ a.T
-        return self._fit(self.delta) - before
+        projection = p - gain @ jac @ p
+        after = replace(self, delta=self.delta - gain @ r,
+                        projection=0.5 * (projection + projection.T),
+                        statistical=a @ self.statistical @ a.T,
+                        systematic=a @ self.systematic @ a.T)
+        return after, after._fit() - self._fit()
 
-    def _fit(self, delta: np.ndarray) -> float:
-        """``Σ_s (2 g_sᵀδ_s + δ_sᵀ I_s δ_s) / (κ_s² σ_s²)``: the fit's change at ``delta``."""
-        return float(sum(w * (2 * self.gradient[sl] @ delta[sl] + delta[sl] @ info @ delta[sl])
+    def _fit(self) -> float:
+        """``Σ_s (2 g_sᵀδ_s + δ_sᵀ I_s δ_s) / (κ_s² σ_s²)``: the fit's change by the move."""
+        d = self.delta
+        return float(sum(w * (2 * self.gradient[sl] @ d[sl] + d[sl] @ info @ d[sl])
                          for sl, info, w in zip(self.slices, self.information, self.weights)))
 
 

@@ -168,7 +168,7 @@ def test_a_relation_followed_to_first_order_tests_the_next_as_its_solve_would():
         first, then = Constraint("parallel", ("S0", "S1")), Constraint("orthogonal", ("S0", "S2"))
         linear = _Linear.at(model)
         r, _, jac = model.constraint_rows(first)
-        linear.enforce(r, jac)
+        linear = linear.with_rows(r, jac)[0]
         r, units, jac = model.constraint_rows(then)
         followed = _test_from(linear.residual(r, jac), units, *linear.covariances(jac))
         assert not linear.collapses(jac)
