@@ -8,9 +8,10 @@ import argparse
 import os
 import sys
 
-# The fitter's matrices are small (tens of parameters): a second BLAS thread costs more in
-# hand-offs than it gives (discovery on a 20-surface model 3.7 → 3.2 s on two cores). Set
-# before numpy loads OpenBLAS; a user's own OPENBLAS_NUM_THREADS wins.
+# The fitter's matrices are small (tens of parameters): a second BLAS thread gains nothing
+# measurable (discovery on a 20-surface model 0.48 s with two, 0.52 s with one, on two cores),
+# and a scan's model worker then leaves the other core to the capture. Set before numpy loads
+# OpenBLAS; a user's own OPENBLAS_NUM_THREADS wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from fitting import FitError  # noqa: E402
