@@ -195,8 +195,9 @@ def _stage(model: Model, candidates: list, s: "_Settings", stage: str) -> list[D
     A candidate those relations imply, in whole or in part (its rows' variance all but gone: a
     first-order test would be second-order noise), or whose fit rise, to second order, puts its
     likelihood ratio past :data:`CLOSE` of its quantile (the re-solved fit may reject it), is
-    decided after the solve, at its solution, one at a time (:func:`_decide`). If the batch's solve fails, or its fit rejects a relation,
-    nothing of it is kept and the stage is decided one relation and one solve at a time."""
+    decided after the solve, at its solution, one at a time (:func:`_decide`). If the batch's
+    solve fails, or its fit rejects a relation, nothing of it is kept and the stage is decided
+    one relation and one solve at a time."""
     linear, decisions, batch, deferred = _Linear.at(model), [], [], []
     for constraint, first, rows in candidates:
         refused = _far_off(constraint, first, s, stage)
@@ -398,7 +399,8 @@ def _tested(model: Model, constraints, s: "_Settings"):
             r, units, jac = model.constraint_rows(constraint)
         except FitError:
             continue
-        yield constraint, _test_from(r, units, jac @ stat @ jac.T, jac @ sys @ jac.T), (r, units, jac)
+        test = _test_from(r, units, jac @ stat @ jac.T, jac @ sys @ jac.T)
+        yield constraint, test, (r, units, jac)
 
 
 def _not_far_off(model: Model, constraints, s: "_Settings"):

@@ -172,7 +172,8 @@ def test_a_relation_followed_to_first_order_tests_the_next_as_its_solve_would():
         r, units, jac = model.constraint_rows(then)
         followed = _test_from(linear.residual(r, jac), units, *linear.covariances(jac))
         assert not linear.collapses(jac)
-        assert linear.collapses(model.constraint_rows(Constraint("distance", ("S0", "S1"), 20.0))[2])
+        distance = Constraint("distance", ("S0", "S1"), 20.0)
+        assert linear.collapses(model.constraint_rows(distance)[2])
         model.add_constraints([first])
         solved = _test(model, then)
         assert abs(followed.chi2 - solved.chi2) <= 1e-3 * solved.chi2
@@ -201,7 +202,12 @@ def test_a_stage_enforced_in_one_solve_ends_where_a_solve_per_relation_does(monk
         model.solve()
         solves = []
         add = model.add_constraints
-        model.add_constraints = lambda constraints: solves.append(len(constraints)) or add(constraints)
+
+        def counted(constraints):
+            solves.append(len(constraints))
+            return add(constraints)
+
+        model.add_constraints = counted
         return model, solves
 
     batched, solves = plates()
