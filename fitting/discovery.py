@@ -198,6 +198,8 @@ def _stage(model: Model, candidates: list, s: "_Settings", stage: str) -> list[D
     decided after the solve, at its solution, one at a time (:func:`_decide`). If the batch's
     solve fails, or its fit rejects a relation, nothing of it is kept and the stage is decided
     one relation and one solve at a time."""
+    if not candidates:
+        return []
     linear, decisions, batch, deferred = _Linear.at(model), [], [], []
     for constraint, first, rows in candidates:
         refused = _far_off(constraint, first, s, stage)
@@ -390,8 +392,6 @@ def _already(model: Model, c: Constraint) -> bool:
 def _tested(model: Model, constraints, s: "_Settings"):
     """(constraint, its test, its rows: residual, units, tangent Jacobian) for those not
     already in the model and testable at all, at the current solution."""
-    _, stat = model.tangent_covariance(part="statistical")
-    _, sys = model.tangent_covariance(part="systematic")
     for constraint in constraints:
         if _already(model, constraint):
             continue
@@ -399,6 +399,8 @@ def _tested(model: Model, constraints, s: "_Settings"):
             r, units, jac = model.constraint_rows(constraint)
         except FitError:
             continue
+        _, stat = model.tangent_covariance(part="statistical")     # kept until the next solve
+        _, sys = model.tangent_covariance(part="systematic")
         test = _test_from(r, units, jac @ stat @ jac.T, jac @ sys @ jac.T)
         yield constraint, test, (r, units, jac)
 

@@ -67,6 +67,7 @@ def test_the_fitted_dimension_is_the_designed_one_and_user_relations_win():
 
 
 def test_every_accepted_relation_carries_its_statistics():
+    assert discover(Model()) == []           # no surfaces: nothing to decide, and no error
     model = _model(np.random.default_rng(3))
     discover(model)
     entries = [c for c in model.to_dict()["constraints"] if c["source"] == "discovered"]
