@@ -34,8 +34,9 @@ relations accepted before it give. Within a stage that solution is followed to f
 constrained solution's projection and both covariances updated by each accepted relation's rows,
 no re-solve), the stage's accepted relations are enforced in one solve, and each must pass the
 likelihood-ratio test on its share of that solve's fit rise; a candidate the stage's accepted
-relations imply in whole or in part (a first-order test of it would be second-order noise) is
-decided after that solve, at its solution. If the solve fails or rejects one of them, the stage
+relations imply in whole or in part (a first-order test of it would be second-order noise), or
+whose likelihood ratio, from its second-order fit rise, comes near its quantile, is decided
+after that solve, at its solution, one at a time (a solve for each one accepted). If the solve fails or rejects one of them, the stage
 is decided again one relation and one solve at a time. Every decision is returned with its
 statistic and reason, except for the equal distances and mirror planes whose pairs of planes
 alone show that their first test would refuse them (:func:`_not_far_off`), which are not
