@@ -288,11 +288,11 @@ class _Linear:
         projection, information, gradient = model.linearisation()
         problem, stat = model.tangent_covariance(part="statistical")
         _, sys = model.tangent_covariance(part="systematic")
-        noise = model.surface_noise()
+        weights = _rise_weights(model)
         offsets = problem.offsets
         return cls(projection, projection, stat, sys, np.zeros(len(gradient)), information,
                    gradient, [slice(offsets[i], offsets[i + 1]) for i in range(len(information))],
-                   [1.0 / max(noise[sid][0] * noise[sid][1], 1e-300) for sid in model.surface_ids])
+                   [weights[sid] for sid in model.surface_ids])
 
     def residual(self, r: np.ndarray, jac: np.ndarray) -> np.ndarray:
         """A candidate's rows (``r``, ``jac`` at the solve) after the move."""
@@ -605,13 +605,19 @@ def _enforce(model: Model, constraints: list[Constraint]) -> tuple[list, float]:
     samples' worth of its own noise), over each surface's inliers before (the solve re-trims,
     and a sum over other points would not compare). Raises FitError if they cannot be
     enforced."""
-    noise = model.surface_noise()
+    weights = _rise_weights(model)
     before = model.inlier_square_sums()
     records = model.add_constraints([Constraint(c.type, c.surfaces, c.value, "discovered")
                                      for c in constraints])
     after = model.square_sums_over(before)
-    return records, sum((after[sid] - before[sid][1]) / max(noise[sid][0] * noise[sid][1], 1e-300)
-                        for sid in before)
+    return records, sum((after[sid] - before[sid][1]) * weights[sid] for sid in before)
+
+
+def _rise_weights(model: Model) -> dict[str, float]:
+    """Per surface, ``1 / (κ_s² σ_s²)`` (mm⁻²): what one mm² of its fit's rise counts as in
+    independent samples' worth of its own noise."""
+    return {sid: 1.0 / max(variance * kappa2, 1e-300)
+            for sid, (variance, kappa2) in model.surface_noise().items()}
 
 
 def _test(model: Model, constraint: Constraint) -> _Test:
