@@ -36,12 +36,26 @@ from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
-__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "views_bytes", "REGISTRATION_MODES"]
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "views_bytes", "REGISTRATION_MODES",
+           "LOCAL_WORKER_CONFIG"]
 
 REGISTRATION_MODES = ("keep", "redo")
 ROW_FILE = "refit_row.json"
 SUMMARY_EVERY_S = 30.0              # refit.json and refit.csv rewritten at most this often
 MATCH_DEG, MATCH_MM = 10.0, 5.0     # surfaces farther apart than this are not the same surface
+# How this machine's LocalCluster runs its workers. A worker's event loop shares the GIL with
+# its task: no statistical profiler (every thread's stack sampled every 10 ms for a dashboard not
+# served here: bench/refit.py put Dask at 0.85 of its ceiling with it, 0.89-0.95 without) and the
+# loop's health tick once a second instead of every 20 ms (it only logs a loop blocked for
+# seconds; the tasks ran 3-10 % faster). And glibc's own malloc trimming, not the 64 KiB threshold
+# the nanny sets by default: a fixed threshold also fixes the mmap threshold at 128 KiB, so every
+# larger numpy array is new zeroed pages from the kernel (three sessions: 1.27 million page
+# faults and 2.1 s of system time against 18 thousand and 0.2 s; two such processes side by side
+# took 47 s against 42 s). A worker keeps the memory of its largest session; a user's own
+# MALLOC_TRIM_THRESHOLD_ still wins.
+LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
+                       "distributed.admin.tick.interval": "1s",
+                       "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 CSV_COLUMNS = ("session", "status", "seconds", "surfaces_before", "surfaces_after",
                "relations_before", "relations_after", "added", "dropped", "largest_change_sigma",
                "largest_change", "error")
@@ -191,13 +205,7 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
 
         cluster = None
         if scheduler is None:
-            # a worker's event loop shares the GIL with its task: without the statistical
-            # profiler (every thread's stack sampled every 10 ms for a dashboard not served
-            # here: bench/refit.py put Dask at 0.85 of its ceiling with it, 0.89-0.95 without)
-            # and with the loop's health tick once a second instead of every 20 ms (it only
-            # logs a loop blocked for seconds; the tasks ran 3-10 % faster)
-            with dask.config.set({"distributed.worker.profile.enabled": False,
-                                  "distributed.admin.tick.interval": "1s"}):
+            with dask.config.set(LOCAL_WORKER_CONFIG):
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
                                        threads_per_worker=1, processes=True, dashboard_address=None)
         with Client(scheduler or cluster) as client:
