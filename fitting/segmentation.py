@@ -603,7 +603,7 @@ def _touching_pairs(graph, work_labels, min_edges=3):
 
 def _assign_all(points, work_labels, graph, found):
     """Label of every point: its nearest working point's surface, if within its band."""
-    _, nearest = graph.tree.query(points, k=1)
+    _, nearest = graph.tree.query(points, k=1, workers=-1)   # 10⁶ points: 1.1 s on one core
     labels = work_labels[nearest]
     for k, (kind, theta, _, eps) in enumerate(found):
         members = np.flatnonzero(labels == k)
@@ -627,7 +627,8 @@ def _adjacency(graph, work_labels, patches, samples=32) -> list[Adjacency]:
         if close.sum() < 3:
             continue
         contact = 0.5 * (graph.points[members[a][close]] + graph.points[members[b][nearest[close]]])
-        order = np.argsort(contact @ np.linalg.svd(contact - contact.mean(0))[2][0])
+        seam = np.linalg.svd(contact - contact.mean(0), full_matrices=False)[2][0]   # its direction
+        order = np.argsort(contact @ seam)
         contact = contact[order][np.linspace(0, close.sum() - 1, min(samples, close.sum())).astype(int)]
         pa, pb = patches[a], patches[b]
         curve = _plane_plane_line(pa.theta, pb.theta, contact) \
