@@ -31,6 +31,7 @@ UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre":
 CLOUD_FORMATS = "PLY, PCD, XYZ, XYZN, PTS, E57, LAS, LAZ"
 MIN_EXTENT_MM = 5.0        # a cloud smaller than this across is not a part in millimetres ...
 MIN_SPACING_MM = 0.005     # ... nor one whose points are closer than 5 µm (median neighbour)
+LOCAL_POINTS = 1000        # ... among this many points around one of them
 
 
 @dataclass
@@ -144,9 +145,8 @@ def _read_ply(path: Path):
     names = vertex.dtype.names
     if not {"x", "y", "z"} <= set(names):
         raise FitError(f"{path}: the PLY's vertices have no x, y, z")
-    points = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(float)
-    normals = (np.column_stack([vertex["nx"], vertex["ny"], vertex["nz"]]).astype(float)
-               if {"nx", "ny", "nz"} <= set(names) else None)
+    points = _columns(vertex, ("x", "y", "z"))
+    normals = _columns(vertex, ("nx", "ny", "nz")) if {"nx", "ny", "nz"} <= set(names) else None
     labels = np.asarray(vertex["label"]).astype(int) if "label" in names else None
     declared = None
     for line in [*ply.comments, *ply.obj_info, *(c for e in ply.elements for c in e.comments)]:
@@ -156,19 +156,40 @@ def _read_ply(path: Path):
     return points, normals, labels, declared
 
 
+def _columns(vertex: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """Fields of a PLY's (memory-mapped) vertex records as one float (n, len(names)) array,
+    written in place (stacking the fields, then converting, copies 10⁶ points twice)."""
+    out = np.empty((len(vertex), len(names)))
+    for k, name in enumerate(names):
+        out[:, k] = vertex[name]
+    return out
+
+
+def _nearest_spacing(points: np.ndarray, block: int = 250) -> np.ndarray:
+    """Each point's distance (mm) to its nearest other point among ``points`` (a thousand or
+    so), by brute force in blocks of rows: 30 ms, where importing a KD-tree, which a labelled
+    fit needs nowhere else, takes 150 ms."""
+    out = np.empty(len(points))
+    for start in range(0, len(points), block):
+        rows = points[start:start + block]
+        diff = rows[:, None, :] - points[None, :, :]
+        d2 = np.einsum("ijk,ijk->ij", diff, diff)
+        d2[np.arange(len(rows)), np.arange(start, start + len(rows))] = np.inf   # itself
+        out[start:start + len(rows)] = np.sqrt(d2.min(axis=1))
+    return out
+
+
 def _check_millimetres(path: Path, points: np.ndarray) -> None:
     """Refuse a cloud taken as millimetres that cannot be: under MIN_EXTENT_MM across, or its
     points closer than MIN_SPACING_MM (a cloud in metres read as millimetres)."""
-    from scipy.spatial import cKDTree
-
     extent = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     spacing = 0.0
     if extent >= MIN_EXTENT_MM and len(points) > 1:
         # the points around one of them, at the cloud's full density: their median spacing
         offset = points - points[len(points) // 2]
         near = np.einsum("ij,ij->i", offset, offset)
-        local = points[np.argpartition(near, min(2000, len(points) - 1))[:2000]]
-        distances = cKDTree(local).query(local, k=2)[0][:, 1]
+        local = points[np.argpartition(near, min(LOCAL_POINTS, len(points) - 1))[:LOCAL_POINTS]]
+        distances = _nearest_spacing(local)
         spacing = float(np.median(distances[distances > 0])) if (distances > 0).any() else 0.0
     if extent < MIN_EXTENT_MM or 0.0 < spacing < MIN_SPACING_MM:
         size = f"{extent:.3g} mm across" if extent < MIN_EXTENT_MM else \
