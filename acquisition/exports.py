@@ -15,6 +15,7 @@ Part frame, millimetres.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import sys
 from dataclasses import dataclass
@@ -146,6 +147,13 @@ def write_stl(path: str | Path, charts: list[SurfaceChart], points: dict[str, np
     mesh = trimesh.Trimesh(np.vstack(vertices), np.vstack(faces), process=True)
     written_by(Path(path), lambda tmp: mesh.export(tmp), ".stl")
     return mesh
+
+
+def import_step_writer() -> None:
+    """Load the Open CASCADE modules :func:`write_step` uses (1.5 s) before it is called: a
+    scan does it while the table homes, which its last round would otherwise wait for."""
+    for name in ("BRep", "BRepBuilderAPI", "gp", "IFSelect", "STEPControl", "TopoDS"):
+        importlib.import_module(f"OCP.{name}")
 
 
 def write_step(path: str | Path, charts: list[SurfaceChart], points: dict[str, np.ndarray]) -> int:

@@ -12,6 +12,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -27,8 +28,8 @@ from .errors import SessionError, StorageError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
 from .session import ScanSession
-from .station import (camera_view_shift_mm, config_systematic, deliver, merged_as_stored,
-                      model_cloud, next_views, worst_uncertainty)
+from .station import (camera_view_shift_mm, config_systematic, deliver, import_delivery,
+                      merged_as_stored, model_cloud, next_views, worst_uncertainty)
 
 __all__ = ["run_scan", "run_batch", "register_session", "registered", "loaded_views",
            "self_calibration"]
@@ -151,6 +152,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     connection = Connection(session, config, part)
     summary = {"part": session.manifest.get("part"), "seconds": {}}
     rounds = _Rounds(session, config, summary, live, progress)
+    threading.Thread(target=import_delivery, name="delivery-imports").start()
     with _run_record(session, "scan", connection) as outcome:
         while True:
             # with the axis known, the model grows beside the capture, view by view; before,

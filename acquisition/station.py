@@ -10,6 +10,7 @@ the camera best, until the targets of ``[scan]`` are met or its view budget is s
 
 from __future__ import annotations
 
+import importlib
 import json
 import time
 from dataclasses import dataclass, replace
@@ -171,6 +172,14 @@ def next_views(model: dict, points: np.ndarray, normals: np.ndarray, labels: np.
         if all(abs((options[k] - c + 180.0) % 360.0 - 180.0) >= 15.0 for c in chosen):
             chosen.append(float(options[k]))
     return chosen
+
+
+def import_delivery() -> None:
+    """Load what :func:`deliver` uses (trimesh, Open CASCADE, matplotlib: 2.4 s on the station's
+    2 cores) before it is called. A scan does it in a thread while the table homes, idle time
+    on the serial port, instead of after its last view."""
+    importlib.import_module(".report", __package__)
+    importlib.import_module(".exports", __package__).import_step_writer()
 
 
 def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstruction,
