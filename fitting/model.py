@@ -26,8 +26,8 @@ from .errors import DegenerateSurfaceError, FitError
 from .initial import initial_theta
 from .noise_correlation import correlation_inflation, patch_cell_mm
 from .primitives import PRIMITIVES, Plane, Primitive, to_fields
-from .solver import (MIN_SCALE_MM, Problem, SolveReport, objective_scale, solve_exact,
-                     solve_penalty)
+from .solver import (MAX_ITERATIONS, MIN_SCALE_MM, Problem, SolveReport, objective_scale,
+                     solve_exact, solve_penalty)
 from .surface_data import CORESET_BUDGET, SurfaceData, reduce_points, voxel_index
 from .uncertainty import information_blocks, projection, sandwich_covariance, tangent_covariance
 
@@ -137,6 +137,8 @@ class Model:
         carried into every covariance beside the statistical part; None: statistical only.
     correlation_cell_mm : cell size over which each surface's noise correlation κ² is measured;
         None: a quarter of the surface's footprint (:func:`fitting.noise_correlation.patch_cell_mm`).
+    fit_iterations : Levenberg-Marquardt iterations of each solve of a surface fitted alone
+        (between trims of its inliers).
 
     The statistical covariance is the sandwich of each surface's own noise variance (from its
     residuals) and κ² through the constrained solution (:mod:`fitting.uncertainty`); the total
@@ -145,10 +147,11 @@ class Model:
 
     def __init__(self, solver: str = "slsqp", trim_sigma: float | None = 3.0,
                  coreset_budget: int = CORESET_BUDGET, systematic: Systematic | None = None,
-                 correlation_cell_mm: float | None = None):
+                 correlation_cell_mm: float | None = None, fit_iterations: int = MAX_ITERATIONS):
         if solver not in SOLVERS:
             raise FitError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
         self.solver, self.trim_sigma, self.coreset_budget = solver, trim_sigma, coreset_budget
+        self.fit_iterations = fit_iterations
         self.systematic = systematic if systematic is not None else Systematic()
         self.correlation_cell_mm = correlation_cell_mm
         self._surfaces: dict[str, _Surface] = {}
@@ -240,7 +243,7 @@ class Model:
         """A new model of the same surfaces (points, views, settings), each fitted alone, with no
         relation: what the data alone say, to test a relation against."""
         free = Model(self.solver, self.trim_sigma, self.coreset_budget, self.systematic,
-                     self.correlation_cell_mm)
+                     self.correlation_cell_mm, self.fit_iterations)
         for sid, s in self._surfaces.items():
             free.add_surface(sid, self.kind(sid), s.points + self.origin, s.normals, s.views,
                              s.view_weights)
@@ -251,7 +254,7 @@ class Model:
         surface = self._surfaces[sid]
         for _ in range(6):
             problem = self._problem([sid], [])
-            solve_penalty(problem)
+            solve_penalty(problem, max_iter=self.fit_iterations)
             surface.theta = problem.theta0[0]
             if not np.all(np.isfinite(surface.theta)):
                 raise DegenerateSurfaceError(sid, f"its points do not determine a {self.kind(sid)}",

@@ -202,6 +202,9 @@ class Problem:
         return [k for k, r in enumerate(self.constraint_residuals()) for _ in r]
 
 
+MAX_ITERATIONS = 50     # Levenberg-Marquardt iterations of one penalised minimisation
+
+
 def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float]:
     """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares."""
     zero = np.zeros(problem.dof)
@@ -224,7 +227,7 @@ def _penalised(problem: Problem, delta: np.ndarray, lam: float) -> float:
     return f + lam * c @ c
 
 
-def _minimise_penalised(problem: Problem, lam: float, max_iter: int = 50) -> int:
+def _minimise_penalised(problem: Problem, lam: float, max_iter: int = MAX_ITERATIONS) -> int:
     """Levenberg-Marquardt on ``f + λ‖c‖²`` from the current chart; returns iterations used."""
     mu = 1e-3
     for it in range(max_iter):
@@ -249,13 +252,15 @@ def _max_violation(problem: Problem) -> float:
 
 def solve_penalty(problem: Problem, tol: float = TOLERANCE, lam0: float = 1.0,
                   lam_max: float = 1e14, report: SolveReport | None = None,
-                  until: float | None = None, factor: float = 10.0) -> SolveReport:
+                  until: float | None = None, factor: float = 10.0,
+                  max_iter: int = MAX_ITERATIONS) -> SolveReport:
     """The paper's penalty method: raise λ by ``factor``, warm-started, until ``|c_k| ≤ tol``
-    (or ``until``, or λ reaches ``lam_max``)."""
+    (or ``until``, or λ reaches ``lam_max``); at most ``max_iter`` Levenberg-Marquardt
+    iterations at each λ."""
     report = report or SolveReport("penalty")
     lam = lam0
     while True:
-        report.iterations += _minimise_penalised(problem, lam)
+        report.iterations += _minimise_penalised(problem, lam, max_iter)
         report.lambda_max = lam
         if not problem.constraints:
             return report

@@ -49,6 +49,13 @@ KINDS = ("plane", "sphere", "cylinder", "cone")
 # bends less than a sensor's own distortion over it: a box face fitted as a cylinder of 0.9 m.
 MAX_RADIUS_RATIO = 3.0
 PLANE_GAIN = 3.2
+# Iterations of each solve of a candidate type. A type that the points are (the library parts'
+# and the demo's planes, cylinders, cones and a sphere) converges in 1-8; one that has not by 20
+# is crawling toward a limit it shares with a simpler type, and loses to it however far it goes:
+# a sphere or cylinder on a plane, its radius growing by thousands of millimetres (refused as
+# flatter than the patch's reach), a cone on a cylinder, its apex running off (never 10 % tighter
+# than the cylinder). Fitted to 50, such types took 30-40 % of segmentation.
+TYPE_ITERATIONS = 20
 MIN_FACING = np.cos(np.radians(45.0))
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
 # The order types are preferred in where the data cannot tell them apart: the plane (every
@@ -111,7 +118,7 @@ def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
     """Each type in ``candidates`` that can be fitted to ``points`` (n, 3, mm) alone."""
     out = {}
     for kind in candidates:
-        model = Model()
+        model = Model(fit_iterations=TYPE_ITERATIONS)
         try:
             model.add_surface("patch", kind, points, normals)
         except FitError:

@@ -6,10 +6,12 @@ import pytest
 
 from fitting import FitError
 from fitting.segmentation import segment
-from fitting.type_selection import fit_types, one_explains_both, select_type
+from fitting import Model
+from fitting.noise_correlation import CELLS_ACROSS, patch_cell_mm
+from fitting.type_selection import MAX_RADIUS_RATIO, fit_types, one_explains_both, select_type
 from hardware_sim.evaluate import match_segments
 from hardware_sim.labelled_clouds import labelled_cloud
-from hardware_sim.surface_samples import sample_cylinder, sample_plane, sample_sphere
+from hardware_sim.surface_samples import sample_cone, sample_cylinder, sample_plane, sample_sphere
 
 SIGMA = 0.1
 
@@ -67,6 +69,33 @@ def test_plane_stays_a_plane_and_a_quarter_bore_stays_one_cylinder():
     seg = segment(bore)
     assert [p.kind for p in seg.patches] == ["cylinder"]
     assert seg.patches[0].primitive.radius == pytest.approx(4.0, abs=0.05)
+
+
+def test_type_selection_fits_the_type_the_points_are_to_convergence_within_its_iterations():
+    """Type selection stops each candidate's solves at TYPE_ITERATIONS: the type the points
+    are (a plane, a bore, a countersink's cone, a sphere cap) comes out as a fit run to 50
+    iterations does; curved types fitted to a plane, stopped there, are already flatter than
+    the criterion admits."""
+    rng = np.random.default_rng(11)
+    samples = {
+        "plane": sample_plane(rng, [0.1, 0.2, 1.0], 2.0, 4000, size=(60, 40), sigma=SIGMA),
+        "cylinder": sample_cylinder(rng, [0, 0, 0], [0, 1, 0], 6.0, 3000, length=20,
+                                    arc=(0.3, 2.8), sigma=SIGMA, inward=True),
+        "cone": sample_cone(rng, [0, 0, 0], [0, 0, 1], np.radians(45), 3000, heights=(4.0, 8.0),
+                            sigma=SIGMA),
+        "sphere": sample_sphere(rng, [0, 0, 0], 12.0, 3000, max_polar=1.0, sigma=SIGMA)}
+    for kind, (points, _, normals) in samples.items():
+        full = Model()
+        full.add_surface("s", kind, points, normals)
+        keep = full.inliers("s")
+        capped = fit_types(points, normals, (kind,))[kind]
+        np.testing.assert_array_equal(capped.kept, keep)
+        np.testing.assert_allclose(capped.residuals, full.residuals("s")[keep], atol=1e-6)
+        assert select_type(points, normals) == kind
+    plane_points, _, plane_normals = samples["plane"]
+    reach = MAX_RADIUS_RATIO * patch_cell_mm(plane_points) * CELLS_ACROSS
+    fits = fit_types(plane_points, plane_normals)
+    assert all(fits[k].curvature_radius > reach for k in ("sphere", "cylinder", "cone"))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
