@@ -36,8 +36,8 @@ from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
-__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "views_bytes", "REGISTRATION_MODES",
-           "LOCAL_WORKER_CONFIG"]
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "views_bytes",
+           "REGISTRATION_MODES", "LOCAL_WORKER_CONFIG"]
 
 REGISTRATION_MODES = ("keep", "redo")
 ROW_FILE = "refit_row.json"

@@ -80,14 +80,15 @@ def empty_task_round_trip(workers: int, tasks: int = 200) -> float:
 def independent_processes(sessions: list[Path], out: Path, workers: int) -> float:
     """Wall seconds of ``workers`` plain ``refit --workers 0`` processes started together, each
     with its share of the sessions (every ``workers``-th of the largest-first order, as the
-    cluster is given them) and the environment the refit's nanny gives its workers (one thread per
-    numerical library): the machine's ceiling, with no scheduler."""
+    cluster is given them) and the environment the refit's nanny gives its workers (one thread
+    per numerical library): the machine's ceiling, with no scheduler."""
     import dask.config
 
     importlib.import_module("distributed")       # loads its defaults: the nanny's environment
-    with dask.config.set(LOCAL_WORKER_CONFIG):
+    with dask.config.set(LOCAL_WORKER_CONFIG):     # None: the variable left unset
         worker_env = {k: str(v) for k, v in
-                      dask.config.get("distributed.nanny.pre-spawn-environ").items() if v is not None}
+                      dask.config.get("distributed.nanny.pre-spawn-environ").items()
+                      if v is not None}
     order = sorted(sessions, key=views_bytes, reverse=True)
     start = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "acquisition.cli", "refit",

@@ -36,11 +36,11 @@ no re-solve), the stage's accepted relations are enforced in one solve, and each
 likelihood-ratio test on its share of that solve's fit rise; a candidate the stage's accepted
 relations imply in whole or in part (a first-order test of it would be second-order noise), or
 whose likelihood ratio, from its second-order fit rise, comes near its quantile, is decided
-after that solve, at its solution, one at a time (a solve for each one accepted). If the solve fails or rejects one of them, the stage
-is decided again one relation and one solve at a time. Every decision is returned with its
-statistic and reason, except for the equal distances and mirror planes whose pairs of planes
-alone show that their first test would refuse them (:func:`_not_far_off`), which are not
-proposed. Units: millimetres and degrees in the settings and records.
+after that solve, at its solution, one at a time (a solve for each one accepted). If the solve
+fails or rejects one of them, the stage is decided again one relation and one solve at a time.
+Every decision is returned with its statistic and reason, except for the equal distances and
+mirror planes whose pairs of planes alone show that their first test would refuse them
+(:func:`_not_far_off`), which are not proposed. Units: millimetres and degrees in the settings and records.
 """
 
 from __future__ import annotations

@@ -26,8 +26,9 @@ pixel noise over tens of millimetres. Three guards refuse more, never admit:
   a cardboard face bulging by 2-4 mm), and a curved fit removes them. Its RMS ratio to the
   plane measures the bend it explains, the sagitta ``s ≈ √(rms_plane² − rms²) / 0.3`` over the
   patch (a parabolic bend about its chord has an RMS of 0.3 s); at ``PLANE_GAIN`` = 3.2 the
-  bend must be ten times the remaining RMS. Measured on real scans: box and carton faces bend by 1-4.5× their remaining
-  RMS, the sides of cans and mugs by 30-40×; a bore on the simulated station by hundreds.
+  bend must be ten times the remaining RMS. Measured on real scans: box and carton faces bend
+  by 1-4.5× their remaining RMS, the sides of cans and mugs by 30-40×; a bore on the simulated
+  station by hundreds.
 """
 
 from __future__ import annotations

@@ -4,9 +4,8 @@ clutter left unassigned, and clear outcomes for empty, invalid, flat and noise-o
 import numpy as np
 import pytest
 
-from fitting import FitError
+from fitting import FitError, Model
 from fitting.segmentation import segment
-from fitting import Model
 from fitting.noise_correlation import CELLS_ACROSS, patch_cell_mm
 from fitting.type_selection import MAX_RADIUS_RATIO, fit_types, one_explains_both, select_type
 from hardware_sim.evaluate import match_segments
