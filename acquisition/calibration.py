@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from .clouds import back_project, clean_points, plane_fit, to_o3d
+from .clouds import back_project, clean_points, one_thread, plane_fit, to_o3d
 from .data_files import read_json
 from .errors import StationError
 from .durable import atomic_write
@@ -246,11 +246,15 @@ def _axis_from(poses, up) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _icp(source, target, init, distance_mm):
+    """Point-to-plane ICP of ``source`` onto ``target`` from ``init`` (mm), on one thread
+    (:func:`~acquisition.clouds.one_thread`: the same pose every time; 120 against 70 ms)."""
     reg = o3d.pipelines.registration
-    return reg.registration_icp(source, target, distance_mm, init,
-                                reg.TransformationEstimationPointToPlane(),
-                                reg.ICPConvergenceCriteria(relative_fitness=1e-9,
-                                                           relative_rmse=1e-9, max_iteration=100))
+    with one_thread():
+        return reg.registration_icp(source, target, distance_mm, init,
+                                    reg.TransformationEstimationPointToPlane(),
+                                    reg.ICPConvergenceCriteria(relative_fitness=1e-9,
+                                                               relative_rmse=1e-9,
+                                                               max_iteration=100))
 
 
 def table_frame(axis: np.ndarray, origin: np.ndarray) -> np.ndarray:

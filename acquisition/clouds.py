@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
+
 import numpy as np
 import open3d as o3d
 from scipy.ndimage import binary_erosion, median_filter
 
 from .camera import View
 
-__all__ = ["back_project", "clean_points", "transform", "rz", "to_o3d", "plane_fit"]
+__all__ = ["back_project", "clean_points", "transform", "rz", "to_o3d", "plane_fit",
+           "one_thread"]
+
+_THREAD_LIMIT = threading.Lock()     # open3d's thread limit is the process's: one holder at once
 
 
 def back_project(view: View, mask: np.ndarray | None = None) -> np.ndarray:
@@ -57,15 +63,44 @@ def to_o3d(points: np.ndarray, voxel_mm: float | None = None, normal_radius_mm: 
     return cloud
 
 
-def plane_fit(points: np.ndarray, distance_mm: float = 1.0, seed: int = 0) -> tuple[np.ndarray, float, np.ndarray]:
-    """The dominant plane: RANSAC (open3d) then least squares on its inliers.
+@contextmanager
+def one_thread():
+    """open3d on one thread inside the block, for the calls whose result depends on how its
+    threads are scheduled: RANSAC's early stop (which samples were tried before a good enough
+    plane ended the search) and ICP's normal equations (summed in the order the threads finish,
+    different in the 13th digit, which the next correspondences magnify). On two threads the same
+    views gave three different platter planes and self-calibrations (axis std 0.056, 0.058 or
+    0.063°) in one process, and through them different models; on one, the same every time."""
+    with _THREAD_LIMIT:
+        limit = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            yield
+        finally:
+            o3d.utility.set_max_threads(limit)
+
+
+def plane_fit(points: np.ndarray, distance_mm: float = 1.0, seed: int = 0,
+              rounds: int = 10) -> tuple[np.ndarray, float, np.ndarray]:
+    """The dominant plane: RANSAC (open3d, seeded, on one thread), then least squares on the
+    points within ``distance_mm`` of the plane so far, until those points stay the same (at most
+    ``rounds``): the plane RANSAC's best sample happened to give moves its inliers by tenths of a
+    millimetre, the refined one is where every sample ends (the first view's platter from six
+    seeds: one plane, after 2-3 rounds).
 
     Returns (unit normal, offset d with n·x = d, inlier mask)."""
-    o3d.utility.random.seed(seed)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    _, idx = cloud.segment_plane(distance_mm, 3, 2000)
-    mask = np.zeros(len(points), bool)
-    mask[idx] = True
-    centroid = points[mask].mean(axis=0)
-    normal = np.linalg.eigh(np.cov((points[mask] - centroid).T))[1][:, 0]
-    return normal, float(normal @ centroid), mask
+    with one_thread():
+        o3d.utility.random.seed(seed)
+        (a, b, c, d), _ = cloud.segment_plane(distance_mm, 3, 2000)
+    scale = np.linalg.norm([a, b, c])
+    normal, offset, mask = np.array([a, b, c]) / scale, -d / scale, None
+    for _ in range(rounds):
+        near = np.abs(points @ normal - offset) < distance_mm
+        if mask is not None and np.array_equal(near, mask):
+            break
+        mask = near
+        centroid = points[mask].mean(axis=0)
+        normal = np.linalg.eigh(np.cov((points[mask] - centroid).T))[1][:, 0]
+        offset = float(normal @ centroid)
+    return normal, offset, mask

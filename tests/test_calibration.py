@@ -120,17 +120,31 @@ def test_each_views_systematic_shift_is_carried_into_the_axis():
     assert np.trace(predicted) > 4 * fit.point_std_mm ** 2
 
 
+@pytest.fixture(scope="module")
+def eight_views(tmp_path_factory):
+    """A part's sweep of eight views 45° apart with the station's config: (config, records),
+    captured once per part for this module."""
+    from acquisition.calibrate_command import capture_sweep
+
+    swept = {}
+
+    def sweep(part: str):
+        if part not in swept:
+            config = load_config(station_config(tmp_path_factory.mktemp(part), views=8))
+            swept[part] = config, capture_sweep(config, part, progress=False)
+        return swept[part]
+    return sweep
+
+
 @pytest.mark.parametrize("part,flagged", [("stepped_block", True), ("chamfered_block", False)])
-def test_a_first_sweep_too_sparse_for_the_part_is_flagged(tmp_path, part, flagged):
+def test_a_first_sweep_too_sparse_for_the_part_is_flagged(eight_views, part, flagged):
     """Eight views 45° apart pin the chamfered block's table angles to ~0.05°, and the stepped
     block's (broad faces slide past each other) only to ~1°: too little to check the table. The
     registration says so, naming the fix."""
-    from acquisition.calibrate_command import capture_sweep
     from acquisition.calibration import calibrate
     from acquisition.registration import LOOSE_ANGLE_STD_DEG, register_views
 
-    config = load_config(station_config(tmp_path, views=8))
-    records = capture_sweep(config, part, progress=False)
+    config, records = eight_views(part)
     calibration = calibrate(records, min_correction_deg=config.registration.min_correction_deg)
     registration = register_views(records, calibration, config.registration)
     warning = registration.overlap_warning()
@@ -140,3 +154,21 @@ def test_a_first_sweep_too_sparse_for_the_part_is_flagged(tmp_path, part, flagge
     if flagged:
         assert f"±{median:.2f}°" in warning and "[scan] views" in warning
 
+
+def test_the_same_views_calibrate_to_the_same_axis_every_time(eight_views):
+    """open3d's RANSAC stops at a good enough plane and its ICP sums over threads: on several
+    threads both depend on how those are scheduled, and the same scan's self-calibration (and
+    model) came out different from run to run. The platter plane is refined until its inliers
+    stay the same, from whichever sample RANSAC ends on, and the ICP runs on one thread: the
+    same views give the same plane from any seed, and the same calibration to the last digit."""
+    from acquisition.calibration import calibrate
+    from acquisition.clouds import back_project, plane_fit
+
+    _, records = eight_views("chamfered_block")
+    first = back_project(records[0].view)
+    planes = [plane_fit(first, 1.0, seed=seed) for seed in range(4)]
+    normal, offset, inliers = planes[0]
+    for other in planes[1:]:
+        assert np.array_equal(other[2], inliers), [p[:2] for p in planes]
+        assert np.allclose(other[0], normal, atol=1e-12) and abs(other[1] - offset) < 1e-9
+    assert calibrate(records) == calibrate(records)
