@@ -21,7 +21,8 @@ share of the deviation the systematic errors can explain), within the same quant
 practical tolerances (``angle_tolerance_deg``, ``length_tolerance_mm``) only ever refuse: where
 the data resolve them (``z σ_total`` within the tolerance) a larger deviation is refused. Where
 the data cannot resolve the tolerance, a relation they do not reject is enforced only where they
-rule out the next round value (a step away). Any accepted relation whose data cannot rule out a
+favour it ``round_value_odds`` to 1 over the next round value, a step away in any direction of its
+rows (:func:`_round_value_log_odds`). Any accepted relation whose data cannot rule out a
 designed near-miss (``near_miss_deg``, ``near_miss_mm``: a 0.5° draft, a bore 0.1 mm off) is
 recorded as unresolved — consistent with both the exact relation and the near-miss — so that a
 reader knows the data did not decide. A candidate that already holds to 1e-6 (mm, or the sine
@@ -49,7 +50,7 @@ import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.special import chdtrc, chdtri
+from scipy.special import chdtrc, chdtri, gammaln, ive
 
 from .constraints import ANGLE_VALUED, CONSTRAINT_TYPES, Constraint
 from .errors import FitError
@@ -89,6 +90,9 @@ class DiscoverySettings:
         round radius): an accepted relation whose data cannot rule out a miss this large is
         recorded as unresolved, "consistent with both".
     confidence : of the χ² tests.
+    round_value_odds : where the data do not resolve the tolerance, how many times likelier
+        than under the next round value (a step away, in any direction of the relation's rows)
+        the data must be under the relation for it to be enforced.
     min_points : surfaces with fewer inliers take part in no candidate.
     """
 
@@ -102,6 +106,7 @@ class DiscoverySettings:
     near_miss_deg: float = 0.5
     near_miss_mm: float = 0.1
     confidence: float = 0.999
+    round_value_odds: float = 20.0
     min_points: int = 300
 
 
@@ -155,6 +160,7 @@ class _Test:
     sigma_angle_deg: dict
     sigma_mm: dict
     residual: np.ndarray      # the rows tested (natural units)
+    angle_rows: np.ndarray    # which of them are angles (sines), the others lengths (mm)
 
 
 def discover(model: Model, settings: DiscoverySettings | None = None,
@@ -484,9 +490,13 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
             if deviation > tolerance:
                 return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
                                f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
-        elif (step - deviation) < z * sigma:    # nor can they tell the next round value
+            continue
+        size, rows = _deviation_size(test, unit == "°")
+        odds = _round_value_log_odds(size, sigma, step, rows)
+        if odds < np.log(s.round_value_odds):   # nor do they tell the next round value apart
             return False, (f"off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}: the data "
-                           f"cannot tell it from the next round value, {step:g}{unit} away")
+                           f"cannot tell it from the next round value, {step:g}{unit} away "
+                           f"(odds {np.exp(odds):.3g} to 1, below {s.round_value_odds:g})")
     return True, "consistent with the data"
 
 
@@ -496,6 +506,35 @@ def _by_unit(test: "_Test", s: "_Settings", step_mm: float = 0.0):
     return ((test.deviation_angle_deg, test.sigma_angle_deg["total"], s.angle_tolerance_deg,
              s.angle_step_deg, "°"),
             (test.deviation_mm, test.sigma_mm["total"], s.length_tolerance_mm, step_mm, " mm"))
+
+
+def _deviation_size(test: "_Test", angles: bool) -> tuple[float, int]:
+    """The length of the candidate's deviation over its angle rows (degrees) or its length rows
+    (mm), and how many rows that is."""
+    rows = test.residual[test.angle_rows if angles else ~test.angle_rows]
+    norm = float(np.linalg.norm(rows))
+    return (float(np.degrees(np.arcsin(min(norm, 1.0)))) if angles else norm), len(rows)
+
+
+def _round_value_log_odds(deviation: float, sigma: float, step: float, rows: int) -> float:
+    """log of how many times likelier a deviation of this size is under the relation exactly
+    (none) than under the next round value: one ``step`` off in any direction of the ``rows``
+    (both signs of one row; a circle of two, for a direction's tilt; a sphere of three), its
+    Gaussian likelihood at the deviation's σ averaged over them:
+    ``step²/2σ² − log A_k(deviation·step/σ²)``, ``A_k`` the mean of ``exp(x cos θ)`` over the
+    sphere in ``k = rows`` dimensions (cosh x, I₀(x), sinh x / x, ...).
+
+    A step outside ``z σ`` of the deviation is what the confidence interval asks; the odds ask
+    where the deviation sits too (a relation met to 0.2 σ with its next value at 3.2 σ is 170 to
+    1; at 2.4 σ with its next value at 3.2 σ, 10 to 1), and a tilt of 6° has a whole circle of
+    15° tilts to tell apart, each of them farther than the nearest."""
+    if sigma <= 0.0:
+        return np.inf
+    x = deviation * step / sigma ** 2
+    nu = rows / 2.0 - 1.0
+    log_mean = 0.0 if x < 1e-12 else float(gammaln(nu + 1.0) - nu * np.log(x / 2.0)
+                                           + np.log(ive(nu, x)) + x)
+    return step ** 2 / (2.0 * sigma ** 2) - log_mean
 
 
 def _unresolved(test: "_Test", s: "_Settings") -> list[str]:
@@ -639,7 +678,7 @@ def _test_from(r: np.ndarray, units: list[str], stat: np.ndarray, sys: np.ndarra
                   for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))},
                  {part: _sigma_along(r[~angle], cov[np.ix_(~angle, ~angle)], 1.0)
                   for part, cov in (("total", total), ("statistical", stat), ("systematic", sys))},
-                 r)
+                 r, angle)
 
 
 def _chi2(r: np.ndarray, cov: np.ndarray, ridge: float | None = None) -> float:

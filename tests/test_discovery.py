@@ -2,6 +2,7 @@
 their reason; user constraints win; redundant ones not added."""
 
 import numpy as np
+import pytest
 
 from fitting import Model
 from fitting.discovery import discover
@@ -221,3 +222,49 @@ def test_a_stage_enforced_in_one_solve_ends_where_a_solve_per_relation_does(monk
     for sid in batched.surface_ids:
         change = np.abs(batched.surface(sid).to_vector() - each.surface(sid).to_vector())
         assert np.all(change <= 1e-3 * std[sid]), sid
+
+
+def test_a_relation_the_data_cannot_resolve_is_told_from_the_next_round_value_by_the_odds():
+    """Where the data do not resolve the tolerance, a relation is enforced only where they favour
+    it 20 to 1 over the next round value, a step away in any direction of its rows. The odds'
+    closed forms (cosh, I₀, sinh x / x) against the likelihood averaged over directions by
+    sampling; then cases met in simulated scans: a bore's short band 6.4° off its countersink's
+    axis (σ 2.7°, the next value 15°) is parallel to it at 85 to 1, a whole circle of 15° tilts
+    to tell apart (one row at the same numbers: 19 to 1, not enough); a face 0.2 mm from a
+    mirror plane (σ 0.26 mm, the next value 1 mm) at 174 to 1, which the next value's lying
+    outside 3.3 σ of the deviation (0.80 against 0.86 mm) refused; a length half-way between two
+    round values is not (2 to 1)."""
+    from fitting.constraints import Constraint
+    from fitting.discovery import DiscoverySettings, _round_value_log_odds, _Test, _verdict
+
+    rng = np.random.default_rng(0)
+    deviation, sigma, step = 1.3, 0.8, 2.0
+    for rows in (1, 2, 3):
+        directions = rng.normal(size=(400_000, rows))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        at = np.zeros(rows)
+        at[0] = deviation
+        likelihood = np.exp(-np.sum((at - step * directions) ** 2, axis=1) / (2 * sigma ** 2))
+        sampled = np.exp(-deviation ** 2 / (2 * sigma ** 2)) / likelihood.mean()
+        assert np.exp(_round_value_log_odds(deviation, sigma, step, rows)) == \
+            pytest.approx(sampled, rel=0.02)
+
+    def verdict(kind, rows, angles):
+        """The verdict on a deviation ``rows`` (sines, or mm) of total σ 2.7° or 0.26 mm."""
+        r = np.asarray(rows, float)
+        sig_deg, sig_mm = (2.7, 0.0) if angles else (0.0, 0.26)
+        chi2 = float(np.sum((np.degrees(np.arcsin(r)) / sig_deg) ** 2) if angles
+                     else np.sum((r / sig_mm) ** 2))
+        test = _Test(chi2, chi2, len(r),
+                     float(np.degrees(np.arcsin(np.abs(r).max()))) if angles else 0.0,
+                     0.0 if angles else float(np.abs(r).max()), False,
+                     {"total": sig_deg}, {"total": sig_mm}, r, np.full(len(r), angles))
+        return _verdict(Constraint(kind, ("S0", "S1")), test, DiscoverySettings())
+
+    tilt = np.sin(np.radians(6.41))
+    assert verdict("parallel", [tilt * 0.6, tilt * 0.8], True)[0]
+    accepted, reason = verdict("orthogonal", [tilt], True)
+    assert not accepted and "cannot tell it from the next round value, 15° away" in reason
+    assert verdict("distance", [0.198], False)[0]
+    accepted, reason = verdict("distance", [0.5], False)
+    assert not accepted and "odds 2 to 1" in reason
