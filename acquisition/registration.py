@@ -169,7 +169,7 @@ class _Voxels:
             chunks.append(pts[keep])
             counts.append(np.ones(keep.sum(), np.int64))
             first = np.zeros(keep.sum(), np.int64)        # one per voxel this view reaches
-            first[np.unique(np.floor(pts[keep] / voxel_mm).astype(np.int64), axis=0,
+            first[np.unique(_voxel_ids(np.floor(pts[keep] / voxel_mm).astype(np.int64)),
                             return_index=True)[1]] = 1
             seen.append(first)
             owners.append(np.full(keep.sum(), record.index, np.int32))
@@ -178,8 +178,8 @@ class _Voxels:
         keys = np.vstack([self.keys, np.floor(new_points / voxel_mm).astype(np.int64)])
         sums, count, owner, eye = (np.vstack(chunks), np.concatenate(counts),
                                    np.concatenate(owners), np.vstack(eyes))
-        unique, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        inverse = inverse.ravel()
+        _, first, inverse = np.unique(_voxel_ids(keys), return_index=True, return_inverse=True)
+        unique = keys[first]
         total = np.zeros((len(unique), 3))
         np.add.at(total, inverse, sums)
         return _Voxels(unique, total, np.bincount(inverse, weights=count, minlength=len(unique)).astype(np.int64),
@@ -198,6 +198,18 @@ class _Voxels:
         flip = np.einsum("ij,ij->i", normals, self.eye[supported] - merged) < 0
         normals[flip] *= -1
         return merged, normals, self.owner[supported], self.seen[supported]
+
+
+def _voxel_ids(keys: np.ndarray) -> np.ndarray:
+    """One integer per row of integer voxel keys (n, 3), in the rows' lexicographic order: what
+    ``np.unique(keys, axis=0)`` sorts, without sorting the rows as byte strings (0.8 of the 1.6 s
+    a 24-view merge took)."""
+    if len(keys) == 0:
+        return np.zeros(0, np.int64)
+    low = keys.min(axis=0)
+    span = keys.max(axis=0) - low + 1
+    shifted = keys - low
+    return (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
 
 
 def write_merged_ply(path, points: np.ndarray, normals: np.ndarray, view_index: np.ndarray,
