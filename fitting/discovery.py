@@ -524,10 +524,11 @@ def _round_value_log_odds(deviation: float, sigma: float, step: float, rows: int
     ``step²/2σ² − log A_k(deviation·step/σ²)``, ``A_k`` the mean of ``exp(x cos θ)`` over the
     sphere in ``k = rows`` dimensions (cosh x, I₀(x), sinh x / x, ...).
 
-    A step outside ``z σ`` of the deviation is what the confidence interval asks; the odds ask
-    where the deviation sits too (a relation met to 0.2 σ with its next value at 3.2 σ is 170 to
-    1; at 2.4 σ with its next value at 3.2 σ, 10 to 1), and a tilt of 6° has a whole circle of
-    15° tilts to tell apart, each of them farther than the nearest."""
+    A step outside ``z σ`` of the deviation is what a confidence interval asks; the odds ask
+    where the deviation sits too (met to 0.2 σ with the next value 3.2 σ from it: 261 to 1;
+    off by 2.4 σ with the next value 3.2 σ from it: 19 to 1 on one row), and a tilt has a whole
+    circle of next values to tell apart, all but one farther than the nearest (the same 2.4 σ
+    tilt on two rows: 85 to 1)."""
     if sigma <= 0.0:
         return np.inf
     x = deviation * step / sigma ** 2
