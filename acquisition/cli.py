@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 # The fitter's matrices are small (tens of parameters): a second BLAS thread gains nothing
 # measurable (discovery on a 20-surface model 0.48 s with two, 0.52 s with one, on two cores),
@@ -16,6 +17,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from fitting import FitError  # noqa: E402
 
+from .data_files import DEFAULT_CONFIG, read_json, read_toml  # noqa: E402
 from .errors import StationError  # noqa: E402
 
 __all__ = ["main"]
@@ -121,8 +123,31 @@ def _before_after(row: dict, what: str) -> str:
     return "" if after is None else f"{'–' if before is None else before}→{after}"
 
 
+def _opens_an_oak_d(args: argparse.Namespace) -> bool:
+    """Whether the command may open an OAK-D on USB: ``camera --backend depthai``, or a scan,
+    calibration or camera command whose config (a resumed scan's: its session's) names the
+    depthai backend; True where that cannot be read (the command then says why itself)."""
+    if args.command not in ("scan", "calibrate", "camera"):
+        return False
+    if getattr(args, "backend", None):
+        return args.backend == "depthai"
+    try:
+        path = args.config
+        if getattr(args, "resume", None):
+            path = read_json(Path(args.resume) / "manifest.json", ValueError)["config"]["source"]
+        table = read_toml(path or DEFAULT_CONFIG, ValueError)
+        return table.get("camera", {}).get("backend", "sim") == "depthai"
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return True
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if not _opens_an_oak_d(args):
+        # depthai warns as it loads that USB is unavailable (always, in a container); a command
+        # that opens no OAK-D (the sim's camera makes genuine depthai frames) has no use for it.
+        # A user's own DEPTHAI_LEVEL wins.
+        os.environ.setdefault("DEPTHAI_LEVEL", "error")
     try:
         if args.command == "fit":
             from .fit_command import run_fit
@@ -194,8 +219,6 @@ def main(argv: list[str] | None = None) -> int:
                   f"{c.angle_scale_measured:.5f} ± {c.scale_std:.5f}), "
                   f"{c.views} views")
         elif args.command in ("table", "camera"):
-            if args.command == "table":       # no camera here: depthai's USB warning is noise
-                os.environ.setdefault("DEPTHAI_LEVEL", "error")
             from .bringup import camera_command, table_command
             from .config import load_config
 
@@ -205,9 +228,6 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 camera_command(config, args.action, args.backend, args.out)
         elif args.command == "sim":
-            # A simulated bench has no USB device: depthai's "USB protocol not available"
-            # warning would only clutter the output a person reads the port from.
-            os.environ.setdefault("DEPTHAI_LEVEL", "error")
             from .sim_command import serve
 
             from .config import load_config

@@ -12,13 +12,11 @@ from hardware_sim.settings import (SettingsError, SimSettings, dataclass_from_ta
                                    sim_settings_from_dict)
 
 from .camera import CaptureSettings, StereoSettings
-from .data_files import read_toml
+from .data_files import DEFAULT_CONFIG, read_toml
 from .errors import ConfigError
 
 __all__ = ["StationConfig", "TurntableConfig", "CameraConfig", "ScanConfig",
            "RegistrationConfig", "load_config", "write_config_variant", "DEFAULT_CONFIG"]
-
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,9 @@ import json
 import tomllib
 from pathlib import Path
 
-__all__ = ["read_json", "read_toml", "MAX_JSON_BYTES", "MAX_TOML_BYTES"]
+__all__ = ["read_json", "read_toml", "MAX_JSON_BYTES", "MAX_TOML_BYTES", "DEFAULT_CONFIG"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "sim.toml"   # the sim station
 
 MAX_JSON_BYTES = 256 * 2 ** 20     # a 10⁴-view session's registration.json is a few MB
 MAX_TOML_BYTES = 2 ** 20           # configs, profiles, constraint files: a few kB

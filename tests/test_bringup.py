@@ -121,3 +121,40 @@ def test_camera_info_and_snapshot(tmp_path, capsys):
     code, out, _ = _run(capsys, "camera", "--backend", "sim", "snapshot", str(target))
     assert code == 0 and "% valid pixels" in out
     assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_depthai_warns_of_usb_only_for_a_command_that_may_open_an_oak_d(tmp_path):
+    """depthai warns as it loads that USB is unavailable (here, in a container, always). A
+    command that opens no OAK-D (the sim's camera makes genuine depthai frames) loads it with
+    its log at errors: the README's sim scan, a refit, the camera on the sim backend. One that
+    may open an OAK-D (the depthai backend named on the command line or in the config, a
+    resumed scan of such a config, or a config it cannot read) keeps depthai's warnings."""
+    import argparse
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from acquisition.cli import _opens_an_oak_d
+    from acquisition.config import write_config_variant
+
+    env = {k: v for k, v in os.environ.items() if k != "DEPTHAI_LEVEL"}
+    run = subprocess.run([sys.executable, "-m", "acquisition.cli", "camera", "--backend", "sim",
+                          "info"], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and "baseline 75.0 mm" in run.stdout
+    assert "USB" not in run.stderr and "depthai" not in run.stderr, run.stderr
+
+    oak = write_config_variant(tmp_path / "oak.toml", {"backend": '"depthai"'})
+    session = tmp_path / "session"
+    session.mkdir()
+    (session / "manifest.json").write_text(json.dumps({"config": {"source": str(oak)}}))
+
+    def opens(command, **given):
+        fields = {"config": None, "resume": None, "backend": None, **given}
+        return _opens_an_oak_d(argparse.Namespace(command=command, **fields))
+
+    assert not opens("scan") and not opens("calibrate") and not opens("refit")
+    assert not opens("camera", backend="sim") and not opens("fit", config=str(oak))
+    assert opens("scan", config=str(oak)) and opens("calibrate", config=str(oak))
+    assert opens("camera", backend="depthai") and opens("scan", resume=str(session))
+    assert opens("scan", config=str(tmp_path / "missing.toml"))
