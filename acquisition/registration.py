@@ -201,15 +201,13 @@ class _Voxels:
 
 
 def _voxel_ids(keys: np.ndarray) -> np.ndarray:
-    """One integer per row of integer voxel keys (n, 3), in the rows' lexicographic order: what
-    ``np.unique(keys, axis=0)`` sorts, without sorting the rows as byte strings (0.8 of the 1.6 s
-    a 24-view merge took)."""
+    """One integer per row of integer voxel keys (n, 3), in the rows' lexicographic order (their
+    index in the keys' bounding box): what ``np.unique(keys, axis=0)`` sorts, without sorting the
+    rows as byte strings (0.8 of the 1.6 s a 24-view merge took)."""
     if len(keys) == 0:
         return np.zeros(0, np.int64)
     low = keys.min(axis=0)
-    span = keys.max(axis=0) - low + 1
-    shifted = keys - low
-    return (shifted[:, 0] * span[1] + shifted[:, 1]) * span[2] + shifted[:, 2]
+    return np.ravel_multi_index((keys - low).T, keys.max(axis=0) - low + 1)
 
 
 def write_merged_ply(path, points: np.ndarray, normals: np.ndarray, view_index: np.ndarray,

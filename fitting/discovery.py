@@ -485,13 +485,14 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
         return True, "still consistent with the data"
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
     z = _z(s.confidence)
-    for deviation, sigma, tolerance, step, unit in _by_unit(test, s, step_mm):
+    for (deviation, sigma, tolerance, step, unit), angles in zip(_by_unit(test, s, step_mm),
+                                                                (True, False)):
         if z * sigma <= tolerance:          # the data resolve the tolerance: it decides
             if deviation > tolerance:
                 return False, (f"off by {deviation:.3g}{unit}, more than the tolerance "
                                f"{tolerance:g}{unit} (σ = {sigma:.2g}{unit})")
             continue
-        size, rows = _deviation_size(test, unit == "°")
+        size, rows = _deviation_size(test, angles)
         odds = _round_value_log_odds(size, sigma, step, rows)
         if odds < np.log(s.round_value_odds):   # nor do they tell the next round value apart
             return False, (f"off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}: the data "

@@ -30,8 +30,7 @@ def voxel_index(points: np.ndarray, budget: int = CORESET_BUDGET) -> np.ndarray 
     size = max(float(np.linalg.norm(np.ptp(points, axis=0))) / np.sqrt(budget), 1e-9)
     for _ in range(16):
         keys = np.floor(offset / size).astype(np.int64)
-        dims = keys.max(axis=0) + 1
-        flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+        flat = np.ravel_multi_index(keys.T, keys.max(axis=0) + 1)
         occupied, inverse = np.unique(flat, return_inverse=True)
         if len(occupied) <= budget:
             return inverse
