@@ -17,9 +17,9 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from .clouds import back_project, clean_points, one_thread, plane_fit, to_o3d
@@ -29,6 +29,9 @@ from .durable import atomic_write
 from .session import ViewRecord
 from .turntable_adjustment import (adjust_turntable, angle_error_inflation, axis_turn,
                                    correction_threshold, shared_stds, view_cloud)
+
+if TYPE_CHECKING:
+    import open3d as o3d      # loaded where it is used (acquisition.clouds says why)
 
 __all__ = ["TurntableCalibration", "CalibrationCache", "calibrate", "prepare_calibration",
            "load_calibration", "table_frame"]
@@ -248,7 +251,8 @@ def _axis_from(poses, up) -> tuple[np.ndarray, np.ndarray]:
 def _icp(source, target, init, distance_mm):
     """Point-to-plane ICP of ``source`` onto ``target`` from ``init`` (mm), on one thread
     (:func:`~acquisition.clouds.one_thread`: the same pose every time; 120 against 70 ms)."""
-    reg = o3d.pipelines.registration
+    from open3d.pipelines import registration as reg
+
     with one_thread():
         return reg.registration_icp(source, target, distance_mm, init,
                                     reg.TransformationEstimationPointToPlane(),

@@ -201,20 +201,29 @@ def _check_millimetres(path: Path, points: np.ndarray) -> None:
 def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | None = None,
                     labels: np.ndarray | None = None, views: np.ndarray | None = None,
                     view_counts: np.ndarray | None = None) -> None:
-    """Binary PLY, written atomically: positions (mm), and where given normals, ``label``
-    (−1 unassigned), ``view`` and ``views_seen`` (how many views a merged point averages) per
-    point."""
-    import open3d as o3d
+    """Binary little-endian PLY, written atomically, its unit declared (``comment units mm``):
+    positions (mm, float32), and where given normals, ``label`` (−1 unassigned), ``view`` and
+    ``views_seen`` (how many views a merged point averages) per point (int32)."""
+    import io
 
-    from .durable import written_by
+    from plyfile import PlyData, PlyElement
 
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, np.float32)))
+    from .durable import atomic_write
+
+    fields = {name: np.asarray(points, np.float32)[:, k] for k, name in enumerate("xyz")}
     if normals is not None:
-        cloud.point.normals = o3d.core.Tensor(np.asarray(normals, np.float32))
+        fields |= {name: np.asarray(normals, np.float32)[:, k]
+                   for k, name in enumerate(("nx", "ny", "nz"))}
     for name, values in (("label", labels), ("view", views), ("views_seen", view_counts)):
         if values is not None:
-            setattr(cloud.point, name, o3d.core.Tensor(np.asarray(values, np.int32)[:, None]))
-    written_by(Path(path), lambda tmp: o3d.t.io.write_point_cloud(str(tmp), cloud), ".ply")
+            fields[name] = np.asarray(values, np.int32)
+    vertex = np.empty(len(points), [(name, column.dtype) for name, column in fields.items()])
+    for name, column in fields.items():
+        vertex[name] = column
+    out = io.BytesIO()
+    PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<",
+            comments=["units mm"]).write(out)
+    atomic_write(Path(path), out.getvalue())
 
 
 def write_labels(path: str | Path, cloud: Cloud, labels: np.ndarray) -> None:

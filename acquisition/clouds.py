@@ -1,15 +1,22 @@
-"""Depth views as point clouds: back-projection (camera frame, mm) and rigid transforms."""
+"""Depth views as point clouds: back-projection (camera frame, mm) and rigid transforms.
+
+open3d is imported by the functions that use it (its import takes a second or more, a good
+part of a command's start-up): what only reads sessions and models (a refit that keeps the
+registration, a report) never loads it."""
 
 from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 from scipy.ndimage import binary_erosion, median_filter
 
-from .camera import View
+from .frames import View
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 __all__ = ["back_project", "clean_points", "transform", "rz", "to_o3d", "plane_fit",
            "one_thread"]
@@ -54,6 +61,8 @@ def rz(angle_deg: float) -> np.ndarray:
 def to_o3d(points: np.ndarray, voxel_mm: float | None = None, normal_radius_mm: float = 3.0,
            viewpoint: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     """An open3d cloud, optionally voxel-downsampled, with normals oriented to ``viewpoint``."""
+    import open3d as o3d
+
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     if voxel_mm:
         cloud = cloud.voxel_down_sample(voxel_mm)
@@ -71,6 +80,8 @@ def one_thread():
     different in the 13th digit, which the next correspondences magnify). On two threads the same
     views gave three different platter planes and self-calibrations (axis std 0.056, 0.058 or
     0.063°) in one process, and through them different models; on one, the same every time."""
+    import open3d as o3d
+
     with _THREAD_LIMIT:
         limit = o3d.utility.get_max_threads()
         o3d.utility.set_max_threads(1)
@@ -89,6 +100,8 @@ def plane_fit(points: np.ndarray, distance_mm: float = 1.0, seed: int = 0,
     seeds: one plane, after 2-3 rounds).
 
     Returns (unit normal, offset d with n·x = d, inlier mask)."""
+    import open3d as o3d
+
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     with one_thread():
         o3d.utility.random.seed(seed)

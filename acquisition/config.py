@@ -11,7 +11,7 @@ from pathlib import Path
 from hardware_sim.settings import (SettingsError, SimSettings, dataclass_from_table,
                                    sim_settings_from_dict)
 
-from .camera import CaptureSettings, StereoSettings
+from .frames import CaptureSettings, StereoSettings
 from .data_files import DEFAULT_CONFIG, read_toml
 from .errors import ConfigError
 

@@ -85,8 +85,6 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
     calibration corrected). ``registration``: "keep" (the session's merged cloud and
     registration.json) or "redo" (its views registered again; a self-calibrated session is
     calibrated again from its views)."""
-    from .scan import loaded_views, registered, self_calibration
-
     directory = Path(session_dir)
     start = time.perf_counter()
     row: dict = {"session": directory.name, "path": str(directory), "status": "failed"}
@@ -113,6 +111,8 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
             merged, _ = read_merged(directory / "merged.ply")
             record = read_json(directory / "registration.json", SessionError)
         else:
+            from .scan import loaded_views, registered, self_calibration   # open3d: to register
+
             records, clean = loaded_views(session)
             if str(session.manifest.get("calibration_source", "")).startswith("self") \
                     and not config_path:

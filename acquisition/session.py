@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import View
+from .frames import View
 from .data_files import read_json
 from .durable import atomic_write, unfinished_writes
 from .errors import SessionError

@@ -17,7 +17,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 from fitting import Systematic, view_share
 from fitting.discovery import DiscoverySettings
@@ -224,13 +223,17 @@ def merged_as_stored(registration) -> Merged:
 def read_merged(path: Path) -> tuple[Merged, np.ndarray | None]:
     """A session's merged.ply: the :class:`Merged` cloud and each point's surface label (−1
     unassigned; None before the session was modelled)."""
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    from plyfile import PlyData
+
+    vertex = PlyData.read(str(path))["vertex"].data
 
     def field(name):
-        return cloud.point[name].numpy().ravel().astype(int) if name in cloud.point else None
+        return np.asarray(vertex[name]).astype(int) if name in vertex.dtype.names else None
 
-    return Merged(cloud.point.positions.numpy().astype(float),
-                  cloud.point.normals.numpy().astype(float), field("view"),
+    def columns(names):
+        return np.column_stack([vertex[name] for name in names]).astype(float)
+
+    return Merged(columns(("x", "y", "z")), columns(("nx", "ny", "nz")), field("view"),
                   field("views_seen")), field("label")
 
 

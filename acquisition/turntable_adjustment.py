@@ -15,14 +15,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 from scipy.special import ndtri
 from scipy.spatial.transform import Rotation
 
 from fitting.unit_vectors import tangent_basis
 
-from .clouds import transform
+from .clouds import to_o3d, transform
 
 __all__ = ["ViewCloud", "view_cloud", "AdjustmentResult", "adjust_turntable", "axis_turn",
            "angle_error_inflation", "correction_threshold", "shared_stds"]
@@ -44,8 +43,7 @@ def view_cloud(points: np.ndarray, above: tuple[np.ndarray, float] | None = None
     only those ``min_height_mm`` above a plane (n, d), with normals and a query subsample."""
     if above is not None:
         points = points[points @ above[0] - above[1] > min_height_mm]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5, max_nn=30))
+    cloud = to_o3d(points, normal_radius_mm=2.5)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(points), min(len(points), queries), replace=False) if len(points) else \
         np.zeros(0, int)

@@ -10,7 +10,7 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 
-from .depth_camera import CameraFaults, DepthPhysics
+from .depth_physics import CameraFaults, DepthPhysics
 from .faults import FaultEvent, faults_from_tables
 from .firmware import FirmwareFaults
 from .world import WorldSettings

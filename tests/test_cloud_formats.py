@@ -115,7 +115,10 @@ def test_a_cloud_in_metres_stops_with_a_message_naming_units_m(tmp_path, capsys,
     from acquisition.cloud_io import write_cloud_ply
 
     points, labels = demo
-    write_cloud_ply(tmp_path / "metres.ply", points / 1000.0, labels=labels)
+    write_cloud_ply(tmp_path / "written.ply", points / 1000.0, labels=labels)
+    written = (tmp_path / "written.ply").read_bytes()
+    assert b"comment units mm\n" in written.split(b"end_header")[0]     # its header: mm
+    (tmp_path / "metres.ply").write_bytes(written.replace(b"comment units mm\n", b"", 1))  # none
     assert main(["fit", str(tmp_path / "metres.ply"), "--out", str(tmp_path / "m.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "--units m" in err[-1] and "mm across" in err[-1] and "Traceback" not in "\n".join(err)

@@ -14,6 +14,7 @@ from conftest import REPO, station_config
 
 from acquisition.cli import main
 from acquisition.refit import compare_models, refit, refit_session
+from acquisition.station import read_merged
 
 
 def _digest(directory):
@@ -26,7 +27,7 @@ def archive(tmp_path_factory):
     """Two sessions of a short sim scan (the second a copy under another name) and a third
     whose manifest (and its copy) is damaged."""
     tmp = tmp_path_factory.mktemp("archive")
-    config = station_config(tmp, views=8, max_views=8)
+    config = station_config(tmp, views=8, max_views=8, time_scale=10.0)   # the sim clocks ×10
     run = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                           "--part", "stepped_block", "--out", str(tmp / "scan-a")], cwd=REPO,
                          env={**os.environ, "DEPTHAI_LEVEL": "error"}, capture_output=True,
@@ -87,6 +88,31 @@ def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
     pair["surfaces"].reverse()
     same = compare_models(model, swapped)
     assert same["added"] == same["dropped"] == []
+
+
+def test_a_refit_that_keeps_the_registration_loads_neither_open3d_nor_depthai(archive, tmp_path):
+    """What each worker of a cluster imports before its first session: a kept registration
+    needs neither the registration's library (open3d) nor the camera's (depthai), a second or
+    more of every worker's start. In a fresh interpreter: the refit's modules and what they read
+    and write in a kept refit (the session, its config, its merged cloud, a merged cloud)."""
+    script = f"""
+import sys
+from acquisition import exports, refit, report
+from acquisition.config import load_config
+from acquisition.registration import write_merged_ply
+from acquisition.session import ScanSession
+from acquisition.station import read_merged
+session = ScanSession.open({str(archive / "scan-a")!r})
+load_config(session.manifest["config"]["source"])
+merged, labels = read_merged(session.path / "merged.ply")
+write_merged_ply({str(tmp_path / "merged.ply")!r}, merged.points, merged.normals,
+                 merged.view_index, labels, merged.view_count)
+print(len(merged.points), *sorted({{"open3d", "depthai"}} & set(sys.modules)))
+"""
+    run = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    points = len(read_merged(archive / "scan-a" / "merged.ply")[0].points)
+    assert run.stdout.split() == [str(points)], run.stdout + run.stderr[-2000:]
 
 
 def test_an_archive_through_dask_matches_the_serial_run_and_resumes(archive, tmp_path):
