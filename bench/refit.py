@@ -7,8 +7,9 @@ ratio (target ≥ 1.7× on 2 cores), the cluster's overhead per session (its wal
 workers, less the sessions' own seconds, over the sessions; and the round trip of an empty
 task), and whether every model is the same in both runs to the printed digits. Beside them, the
 machine's own ceiling for this work: as many plain processes as workers (``scan2model refit
---workers 0``, no Dask), each given every other session of the largest-first order, started
-together — what any fan-out over these cores can reach — and the share of it Dask gets.
+--workers 0``, no Dask), the sessions shared out longest first to the process with the least
+expected seconds so far (:func:`acquisition.refit.expected_seconds`), started together — what
+any fan-out over these cores can reach — and the share of it Dask gets.
 
 A shared machine's speed drifts by ±10 % over minutes, more than the margins measured here, so
 the three runs are made ``--rounds`` times in turn and each figure's median is printed beside the
@@ -33,7 +34,7 @@ import time
 from pathlib import Path
 
 from acquisition.config import write_config_variant
-from acquisition.refit import LOCAL_WORKER_CONFIG, refit, views_bytes
+from acquisition.refit import LOCAL_WORKER_CONFIG, expected_seconds, refit
 from hardware_sim.parts import PART_LIBRARY
 
 REPO = Path(__file__).resolve().parents[1]
@@ -79,9 +80,9 @@ def empty_task_round_trip(workers: int, tasks: int = 200) -> float:
 
 def independent_processes(sessions: list[Path], out: Path, workers: int) -> float:
     """Wall seconds of ``workers`` plain ``refit --workers 0`` processes started together, each
-    with its share of the sessions (every ``workers``-th of the largest-first order, as the
-    cluster is given them) and the environment the refit's nanny gives its workers (one thread
-    per numerical library): the machine's ceiling, with no scheduler."""
+    with its share of the sessions (longest first, each to the process with the least expected
+    seconds so far: the cluster's order, shared out without a scheduler) and the environment the
+    refit's nanny gives its workers (one thread per numerical library): the machine's ceiling."""
     import dask.config
 
     importlib.import_module("distributed")       # loads its defaults: the nanny's environment
@@ -89,10 +90,15 @@ def independent_processes(sessions: list[Path], out: Path, workers: int) -> floa
         worker_env = {k: str(v) for k, v in
                       dask.config.get("distributed.nanny.pre-spawn-environ").items()
                       if v is not None}
-    order = sorted(sessions, key=views_bytes, reverse=True)
+    shares: list[list[Path]] = [[] for _ in range(workers)]
+    load = [0.0] * workers
+    for session in sorted(sessions, key=expected_seconds, reverse=True):
+        k = load.index(min(load))
+        shares[k].append(session)
+        load[k] += expected_seconds(session)
     start = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "acquisition.cli", "refit",
-                               *map(str, order[k::workers]), "--workers", "0",
+                               *map(str, shares[k]), "--workers", "0",
                                "--out", str(out / f"process{k}")],
                               cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               env={**os.environ, **worker_env, "DEPTHAI_LEVEL": "error"})

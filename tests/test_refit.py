@@ -13,7 +13,7 @@ import pytest
 from conftest import REPO, station_config
 
 from acquisition.cli import main
-from acquisition.refit import compare_models, refit, refit_session
+from acquisition.refit import compare_models, expected_seconds, refit, refit_session
 from acquisition.station import read_merged
 
 
@@ -88,6 +88,18 @@ def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
     pair["surfaces"].reverse()
     same = compare_models(model, swapped)
     assert same["added"] == same["dropped"] == []
+
+
+def test_the_longest_refits_go_first_by_the_seconds_their_stored_models_took(archive, tmp_path):
+    """The cluster's order: a session's stored fit seconds, and a session never modelled (no
+    model.json, or one without its seconds) before every modelled one."""
+    stored = json.loads((archive / "scan-a" / "model.json").read_text())["fit"]["seconds"]
+    assert expected_seconds(archive / "scan-a") == stored > 0
+    unmodelled = tmp_path / "unmodelled"
+    shutil.copytree(archive / "scan-a", unmodelled, ignore=shutil.ignore_patterns("model.json"))
+    assert expected_seconds(unmodelled) == float("inf")
+    (unmodelled / "model.json").write_text(json.dumps({"surfaces": []}))
+    assert expected_seconds(unmodelled) == float("inf")
 
 
 def test_a_refit_that_keeps_the_registration_loads_neither_open3d_nor_depthai(archive, tmp_path):
