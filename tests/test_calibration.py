@@ -13,7 +13,7 @@ from hardware_sim.world import World
 
 
 def test_a_table_turning_short_is_measured_and_its_scale_used(tmp_path):
-    config = station_config(tmp_path)
+    config = station_config(tmp_path, time_scale=10.0)     # the sim clocks ×10: no timing here
     config.write_text(config.read_text() + "\n[sim.firmware_faults]\nmissed_steps_fraction = 0.01\n")
     cal = run_calibration(config, "l_bracket")
     # every error bar is the adjustment's covariance times the measured angle scatter (≥ 1)
@@ -130,7 +130,8 @@ def eight_views(tmp_path_factory):
 
     def sweep(part: str):
         if part not in swept:
-            config = load_config(station_config(tmp_path_factory.mktemp(part), views=8))
+            config = load_config(station_config(tmp_path_factory.mktemp(part), views=8,
+                                                time_scale=10.0))      # the sim clocks ×10
             swept[part] = config, capture_sweep(config, part, progress=False)
         return swept[part]
     return sweep

@@ -77,7 +77,8 @@ def _scan_cmd(*args):
 def test_scan_killed_mid_way_resumes_without_losing_or_repeating_views(tmp_path):
     out = tmp_path / "scan"
     env = {**os.environ, "DEPTHAI_LEVEL": "error"}
-    config = station_config(tmp_path, max_views=0)        # the fixed 24-view sweep
+    # the fixed 24-view sweep, the sim clocks ×5 (the kill comes after 8 views, whenever)
+    config = station_config(tmp_path, max_views=0, time_scale=5.0)
     proc = subprocess.Popen(_scan_cmd("--config", str(config), "--out", str(out), "--part", "l_bracket"),
                             cwd=REPO, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
