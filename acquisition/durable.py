@@ -66,7 +66,7 @@ def atomic_write(path: Path, data: bytes) -> None:
 
 def written_by(path: Path, write: Callable[[Path], object], suffix: str = "") -> None:
     """Atomically write what ``write(temporary path)`` writes (a library that takes a path:
-    open3d, trimesh, OCP); ``suffix`` is the temporary file's extension, which some of them
+    trimesh, OCP); ``suffix`` is the temporary file's extension, which some of them
     read the format from."""
     path = Path(path)
     try:
