@@ -22,7 +22,7 @@ from fitting.constraints import ANGLE_VALUED
 from .data_files import read_toml
 
 __all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile",
-           "write_cloud_ply", "write_labels", "CLOUD_FORMATS"]
+           "write_cloud_ply", "write_labels", "ply_columns", "CLOUD_FORMATS"]
 
 UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm",
@@ -145,8 +145,8 @@ def _read_ply(path: Path):
     names = vertex.dtype.names
     if not {"x", "y", "z"} <= set(names):
         raise FitError(f"{path}: the PLY's vertices have no x, y, z")
-    points = _columns(vertex, ("x", "y", "z"))
-    normals = _columns(vertex, ("nx", "ny", "nz")) if {"nx", "ny", "nz"} <= set(names) else None
+    points = ply_columns(vertex, ("x", "y", "z"))
+    normals = ply_columns(vertex, ("nx", "ny", "nz")) if {"nx", "ny", "nz"} <= set(names) else None
     labels = np.asarray(vertex["label"]).astype(int) if "label" in names else None
     declared = None
     for line in [*ply.comments, *ply.obj_info, *(c for e in ply.elements for c in e.comments)]:
@@ -156,7 +156,7 @@ def _read_ply(path: Path):
     return points, normals, labels, declared
 
 
-def _columns(vertex: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+def ply_columns(vertex: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
     """Fields of a PLY's (memory-mapped) vertex records as one float (n, len(names)) array,
     written in place (stacking the fields, then converting, copies 10⁶ points twice)."""
     out = np.empty((len(vertex), len(names)))
@@ -210,16 +210,15 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
 
     from .durable import atomic_write
 
-    fields = {name: np.asarray(points, np.float32)[:, k] for k, name in enumerate("xyz")}
+    floats = {name: points[:, k] for k, name in enumerate("xyz")}
     if normals is not None:
-        fields |= {name: np.asarray(normals, np.float32)[:, k]
-                   for k, name in enumerate(("nx", "ny", "nz"))}
-    for name, values in (("label", labels), ("view", views), ("views_seen", view_counts)):
-        if values is not None:
-            fields[name] = np.asarray(values, np.int32)
-    vertex = np.empty(len(points), [(name, column.dtype) for name, column in fields.items()])
-    for name, column in fields.items():
-        vertex[name] = column
+        floats |= {name: normals[:, k] for k, name in enumerate(("nx", "ny", "nz"))}
+    ints = {name: values for name, values in
+            (("label", labels), ("view", views), ("views_seen", view_counts)) if values is not None}
+    vertex = np.empty(len(points), [(name, "<f4") for name in floats]
+                      + [(name, "<i4") for name in ints])
+    for name, values in {**floats, **ints}.items():
+        vertex[name] = values
     out = io.BytesIO()
     PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<",
             comments=["units mm"]).write(out)

@@ -23,6 +23,7 @@ from fitting.discovery import DiscoverySettings
 from fitting.reconstruction import Reconstruction, reconstruct
 from fitting.segmentation import SegmentationSettings
 
+from .cloud_io import ply_columns
 from .clouds import rz
 from .config import StationConfig, load_config
 from .registration import write_merged_ply
@@ -230,11 +231,8 @@ def read_merged(path: Path) -> tuple[Merged, np.ndarray | None]:
     def field(name):
         return np.asarray(vertex[name]).astype(int) if name in vertex.dtype.names else None
 
-    def columns(names):
-        return np.column_stack([vertex[name] for name in names]).astype(float)
-
-    return Merged(columns(("x", "y", "z")), columns(("nx", "ny", "nz")), field("view"),
-                  field("views_seen")), field("label")
+    return Merged(ply_columns(vertex, ("x", "y", "z")), ply_columns(vertex, ("nx", "ny", "nz")),
+                  field("view"), field("views_seen")), field("label")
 
 
 def rewrite_report(directory: str | Path) -> Path:

@@ -90,12 +90,13 @@ def independent_processes(sessions: list[Path], out: Path, workers: int) -> floa
         worker_env = {k: str(v) for k, v in
                       dask.config.get("distributed.nanny.pre-spawn-environ").items()
                       if v is not None}
+    expected = {session: expected_seconds(session) for session in sessions}
     shares: list[list[Path]] = [[] for _ in range(workers)]
     load = [0.0] * workers
-    for session in sorted(sessions, key=expected_seconds, reverse=True):
+    for session in sorted(sessions, key=expected.get, reverse=True):
         k = load.index(min(load))
         shares[k].append(session)
-        load[k] += expected_seconds(session)
+        load[k] += expected[session]
     start = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, "-m", "acquisition.cli", "refit",
                                *map(str, shares[k]), "--workers", "0",
