@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .primitives import PRIMITIVES, Cone, Cylinder
+from .primitives import PRIMITIVES
 from .unit_vectors import tangent_basis
 
 __all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit"]
@@ -21,109 +21,182 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     k = min(k, len(points))
     from scipy.spatial import cKDTree      # imported here: a labelled fit does not need it
 
-    _, idx = cKDTree(points).query(points, k=k)
+    _, idx = cKDTree(points).query(points, k=k, workers=-1)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
     cov = np.einsum("nki,nkj->nij", nb, nb)
     return np.linalg.eigh(cov)[1][:, :, 0]
 
 
-def fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
-    """Algebraic (Kåsa) circle fit to 2-D points: centre (2,), radius."""
-    a = np.column_stack([2 * xy, np.ones(len(xy))])
-    sol = np.linalg.lstsq(a, (xy ** 2).sum(axis=1), rcond=None)[0]
-    centre = sol[:2]
-    return centre, float(np.sqrt(max(sol[2] + centre @ centre, 0.0)))
+def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least-squares solution (..., k) of ``a`` (..., m, k) x = ``b`` (..., m), minimum-norm where
+    ``a`` is rank-deficient (stacks solved at once; a zero row counts for nothing)."""
+    return (np.linalg.pinv(a) @ b[..., None])[..., 0]
 
 
-def _plane(points, normals):
-    centroid = points.mean(axis=0)
-    n = np.linalg.eigh(np.cov((points - centroid).T))[1][:, 0]
-    return np.r_[n, n @ centroid]
+def _mean(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Mean over the last axis of ``v`` (..., n), over the points where the 0/1 weights ``w``
+    (n,) or (..., n) are 1."""
+    return np.sum(v * w, axis=-1) / np.sum(w, axis=-1)
 
 
-def _sphere(points, normals):
-    a = np.column_stack([2 * points, np.ones(len(points))])
-    sol = np.linalg.lstsq(a, (points ** 2).sum(axis=1), rcond=None)[0]
-    c = sol[:3]
-    return np.r_[c, np.sqrt(max(sol[3] + c @ c, 0.0))]
+def _centroid(points: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Centroid (..., 3) of ``points`` (..., n, 3) where the 0/1 weights ``w`` (..., n) are 1."""
+    return np.sum(points * w[..., None], axis=-2) / np.sum(w, axis=-1)[..., None]
 
 
-def _cylinder_for_axis(points, axis):
+def _median(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Median over the last axis of ``v`` (..., n), over the points where ``w`` is 1."""
+    return np.median(v, axis=-1) if w.all() else np.nanmedian(np.where(w > 0, v, np.nan), axis=-1)
+
+
+def fit_circle(xy: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Algebraic (Kåsa) circle fit to 2-D points (n, 2): centre (2,), radius; for stacks
+    (..., n, 2), centres (..., 2) and radii (...). ``w``: 0/1 weights of the points (all 1)."""
+    w = np.ones(xy.shape[:-1]) if w is None else w
+    a = np.concatenate([2 * xy, np.ones(xy.shape[:-1] + (1,))], axis=-1) * w[..., None]
+    sol = _lstsq(a, np.sum(xy ** 2, axis=-1) * w)
+    centre = sol[..., :2]
+    return centre, np.sqrt(np.maximum(sol[..., 2] + np.sum(centre ** 2, axis=-1), 0.0))
+
+
+def _plane(points, normals, w):
+    centroid = _centroid(points, w)
+    x = (points - centroid[..., None, :]) * w[..., None]
+    n = np.linalg.eigh(x.swapaxes(-1, -2) @ x)[1][..., 0]
+    return np.concatenate([n, np.sum(n * centroid, axis=-1, keepdims=True)], axis=-1)
+
+
+def _sphere(points, normals, w):
+    a = np.concatenate([2 * points, np.ones(points.shape[:-1] + (1,))], axis=-1) * w[..., None]
+    sol = _lstsq(a, np.sum(points ** 2, axis=-1) * w)
+    c = sol[..., :3]
+    radius = np.sqrt(np.maximum(sol[..., 3] + np.sum(c ** 2, axis=-1), 0.0))
+    return np.concatenate([c, radius[..., None]], axis=-1)
+
+
+def _cylinder_for_axis(points, normals, w, axis):
     basis = tangent_basis(axis)
-    centre2, radius = fit_circle(points @ basis)
-    return np.r_[axis, basis @ centre2, radius]
+    centre2, radius = fit_circle(points @ basis, w)
+    return np.concatenate([axis, (basis @ centre2[..., None])[..., 0], radius[..., None]], axis=-1)
 
 
-def _cylinder(points, normals):
-    eigvec = np.linalg.eigh(normals.T @ normals)[1]
-    candidates = [_cylinder_for_axis(points, eigvec[:, i]) for i in range(3)]
-    return min(candidates, key=lambda t: np.mean(Cylinder.distance(t, points) ** 2))
-
-
-def _cone_for_axis(points, normals, axis):
+def _cone_for_axis(points, normals, w, axis):
     # Tangent planes pass through the apex: n_i · v = n_i · x_i.
-    apex = np.linalg.lstsq(normals, np.einsum("ij,ij->i", normals, points), rcond=None)[0]
-    if np.mean((points - apex) @ axis) < 0:
-        axis = -axis
-    w = points - apex
-    h = w @ axis
-    rho = np.linalg.norm(w - h[:, None] * axis, axis=1)
-    return np.r_[apex, axis, np.arctan2(np.median(rho), np.median(h))]
+    apex = _lstsq(normals * w[..., None], np.sum(normals * points, axis=-1) * w)
+    v = points - apex[..., None, :]
+    axis = np.where(_mean(_along(v, axis), w)[..., None] < 0, -axis, axis)
+    h = _along(v, axis)
+    rho = np.linalg.norm(v - h[..., None] * axis[..., None, :], axis=-1)
+    angle = np.arctan2(_median(rho, w), _median(h, w))
+    return np.concatenate([apex, axis, angle[..., None]], axis=-1)
 
 
-def _cone(points, normals):
-    eigvec = np.linalg.eigh(normals.T @ normals)[1]
-    candidates = [_cone_for_axis(points, normals, eigvec[:, i]) for i in range(3)]
-    return min(candidates, key=lambda t: np.mean(Cone.distance(t, points) ** 2))
+def _along(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Components (..., n) of the offsets ``v`` (..., n, 3) along ``axis`` (..., 3)."""
+    return (v @ axis[..., None])[..., 0]
 
 
-_ESTIMATORS = {"plane": _plane, "sphere": _sphere, "cylinder": _cylinder, "cone": _cone}
+def _best_axis(kind, for_axis):
+    """An estimator trying each principal direction of the normals as the axis, keeping the one
+    whose surface lies closest to the points."""
+    def estimate(points, normals, w):
+        weighted = normals * w[..., None]
+        eigvec = np.linalg.eigh(weighted.swapaxes(-1, -2) @ weighted)[1]
+        candidates = np.stack([for_axis(points, normals, w, eigvec[..., i]) for i in range(3)])
+        cost = _mean(PRIMITIVES[kind].distance(candidates, points) ** 2, w)
+        best = np.argmin(np.where(np.isnan(cost), np.inf, cost), axis=0)
+        return np.take_along_axis(candidates, best[None, ..., None], axis=0)[0]
+    return estimate
+
+
+_ESTIMATORS = {"plane": _plane, "sphere": _sphere,
+               "cylinder": _best_axis("cylinder", _cylinder_for_axis),
+               "cone": _best_axis("cone", _cone_for_axis)}
 
 
 def initial_theta(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
-                  seed: int = 0) -> np.ndarray:
-    """Initial parameter vector of a ``kind`` surface through ``points`` (n, 3)."""
-    if len(points) > _INIT_SAMPLE:
-        pick = np.random.default_rng(seed).choice(len(points), _INIT_SAMPLE, replace=False)
-        points = points[pick]
-        normals = None if normals is None else normals[pick]
+                  seed: int = 0, w: np.ndarray | None = None) -> np.ndarray:
+    """Initial parameter vector of a ``kind`` surface through ``points`` (n, 3); for stacks of
+    point sets (..., n, 3) with their normals, the stack of vectors (..., dim). ``w``: 0/1
+    weights (..., n) of the points that count (all of them when None)."""
+    n = points.shape[-2]
+    if n > _INIT_SAMPLE:
+        pick = np.random.default_rng(seed).choice(n, _INIT_SAMPLE, replace=False)
+        points = points[..., pick, :]
+        normals = None if normals is None else normals[..., pick, :]
+        w = None if w is None else w[..., pick]
     if normals is None and kind in ("cylinder", "cone"):
         normals = estimate_normals(points)
-    return _ESTIMATORS[kind](points, normals)
+    return _ESTIMATORS[kind](points, normals, np.ones(points.shape[:-1]) if w is None else w)
 
 
 def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
-              iterations: int = 6) -> np.ndarray:
+              iterations: int = 6, valid: np.ndarray | None = None) -> np.ndarray:
     """A fast robust fit of a small patch: the closed-form start, damped Gauss-Newton steps on the
     geometric distances, one 3σ-MAD trim, more steps. For scoring candidate surfaces (segmentation),
-    where :class:`fitting.Model`'s full robust fit would cost too much. Frame of ``points``, mm."""
+    where :class:`fitting.Model`'s full robust fit would cost too much. Frame of ``points``, mm.
+
+    ``points`` (n, 3) give one parameter vector (dim,). A stack of point sets (b, n, 3), with their
+    normals, gives one per set (b, dim), fitted together: the same steps as one at a time, without
+    Python's cost per set. ``valid`` (b, n) marks which of a set's rows are its points, for sets
+    of fewer than n (the other rows are padding, ignored). A set whose fit fails comes out NaN."""
+    single = points.ndim == 2
+    if single:
+        points = points[None]
+        normals = None if normals is None else normals[None]
     prim = PRIMITIVES[kind]
-    origin = points.mean(axis=0)
-    x = points - origin
-    theta = prim.canonical(initial_theta(kind, x, normals))
-    keep = np.ones(len(x), bool)
-    for stage in range(2):
-        xs, mu = x[keep], 1e-3
-        cost = float(np.sum(prim.distance(theta, xs) ** 2))
-        for _ in range(iterations):
-            basis = prim.chart_basis(theta)
-            r = prim.distance(theta, xs)
-            jac = prim.jacobian(theta, xs) @ prim.retract_jacobian(theta, basis, np.zeros(prim.dof))
-            a = jac.T @ jac
-            step = -np.linalg.solve(a + mu * np.diag(np.diag(a)) + 1e-12 * np.eye(prim.dof), jac.T @ r)
-            trial = prim.canonical(prim.retract(theta, basis, step))
-            trial_cost = float(np.sum(prim.distance(trial, xs) ** 2))
-            if trial_cost < cost:
-                gain = cost - trial_cost
-                theta, cost, mu = trial, trial_cost, mu / 3
-                if gain <= 1e-9 * cost:
-                    break                   # converged: further steps change nothing that counts
-            else:
-                mu *= 10
-        if stage == 0:
+    given = np.ones(points.shape[:2]) if valid is None else np.asarray(valid, float)
+    origin = _centroid(points, given)
+    x = points - origin[:, None, :]
+    with np.errstate(all="ignore"):
+        theta = prim.canonical(initial_theta(kind, x, normals, w=given))
+        weight = given                               # 1 for the points kept, 0 for those trimmed
+        done = np.zeros(len(x), bool)
+        for stage in range(2):
+            mu = np.full(len(x), 1e-3)
             r = prim.distance(theta, x)
-            spread = 1.4826 * np.median(np.abs(r - np.median(r)))
-            keep = np.abs(r - np.median(r)) <= 3 * max(spread, 1e-9)
-            if keep.sum() <= prim.dof + 1:
-                break
-    return prim.shifted(theta, -origin)
+            cost = np.sum(weight * r ** 2, axis=-1)
+            for _ in range(iterations):
+                basis = prim.chart_basis(theta)
+                jac = prim.jacobian(theta, x) @ prim.retract_jacobian(theta, basis,
+                                                                      np.zeros((len(x), prim.dof)))
+                jw = jac * weight[..., None]
+                a = jw.swapaxes(-1, -2) @ jac
+                damped = a + (mu[:, None] * np.diagonal(a, axis1=-2, axis2=-1))[..., None] \
+                    * np.eye(prim.dof) + 1e-12 * np.eye(prim.dof)
+                step = -_solve(damped, jw.swapaxes(-1, -2) @ r[..., None])[..., 0]
+                trial = prim.canonical(prim.retract(theta, basis, step))
+                r_trial = prim.distance(trial, x)
+                trial_cost = np.sum(weight * r_trial ** 2, axis=-1)
+                better = ~done & (trial_cost < cost)
+                gain = cost - trial_cost
+                theta = np.where(better[:, None], trial, theta)
+                r = np.where(better[:, None], r_trial, r)
+                cost = np.where(better, trial_cost, cost)
+                mu = np.where(better, mu / 3, mu * 10)
+                # converged: further steps change nothing that counts
+                done |= better & (gain <= 1e-9 * trial_cost)
+                if done.all():
+                    break
+            if stage == 0:
+                centre = _median(r, given)[:, None]
+                deviation = np.abs(r - centre)
+                spread = 1.4826 * _median(deviation, given)[:, None]
+                weight = given * (deviation <= 3 * np.maximum(spread, 1e-9))
+                done = weight.sum(axis=-1) <= prim.dof + 1   # too few left to refit
+        theta = prim.shifted(theta, -origin)
+    return theta[0] if single else theta
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.linalg.solve`` of stacks, with NaN for a singular system (not an error for all)."""
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        out = np.full(b.shape, np.nan)
+        for k in range(len(a)):
+            try:
+                out[k] = np.linalg.solve(a[k], b[k])
+            except np.linalg.LinAlgError:
+                pass
+        return out

@@ -14,7 +14,9 @@ cone      apex v (3), axis a (3), half-angle α    7     6
 ========  =====================================  ====  ===
 
 ``distance`` is the signed geometric (orthogonal) distance of points to the surface and
-``jacobian`` its analytic derivative with respect to ``theta``. Unit vectors live on the sphere: a
+``jacobian`` its analytic derivative with respect to ``theta``. The class methods also take stacks:
+``theta`` (..., dim) with ``points`` (..., n, 3), one surface per stack entry (many small fits at
+once, as segmentation scores its candidates). Unit vectors live on the sphere: a
 chart at ``theta0`` maps a tangent step ``delta`` (``dof`` values) to parameters (``retract``); the
 cylinder's axis point moves only across the axis, which pins its free slide along it.
 """
@@ -26,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .unit_vectors import retract, retract_jacobian, tangent_basis
+from .unit_vectors import norm, retract, retract_jacobian, tangent_basis
 
 __all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES", "FIELDS", "to_fields",
            "from_fields"]
@@ -41,7 +43,32 @@ def _cat(*parts) -> np.ndarray:
 
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=float)
-    return v / np.linalg.norm(v)
+    return v / norm(v)
+
+
+def _dot(points: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``points`` (..., n, 3) dotted with ``v`` (..., 3): (..., n)."""
+    return (points @ v[..., None])[..., 0]
+
+
+def _ones(points: np.ndarray) -> np.ndarray:
+    """A column of ones (..., n, 1) beside ``points`` (..., n, 3)."""
+    return np.ones(points.shape[:-1] + (1,))
+
+
+def _chart(theta0: np.ndarray, dim: int, dof: int) -> np.ndarray:
+    """Zeros of a chart's Jacobian (..., dim, dof) for ``theta0`` (..., dim)."""
+    return np.zeros(theta0.shape[:-1] + (dim, dof))
+
+
+def _about_axis(w: np.ndarray, a: np.ndarray):
+    """Offsets ``w`` (..., n, 3) from a point of an axis of unit direction ``a`` (..., 3), taken
+    apart: the height along the axis h (..., n), the unit radial direction (..., n, 3) and the
+    radial distance ρ (..., n)."""
+    h = _dot(w, a)
+    q = w - h[..., None] * a[..., None, :]
+    rho = np.linalg.norm(q, axis=-1)
+    return w, h, q / np.maximum(rho, _EPS)[..., None], rho
 
 
 @dataclass(frozen=True)
@@ -81,7 +108,7 @@ class Primitive:
     @classmethod
     def chart_basis(cls, theta: np.ndarray) -> np.ndarray | None:
         """Tangent basis (3, 2) of the unit vector at ``theta``, or None for a sphere."""
-        return None if cls.DIRECTION is None else tangent_basis(theta[cls.DIRECTION])
+        return None if cls.DIRECTION is None else tangent_basis(theta[..., cls.DIRECTION])
 
     @classmethod
     def retract(cls, theta0: np.ndarray, basis, delta: np.ndarray) -> np.ndarray:
@@ -96,7 +123,7 @@ class Primitive:
         """The same surface with unit vectors normalised and free slides pinned."""
         theta = np.array(theta, dtype=float)
         if cls.DIRECTION is not None:
-            theta[cls.DIRECTION] = _unit(theta[cls.DIRECTION])
+            theta[..., cls.DIRECTION] = _unit(theta[..., cls.DIRECTION])
         return theta
 
     @classmethod
@@ -104,9 +131,9 @@ class Primitive:
         """Parameters of the same surface in a frame whose origin sits at ``origin`` (x' = x - origin)."""
         theta = np.array(theta, dtype=float)
         if cls.POINT is not None:
-            theta[cls.POINT] -= origin
+            theta[..., cls.POINT] -= origin
         if cls.OFFSET is not None:
-            theta[cls.OFFSET] -= theta[cls.DIRECTION] @ origin
+            theta[..., cls.OFFSET] -= np.sum(theta[..., cls.DIRECTION] * origin, axis=-1)
         return cls.canonical(theta)
 
     def distances(self, points: np.ndarray) -> np.ndarray:
@@ -135,25 +162,26 @@ class Plane(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        return points @ theta[:3] - theta[3]
+        return _dot(points, theta[..., :3]) - theta[..., 3:4]
 
     @classmethod
     def normals(cls, theta, points):
-        return np.broadcast_to(theta[:3], (len(points), 3))
+        return np.broadcast_to(theta[..., None, :3], points.shape)
 
     @classmethod
     def jacobian(cls, theta, points):
-        return np.column_stack([points, -np.ones(len(points))])
+        return np.concatenate([points, -_ones(points)], axis=-1)
 
     @classmethod
     def retract(cls, theta0, basis, delta):
-        return _cat(retract(theta0[:3], basis, delta[:2]), theta0[3] + delta[2])
+        return np.concatenate([retract(theta0[..., :3], basis, delta[..., :2]),
+                               theta0[..., 3:4] + delta[..., 2:3]], axis=-1)
 
     @classmethod
     def retract_jacobian(cls, theta0, basis, delta):
-        g = np.zeros((4, 3))
-        g[:3, :2] = retract_jacobian(theta0[:3], basis, delta[:2])
-        g[3, 2] = 1.0
+        g = _chart(theta0, 4, 3)
+        g[..., :3, :2] = retract_jacobian(theta0[..., :3], basis, delta[..., :2])
+        g[..., 3, 2] = 1.0
         return g
 
 
@@ -178,18 +206,16 @@ class Sphere(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        return np.linalg.norm(points - theta[:3], axis=1) - theta[3]
+        return np.linalg.norm(points - theta[..., None, :3], axis=-1) - theta[..., 3:4]
 
     @classmethod
     def normals(cls, theta, points):
-        w = points - theta[:3]
-        return w / np.maximum(np.linalg.norm(w, axis=1), _EPS)[:, None]
+        w = points - theta[..., None, :3]
+        return w / np.maximum(norm(w), _EPS)
 
     @classmethod
     def jacobian(cls, theta, points):
-        w = points - theta[:3]
-        u = w / np.maximum(np.linalg.norm(w, axis=1), _EPS)[:, None]
-        return np.column_stack([-u, -np.ones(len(points))])
+        return np.concatenate([-cls.normals(theta, points), -_ones(points)], axis=-1)
 
     @classmethod
     def retract(cls, theta0, basis, delta):
@@ -197,7 +223,7 @@ class Sphere(Primitive):
 
     @classmethod
     def retract_jacobian(cls, theta0, basis, delta):
-        return np.eye(4)
+        return np.broadcast_to(np.eye(4), theta0.shape[:-1] + (4, 4))
 
 
 @dataclass(frozen=True)
@@ -225,22 +251,18 @@ class Cylinder(Primitive):
     @classmethod
     def canonical(cls, theta):
         theta = super().canonical(theta)
-        a = theta[:3]
-        theta[3:6] -= (theta[3:6] @ a) * a  # the axis point closest to the frame's origin
+        a = theta[..., :3]
+        # the axis point closest to the frame's origin
+        theta[..., 3:6] -= np.sum(theta[..., 3:6] * a, axis=-1, keepdims=True) * a
         return theta
 
     @classmethod
     def _radial(cls, theta, points):
-        a = theta[:3]
-        w = points - theta[3:6]
-        h = w @ a
-        q = w - h[:, None] * a
-        rho = np.linalg.norm(q, axis=1)
-        return w, h, q / np.maximum(rho, _EPS)[:, None], rho
+        return _about_axis(points - theta[..., None, 3:6], theta[..., :3])
 
     @classmethod
     def distance(cls, theta, points):
-        return cls._radial(theta, points)[3] - theta[6]
+        return cls._radial(theta, points)[3] - theta[..., 6:7]
 
     @classmethod
     def normals(cls, theta, points):
@@ -249,19 +271,20 @@ class Cylinder(Primitive):
     @classmethod
     def jacobian(cls, theta, points):
         _, h, u, _ = cls._radial(theta, points)
-        return np.column_stack([-h[:, None] * u, -u, -np.ones(len(points))])
+        return np.concatenate([-h[..., None] * u, -u, -_ones(points)], axis=-1)
 
     @classmethod
     def retract(cls, theta0, basis, delta):
-        return _cat(retract(theta0[:3], basis, delta[:2]), theta0[3:6] + basis @ delta[2:4],
-                     theta0[6] + delta[4])
+        return np.concatenate([retract(theta0[..., :3], basis, delta[..., :2]),
+                               theta0[..., 3:6] + (basis @ delta[..., 2:4, None])[..., 0],
+                               theta0[..., 6:7] + delta[..., 4:5]], axis=-1)
 
     @classmethod
     def retract_jacobian(cls, theta0, basis, delta):
-        g = np.zeros((7, 5))
-        g[:3, :2] = retract_jacobian(theta0[:3], basis, delta[:2])
-        g[3:6, 2:4] = basis
-        g[6, 4] = 1.0
+        g = _chart(theta0, 7, 5)
+        g[..., :3, :2] = retract_jacobian(theta0[..., :3], basis, delta[..., :2])
+        g[..., 3:6, 2:4] = basis
+        g[..., 6, 4] = 1.0
         return g
 
 
@@ -289,44 +312,41 @@ class Cone(Primitive):
 
     @classmethod
     def _parts(cls, theta, points):
-        a = theta[3:6]
-        w = points - theta[:3]
-        h = w @ a
-        q = w - h[:, None] * a
-        rho = np.linalg.norm(q, axis=1)
-        return w, h, q / np.maximum(rho, _EPS)[:, None], rho
+        return _about_axis(points - theta[..., None, :3], theta[..., 3:6])
 
     @classmethod
     def distance(cls, theta, points):
         _, h, _, rho = cls._parts(theta, points)
-        return rho * np.cos(theta[6]) - h * np.sin(theta[6])
+        return rho * np.cos(theta[..., 6:7]) - h * np.sin(theta[..., 6:7])
 
     @classmethod
     def normals(cls, theta, points):
         u = cls._parts(theta, points)[2]
-        return np.cos(theta[6]) * u - np.sin(theta[6]) * theta[3:6]
+        alpha = theta[..., None, 6:7]
+        return np.cos(alpha) * u - np.sin(alpha) * theta[..., None, 3:6]
 
     @classmethod
     def jacobian(cls, theta, points):
         w, h, u, rho = cls._parts(theta, points)
-        ca, sa = np.cos(theta[6]), np.sin(theta[6])
-        a = theta[3:6]
-        d_apex = -(ca * u - sa * a)
-        d_axis = -ca * h[:, None] * u - sa * w
+        ca, sa = np.cos(theta[..., 6:7]), np.sin(theta[..., 6:7])
+        a = theta[..., None, 3:6]
+        d_apex = -(ca[..., None] * u - sa[..., None] * a)
+        d_axis = -ca[..., None] * h[..., None] * u - sa[..., None] * w
         d_alpha = -rho * sa - h * ca
-        return np.column_stack([d_apex, d_axis, d_alpha])
+        return np.concatenate([d_apex, d_axis, d_alpha[..., None]], axis=-1)
 
     @classmethod
     def retract(cls, theta0, basis, delta):
-        return _cat(theta0[:3] + delta[:3], retract(theta0[3:6], basis, delta[3:5]),
-                     theta0[6] + delta[5])
+        return np.concatenate([theta0[..., :3] + delta[..., :3],
+                               retract(theta0[..., 3:6], basis, delta[..., 3:5]),
+                               theta0[..., 6:7] + delta[..., 5:6]], axis=-1)
 
     @classmethod
     def retract_jacobian(cls, theta0, basis, delta):
-        g = np.zeros((7, 6))
-        g[:3, :3] = np.eye(3)
-        g[3:6, 3:5] = retract_jacobian(theta0[3:6], basis, delta[3:5])
-        g[6, 5] = 1.0
+        g = _chart(theta0, 7, 6)
+        g[..., :3, :3] = np.eye(3)
+        g[..., 3:6, 3:5] = retract_jacobian(theta0[..., 3:6], basis, delta[..., 3:5])
+        g[..., 6, 5] = 1.0
         return g
 
 

@@ -8,31 +8,38 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tangent_basis", "retract", "retract_jacobian", "skew", "cross"]
+__all__ = ["tangent_basis", "retract", "retract_jacobian", "norm", "skew", "cross"]
 
 
 def tangent_basis(u: np.ndarray) -> np.ndarray:
-    """Orthonormal basis (3, 2) of the plane orthogonal to the unit vector ``u``."""
+    """Orthonormal basis (3, 2) of the plane orthogonal to the unit vector ``u`` (3,); for a stack
+    of vectors (..., 3), the stack of their bases (..., 3, 2)."""
     u = np.asarray(u, dtype=float)
-    helper = np.eye(3)[int(np.argmin(np.abs(u)))]
+    helper = np.eye(3)[np.argmin(np.abs(u), axis=-1)]
     b1 = cross(u, helper)
-    b1 /= np.linalg.norm(b1)
+    b1 = b1 / norm(b1)
     b2 = cross(u, b1)
-    return np.column_stack([b1, b2])
+    return np.stack([b1, b2], axis=-1)
 
 
 def retract(u: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """The unit vector reached from ``u`` by the tangent step ``delta`` (2,) in ``basis``."""
-    v = u + basis @ delta
-    return v / np.linalg.norm(v)
+    """The unit vector reached from ``u`` by the tangent step ``delta`` (2,) in ``basis``
+    (stacks: (..., 3), (..., 3, 2), (..., 2))."""
+    v = u + (basis @ delta[..., None])[..., 0]
+    return v / norm(v)
 
 
 def retract_jacobian(u: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Derivative (3, 2) of :func:`retract` with respect to ``delta``."""
-    v = u + basis @ delta
-    norm = np.linalg.norm(v)
-    w = v / norm
-    return (np.eye(3) - np.outer(w, w)) @ basis / norm
+    """Derivative (3, 2) of :func:`retract` with respect to ``delta`` (stacks: (..., 3, 2))."""
+    v = u + (basis @ delta[..., None])[..., 0]
+    length = norm(v)
+    w = v / length
+    return (basis - w[..., :, None] * (w[..., None, :] @ basis)) / length[..., None]
+
+
+def norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean length of 3-vectors (..., 3), kept as (..., 1) to divide them by."""
+    return np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -41,5 +48,8 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of two 3-vectors (numpy's ``np.cross`` is slow for single vectors)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    """Cross product of 3-vectors, or of stacks of them (..., 3) (numpy's ``np.cross`` is slow
+    for single vectors)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)

@@ -102,3 +102,33 @@ def test_normals_are_the_gradient_of_the_distance(kind):
                                 - PRIMITIVES[kind].distance(theta, points - h * e)) / (2 * h)
                                for e in np.eye(3)])
     np.testing.assert_allclose(PRIMITIVES[kind].normals(theta, points), numeric, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["plane", "sphere", "cylinder", "cone"])
+def test_fits_on_a_stack_are_the_fits_one_at_a_time_and_padding_counts_for_nothing(kind):
+    """Segmentation fits a round's seeds together: each entry of the stack must come out as its
+    fit alone would, and rows marked as padding must not move a fit."""
+    from fitting.initial import quick_fit
+    from hardware_sim.surface_samples import sample_cone, sample_cylinder, sample_plane, sample_sphere
+
+    rng = np.random.default_rng(5)
+    draw = {"plane": lambda: sample_plane(rng, [0.2, 0.1, 1], 2.0, 96, centre=[0, 0, 2],
+                                          size=(8, 8), sigma=0.1),
+            "sphere": lambda: sample_sphere(rng, [1, 2, 3], 8.0, 96, max_polar=0.8, sigma=0.1),
+            "cylinder": lambda: sample_cylinder(rng, [0, 0, 0], [0, 0.3, 1], 6.0, 96, length=8,
+                                                arc=(0.0, 1.5), sigma=0.1),
+            "cone": lambda: sample_cone(rng, [0, 0, 0], [0, 0, 1], np.radians(30), 96,
+                                        heights=(4, 10), sigma=0.1)}[kind]
+    sets = [draw() for _ in range(5)]
+    points, normals = np.stack([s[0] for s in sets]), np.stack([s[2] for s in sets])
+    together = quick_fit(kind, points, normals)
+    alone = np.array([quick_fit(kind, p, n) for p, n in zip(points, normals)])
+    np.testing.assert_array_equal(together, alone)
+    # the last 40 rows of the second set replaced by copies of other points, marked as padding
+    padded, padded_normals = points.copy(), normals.copy()
+    padded[1, 56:], padded_normals[1, 56:] = points[3, :40] + 50.0, normals[3, :40]
+    valid = np.ones(points.shape[:2], bool)
+    valid[1, 56:] = False
+    short = quick_fit(kind, points[1, :56], normals[1, :56])
+    np.testing.assert_allclose(quick_fit(kind, padded, padded_normals, valid=valid)[1], short,
+                               rtol=1e-9, atol=1e-9)
