@@ -8,8 +8,9 @@ RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
    part of it), and the normals' own typical error, which widens the normal tolerance.
 2. Rounds: from a few seed points among the unassigned, fit each surface type to the seed's
    neighbourhood, score each candidate by its compatible support near the seed (distance ≤ 3σ,
-   normal within ``max_normal_deg``, connected to the seed), take the simplest type within 10 %
-   of the best score; grow the best candidate over the whole graph, refit it by least squares
+   normal within ``max_normal_deg``, connected to the seed; a round's seeds are fitted and
+   scored together), take the simplest type within 10 % of the best score; grow the best
+   candidate over the graph from its seed, refit it by least squares
    (robust, :class:`fitting.Model`) and regrow until its support is stable; choose its type by BIC
    at the patch's effective number of samples (:mod:`fitting.type_selection`); accept it when it
    holds ``min_points``.
@@ -142,7 +143,7 @@ class _Graph:
     def __init__(self, points, normals, k):
         self.points, self.normals = points, normals
         self.tree = cKDTree(points)
-        dist, idx = self.tree.query(points, k=k + 1)
+        dist, idx = self.tree.query(points, k=k + 1, workers=-1)
         reach = float(np.median(dist[:, -1]))   # the k-th neighbour: robust to duplicate points
         self.spacing, self.reach = float(np.median(dist[:, 1])), reach
         ok = dist[:, 1:] < 2.5 * reach          # no edges across gaps (separate objects)
@@ -165,6 +166,27 @@ class _Graph:
         if len(seed_comps) == 0:
             return idx[:0]
         return idx[np.isin(comp, seed_comps)]
+
+    def flood(self, admit, seeds: np.ndarray) -> np.ndarray:
+        """Indices (sorted) of the points connected to any of ``seeds`` through points that
+        ``admit`` accepts (a function from an index array to booleans), the seeds among them:
+        :meth:`component` of the admitted points, found by spreading from the seeds, so that
+        only the points next to the region are tested."""
+        seen = np.zeros(len(self.points), bool)
+        front = np.unique(seeds)
+        seen[front] = True
+        front = front[admit(front)]
+        members = [front]
+        indptr, indices = self.adj.indptr, self.adj.indices
+        while len(front):
+            starts, counts = indptr[front], indptr[front + 1] - indptr[front]
+            at = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+            near = np.unique(indices[at])
+            near = near[~seen[near]]
+            seen[near] = True
+            front = near[admit(near)]
+            members.append(front)
+        return np.sort(np.concatenate(members))
 
 
 def _estimate_noise(points, tree, k=16, surface_k=400, samples=300) -> tuple[float, float]:
@@ -240,52 +262,94 @@ class _Segmenter:
                                                       self.s.max_spread_sigmas * self.sigma))
 
     def compatible(self, kind, theta, idx, eps=None) -> np.ndarray:
-        """Boolean over ``idx``: within ``eps`` (default 3σ) of the surface, normal within the angle."""
+        """Boolean over ``idx``: within ``eps`` (default 3σ) of the surface, normal within the
+        angle (for a stack of surfaces (b, dim), over a stack of index sets (b, m))."""
         pts = self.g.points[idx]
         eps = self.eps if eps is None else eps
         with np.errstate(invalid="ignore"):
             near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
             nrm = PRIMITIVES[kind].normals(theta, pts)
-            agree = np.abs(np.einsum("ij,ij->i", nrm, self.g.normals[idx])) >= self.cos_max
+            agree = np.abs(np.einsum("...j,...j->...", nrm, self.g.normals[idx])) >= self.cos_max
         return near & agree
 
     def grow(self, kind, theta, seeds, eps=None) -> np.ndarray:
-        mask = np.zeros(len(self.free), bool)
-        idx = np.flatnonzero(self.free)
-        mask[idx[self.compatible(kind, theta, idx, eps)]] = True
-        return self.g.component(mask, seeds)
+        """The free points compatible with the surface and connected to ``seeds`` through such
+        points."""
+        def admit(idx):
+            ok = self.free[idx]
+            ok[ok] = self.compatible(kind, theta, idx[ok], eps)
+            return ok
+        return self.g.flood(admit, seeds)
 
-    def local_candidates(self, seed):
-        """(score, kind, theta) fitted to the seed's free neighbourhood, scored near the seed."""
-        _, near = self.g.tree.query(self.g.points[seed], k=min(400, len(self.free)))
-        near = near[self.free[near]]
-        if len(near) < 30:
-            return []
-        fit_idx = near[:96]
-        out = []
+    def local_candidates(self, seeds: np.ndarray) -> list[list]:
+        """Per seed, (score, kind, theta) of each type fitted to the seed's free neighbourhood
+        (its 96 nearest free points among its 400 nearest), scored by how many of those 400 are
+        compatible with it and connected to the seed through compatible points; empty where
+        fewer than 30 are free. All seeds are done together: their fits on a stack
+        (:func:`fitting.initial.quick_fit`), their scores as the components of one graph that
+        holds each seed's neighbourhood once per type."""
+        _, nears = self.g.tree.query(self.g.points[seeds], k=min(400, len(self.free)))
+        nears = [near[self.free[near]] for near in nears.reshape(len(seeds), -1)]
+        fitted = [j for j, near in enumerate(nears) if len(near) >= 30]
+        out = [[] for _ in seeds]
+        if not fitted:
+            return out
+        width = max(len(nears[j]) for j in fitted)
+        stack = np.zeros((len(fitted), width), int)    # padding repeats points, and is ignored
+        real = np.zeros((len(fitted), width), bool)
+        for row, j in enumerate(fitted):
+            stack[row] = np.resize(nears[j], width)
+            real[row, :len(nears[j])] = True
+        fit_width = min(96, width)
+        edges = [self.g.adj[nears[j]][:, nears[j]].tocoo() for j in fitted]
+        rows, cols, found = [], [], []
         for kind in _KINDS:
-            theta = self.local_fit(kind, fit_idx)
-            if theta is None:
+            thetas = self.local_fit(kind, stack[:, :fit_width], valid=real[:, :fit_width])
+            ok_rows = [row for row, theta in enumerate(thetas) if theta is not None]
+            if not ok_rows:
                 continue
-            ok = self.compatible(kind, theta, near)
-            mask = np.zeros(len(self.free), bool)
-            mask[near[ok]] = True
-            score = len(self.g.component(mask, np.array([seed])))
-            out.append((score, kind, theta))
+            ok = self.compatible(kind, np.stack([thetas[row] for row in ok_rows]),
+                                 stack[ok_rows]) & real[ok_rows]
+            for compatible, row in zip(ok, ok_rows):
+                offset = len(found) * width
+                e = edges[row]
+                keep = compatible[e.row] & compatible[e.col]
+                rows.append(e.row[keep] + offset)
+                cols.append(e.col[keep] + offset)
+                found.append((row, kind, thetas[row], compatible))
+        if not found:
+            return out
+        nodes = len(found) * width
+        graph = sp.coo_matrix((np.ones(sum(map(len, rows)), bool),
+                               (np.concatenate(rows), np.concatenate(cols))), shape=(nodes, nodes))
+        _, label = connected_components(graph.tocsr(), directed=False)
+        sizes = np.bincount(label, minlength=nodes)
+        for k, (row, kind, theta, compatible) in enumerate(found):
+            j = fitted[row]
+            at = np.flatnonzero(nears[j] == seeds[j])
+            score = int(sizes[label[k * width + at[0]]]) if len(at) and compatible[at[0]] else 0
+            out[j].append((score, kind, theta))          # in the order of the types
         return out
 
-    def local_fit(self, kind, idx, budget=4000):
+    def local_fit(self, kind, idx, budget=4000, valid=None):
         """A robust fit of ``kind`` to the points ``idx`` (an even subsample of at most
-        ``budget``), or None."""
-        if len(idx) < 2 * PRIMITIVES[kind].dim:
-            return None
-        idx = idx[np.linspace(0, len(idx) - 1, min(budget, len(idx))).astype(int)]
-        try:
-            with np.errstate(all="ignore"):
-                theta = quick_fit(kind, self.g.points[idx], self.g.normals[idx])
-        except (np.linalg.LinAlgError, ValueError):
-            return None
-        return theta if np.all(np.isfinite(theta)) else None
+        ``budget``), or None; for a stack of index sets (b, m) with the rows that count in each
+        (``valid``, b × m), a list of b such fits, made together."""
+        single = idx.ndim == 1
+        idx = np.atleast_2d(idx)
+        valid = np.ones(idx.shape, bool) if valid is None else valid
+        fits = [None] * len(idx)
+        enough = valid.sum(axis=1) >= 2 * PRIMITIVES[kind].dim
+        if enough.any():
+            pick = np.linspace(0, idx.shape[1] - 1, min(budget, idx.shape[1])).astype(int)
+            try:
+                thetas = quick_fit(kind, self.g.points[idx[enough][:, pick]],
+                                   self.g.normals[idx[enough][:, pick]], valid=valid[enough][:, pick])
+                for k, theta in zip(np.flatnonzero(enough), thetas):
+                    fits[k] = theta if np.all(np.isfinite(theta)) else None
+            except (np.linalg.LinAlgError, ValueError):
+                pass
+        return fits[0] if single else fits
 
     def refine(self, kind, theta, support, seeds):
         """Least-squares refit on the support and regrow, until the support settles."""
@@ -339,8 +403,7 @@ class _Segmenter:
             return None
         seeds = self.rng.choice(free_seeds, min(self.s.seeds_per_round, len(free_seeds)), replace=False)
         candidates = []
-        for seed in seeds:
-            local = self.local_candidates(seed)
+        for seed, local in zip(seeds, self.local_candidates(seeds)):
             if not local:
                 self.kill(seed)
                 continue

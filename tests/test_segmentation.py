@@ -203,3 +203,22 @@ def _true_relations(rec, truth) -> set:
     name = {f"S{k}": t for t, k in mapping.items()}
     return {(r.constraint.type, frozenset(name[s] for s in r.constraint.surfaces), r.constraint.value)
             for r in rec.model.records}
+
+
+def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits():
+    """Growing spreads from the seeds and tests only the points next to the region; it must
+    reach exactly the points connected to the seeds through admitted points (two separate
+    faces, 60 % of the points admitted, seeds on both faces and one not admitted)."""
+    from fitting.initial import estimate_normals
+    from fitting.segmentation import _Graph
+
+    rng = np.random.default_rng(2)
+    points = np.vstack([sample_plane(rng, [0, 0, 1], 0.0, 3000, centre=[0, 0, 0], size=(40, 40))[0],
+                        sample_plane(rng, [0, 0, 1], 0.0, 3000, centre=[80, 0, 0], size=(40, 40))[0]])
+    graph = _Graph(points, estimate_normals(points), 10)
+    admitted = rng.random(len(points)) < 0.6
+    seeds = np.r_[np.flatnonzero(admitted[:3000])[:2], 3000 + np.flatnonzero(admitted[3000:])[:1],
+                  np.flatnonzero(~admitted)[:1]]
+    grown = graph.flood(lambda idx: admitted[idx], seeds)
+    np.testing.assert_array_equal(grown, graph.component(admitted, seeds))
+    assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
