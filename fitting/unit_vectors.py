@@ -39,7 +39,7 @@ def retract_jacobian(u: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.
 
 def norm(v: np.ndarray) -> np.ndarray:
     """Euclidean length of 3-vectors (..., 3), kept as (..., 1) to divide them by."""
-    return np.sqrt(np.sum(v * v, axis=-1, keepdims=True))
+    return np.sqrt((v[..., None, :] @ v[..., :, None])[..., 0])
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -48,8 +48,8 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of 3-vectors, or of stacks of them (..., 3) (numpy's ``np.cross`` is slow
-    for single vectors)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    """Cross product of two 3-vectors (numpy's ``np.cross`` is slow for single vectors), or of
+    stacks of them (..., 3), which ``np.cross`` serves."""
+    if np.ndim(a) > 1 or np.ndim(b) > 1:
+        return np.cross(a, b)
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
