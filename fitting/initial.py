@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .primitives import PRIMITIVES
-from .unit_vectors import tangent_basis
+from .unit_vectors import along, tangent_basis
 
 __all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit"]
 
@@ -84,16 +84,11 @@ def _cone_for_axis(points, normals, w, axis):
     # Tangent planes pass through the apex: n_i · v = n_i · x_i.
     apex = _lstsq(normals * w[..., None], np.sum(normals * points, axis=-1) * w)
     v = points - apex[..., None, :]
-    axis = np.where(_mean(_along(v, axis), w)[..., None] < 0, -axis, axis)
-    h = _along(v, axis)
+    axis = np.where(_mean(along(v, axis), w)[..., None] < 0, -axis, axis)
+    h = along(v, axis)
     rho = np.linalg.norm(v - h[..., None] * axis[..., None, :], axis=-1)
     angle = np.arctan2(_median(rho, w), _median(h, w))
     return np.concatenate([apex, axis, angle[..., None]], axis=-1)
-
-
-def _along(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """Components (..., n) of the offsets ``v`` (..., n, 3) along ``axis`` (..., 3)."""
-    return (v @ axis[..., None])[..., 0]
 
 
 def _best_axis(kind, for_axis):

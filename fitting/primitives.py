@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .unit_vectors import norm, retract, retract_jacobian, tangent_basis
+from .unit_vectors import along, norm, retract, retract_jacobian, tangent_basis
 
 __all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES", "FIELDS", "to_fields",
            "from_fields"]
@@ -46,11 +46,6 @@ def _unit(v) -> np.ndarray:
     return v / norm(v)
 
 
-def _dot(points: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``points`` (..., n, 3) dotted with ``v`` (..., 3): (..., n)."""
-    return (points @ v[..., None])[..., 0]
-
-
 def _ones(points: np.ndarray) -> np.ndarray:
     """A column of ones (..., n, 1) beside ``points`` (..., n, 3)."""
     return np.ones(points.shape[:-1] + (1,))
@@ -65,7 +60,7 @@ def _about_axis(w: np.ndarray, a: np.ndarray):
     """Offsets ``w`` (..., n, 3) from a point of an axis of unit direction ``a`` (..., 3), taken
     apart: the height along the axis h (..., n), the unit radial direction (..., n, 3) and the
     radial distance ρ (..., n)."""
-    h = _dot(w, a)
+    h = along(w, a)
     q = w - h[..., None] * a[..., None, :]
     rho = np.linalg.norm(q, axis=-1)
     return w, h, q / np.maximum(rho, _EPS)[..., None], rho
@@ -162,7 +157,7 @@ class Plane(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        return _dot(points, theta[..., :3]) - theta[..., 3:4]
+        return along(points, theta[..., :3]) - theta[..., 3:4]
 
     @classmethod
     def normals(cls, theta, points):

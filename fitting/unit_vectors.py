@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tangent_basis", "retract", "retract_jacobian", "norm", "skew", "cross"]
+__all__ = ["tangent_basis", "retract", "retract_jacobian", "along", "norm", "skew", "cross"]
 
 
 def tangent_basis(u: np.ndarray) -> np.ndarray:
@@ -35,6 +35,11 @@ def retract_jacobian(u: np.ndarray, basis: np.ndarray, delta: np.ndarray) -> np.
     length = norm(v)
     w = v / length
     return (basis - w[..., :, None] * (w[..., None, :] @ basis)) / length[..., None]
+
+
+def along(points: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Components (..., n) of ``points`` (..., n, 3) along the vector(s) ``v`` (..., 3)."""
+    return (points @ v[..., None])[..., 0]
 
 
 def norm(v: np.ndarray) -> np.ndarray:
