@@ -152,26 +152,11 @@ class _Graph:
         a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
         self.adj = (a + a.T).tocsr()
 
-    def component(self, mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-        """Indices of the points in ``mask`` connected (through ``mask``) to any of ``seeds``."""
-        idx = np.flatnonzero(mask)
-        if len(idx) == 0:
-            return idx
-        sub = self.adj[idx][:, idx]
-        _, comp = connected_components(sub, directed=False)
-        where = np.full(len(mask), -1)
-        where[idx] = comp
-        seed_comps = np.unique(where[seeds])
-        seed_comps = seed_comps[seed_comps >= 0]
-        if len(seed_comps) == 0:
-            return idx[:0]
-        return idx[np.isin(comp, seed_comps)]
-
     def flood(self, admit, seeds: np.ndarray) -> np.ndarray:
         """Indices (sorted) of the points connected to any of ``seeds`` through points that
-        ``admit`` accepts (a function from an index array to booleans), the seeds among them:
-        :meth:`component` of the admitted points, found by spreading from the seeds, so that
-        only the points next to the region are tested."""
+        ``admit`` accepts (a function from an index array to booleans), the admitted seeds among
+        them: the connected components of the admitted points that hold a seed, found by
+        spreading from the seeds, so that only the points next to the region are tested."""
         seen = np.zeros(len(self.points), bool)
         front = np.unique(seeds)
         seen[front] = True
@@ -272,11 +257,13 @@ class _Segmenter:
             agree = np.abs(np.einsum("...j,...j->...", nrm, self.g.normals[idx])) >= self.cos_max
         return near & agree
 
-    def grow(self, kind, theta, seeds, eps=None) -> np.ndarray:
-        """The free points compatible with the surface and connected to ``seeds`` through such
-        points."""
+    def grow(self, kind, theta, seeds, eps=None, within=None) -> np.ndarray:
+        """The points compatible with the surface and connected to ``seeds`` through such
+        points, among the free ones (or those ``within``, a boolean mask)."""
+        within = self.free if within is None else within
+
         def admit(idx):
-            ok = self.free[idx]
+            ok = within[idx]
             ok[ok] = self.compatible(kind, theta, idx[ok], eps)
             return ok
         return self.g.flood(admit, seeds)
@@ -342,9 +329,10 @@ class _Segmenter:
         enough = valid.sum(axis=1) >= 2 * PRIMITIVES[kind].dim
         if enough.any():
             pick = np.linspace(0, idx.shape[1] - 1, min(budget, idx.shape[1])).astype(int)
+            sets = idx[enough][:, pick]
             try:
-                thetas = quick_fit(kind, self.g.points[idx[enough][:, pick]],
-                                   self.g.normals[idx[enough][:, pick]], valid=valid[enough][:, pick])
+                thetas = quick_fit(kind, self.g.points[sets], self.g.normals[sets],
+                                   valid=valid[enough][:, pick])
                 for k, theta in zip(np.flatnonzero(enough), thetas):
                     fits[k] = theta if np.all(np.isfinite(theta)) else None
             except (np.linalg.LinAlgError, ValueError):
@@ -506,15 +494,12 @@ class _Segmenter:
         for k, (_, _, support, _) in enumerate(found):
             owner[support] = k
         size = np.array([len(f[2]) for f in found] + [0])      # index −1: free
-        everything = np.arange(n)
         for k in np.argsort(-size[:-1], kind="stable"):
             kind, theta, _, eps = found[k]
             if not (owner == k).any():
                 continue
             allowed = (owner == -1) | (size[owner] < size[k]) | (owner == k)
-            mask = np.zeros(n, bool)
-            mask[everything[allowed][self.compatible(kind, theta, everything[allowed], eps)]] = True
-            owner[self.g.component(mask, np.flatnonzero(owner == k))] = k
+            owner[self.grow(kind, theta, np.flatnonzero(owner == k), eps, within=allowed)] = k
         kept = []
         for k, (kind, theta, _, eps) in enumerate(found):
             support = np.flatnonzero(owner == k)

@@ -209,6 +209,8 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     """Growing spreads from the seeds and tests only the points next to the region; it must
     reach exactly the points connected to the seeds through admitted points (two separate
     faces, 60 % of the points admitted, seeds on both faces and one not admitted)."""
+    from scipy.sparse.csgraph import connected_components
+
     from fitting.initial import estimate_normals
     from fitting.segmentation import _Graph
 
@@ -220,5 +222,9 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     seeds = np.r_[np.flatnonzero(admitted[:3000])[:2], 3000 + np.flatnonzero(admitted[3000:])[:1],
                   np.flatnonzero(~admitted)[:1]]
     grown = graph.flood(lambda idx: admitted[idx], seeds)
-    np.testing.assert_array_equal(grown, graph.component(admitted, seeds))
+    # the truth: scipy's components of the graph on the admitted points, those holding a seed
+    idx = np.flatnonzero(admitted)
+    _, comp = connected_components(graph.adj[idx][:, idx], directed=False)
+    held = np.unique(comp[np.isin(idx, seeds)])
+    np.testing.assert_array_equal(grown, idx[np.isin(comp, held)])
     assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
