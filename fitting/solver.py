@@ -157,6 +157,11 @@ class Problem:
         scale = 1.0 / self.objective_scale
         return f * scale, grad * scale, [b * scale for b in blocks]
 
+    def objective(self, delta: np.ndarray) -> float:
+        """The normalised objective f alone, without its derivatives (to judge a trial step)."""
+        rows = (d.rows(t) for d, t in zip(self.data, self.thetas_at(delta)))
+        return sum(float(r @ r) for r in rows) / self.objective_scale
+
     def constraint_terms(self, delta: np.ndarray, active_only: bool = True):
         """Stacked constraint residuals (m,) and tangent Jacobian (m, dof), scaled to order one:
         of the rows kept as independent (``active_only``), or of all."""
@@ -209,12 +214,14 @@ def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float
     """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares."""
     zero = np.zeros(problem.dof)
     f, g, blocks = problem.data_terms(zero, want_hessian=True)
-    c, cj = problem.constraint_terms(zero)
-    h = scipy.linalg.block_diag(*blocks) if blocks else np.zeros((0, 0))
+    h = scipy.linalg.block_diag(*blocks) if len(blocks) > 1 else blocks[0]
     h = 0.5 * h  # f ≈ ‖Lᵀδ + L⁻¹g/2‖² + const with ½∇²f = L Lᵀ
     h += mu * np.diag(np.maximum(np.diag(h), 1e-12)) + 1e-12 * np.eye(problem.dof)
+    if not problem.constraints:       # the same least squares, of its square upper block alone
+        return -np.linalg.solve(h, 0.5 * g), f
     chol = np.linalg.cholesky(h)
     top_rhs = -scipy.linalg.solve_triangular(chol, 0.5 * g, lower=True)
+    c, cj = problem.constraint_terms(zero)
     a = np.vstack([chol.T, np.sqrt(lam) * cj])
     b = np.r_[top_rhs, -np.sqrt(lam) * c]
     step = np.linalg.lstsq(a, b, rcond=None)[0]
@@ -222,7 +229,9 @@ def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float
 
 
 def _penalised(problem: Problem, delta: np.ndarray, lam: float) -> float:
-    f = problem.data_terms(delta)[0]
+    f = problem.objective(delta)
+    if not problem.constraints:
+        return f
     c = problem.constraint_terms(delta)[0]
     return f + lam * c @ c
 
@@ -399,7 +408,7 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         f, g, blocks = problem.data_terms(zero, want_hessian=True)
         c, cj, active = problem.all_constraint_terms(zero)
         step = _kkt_step(scipy.linalg.block_diag(*blocks), g, cj[active], c[active])
-        f1 = problem.data_terms(step)[0]
+        f1 = problem.objective(step)
         before = np.abs(c).max(initial=0)
         after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
         worse_fit = f1 > f * (1 + 1e-12) + 1e-15
