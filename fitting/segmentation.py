@@ -379,10 +379,15 @@ class _Segmenter:
                 self.free[found[k][2]] = True
         return sorted(keep)
 
-    def kill(self, seed):
-        """A seed that found nothing: neither it nor its nearest neighbours are tried again."""
+    def kill(self, seed, grown=None):
+        """A seed that found nothing: neither it nor its nearest neighbours are tried again, nor
+        the points of the support it ``grown`` (if any) that its type choice then refused: seeds
+        among them grow the same support again (on a RealSense box crop 17 of 24 refused
+        supports lay within earlier ones)."""
         _, near = self.g.tree.query(self.g.points[seed], k=min(16, len(self.free)))
         self.dead_seed[near] = True
+        if grown is not None:
+            self.dead_seed[grown] = True
 
     def next_patch(self):
         """The best surface among this round's seeds, refined, or None when none is big enough."""
@@ -420,9 +425,10 @@ class _Segmenter:
             most = max(len(g[2]) for g in grown)
             close = {g[0]: g for g in grown if len(g[2]) >= 0.9 * most}
             spreads = {kind: self.spread(*g[:3]) for kind, g in close.items()}
-            typed = self.retype(*close[simplest_close(spreads)], seed=seed)
+            chosen = close[simplest_close(spreads)]
+            typed = self.retype(*chosen, seed=seed)
             if typed is None:
-                self.kill(seed)
+                self.kill(seed, chosen[2])
                 continue
             return typed
         return "retry"
