@@ -35,15 +35,20 @@ table), a RANSAC cylinder from ``pyransac3d`` on each can (radius, axis to the t
 error structure of the real organized scans and of the simulated OAK-D by one estimator
 (:mod:`acquisition.depth_noise`). Seconds per stage and per 10⁵ points; the targets: every known
 face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10⁵ in ≤ 20 s. The
-summary counts the wrong curved types: spheres and cones anywhere but the spheres of bowls, and
-cylinders on bowls.
+summary counts the wrong curved types: spheres and cones anywhere but the spheres of bowls,
+cylinders on bowls and on the box crops (the RealSense crops and the milk carton).
 
-    python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles]
+Segmentation draws its seed points from a fixed random stream; ``--seeds N`` fits each cloud
+with N streams (the checks and wrong types summed over all; the baselines, the angles and the
+deprojection table from the first): a type that holds on one stream may not on others.
+
+    python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles] [--seeds N]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from pathlib import Path
 
@@ -54,6 +59,7 @@ from acquisition.config import DEFAULT_CONFIG
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
 from acquisition.sensor_profile import pinhole_focal_px, read_sensor_profile, rescaled_laterally
 from fitting.reconstruction import reconstruct
+from fitting.segmentation import SegmentationSettings
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
 from hardware_sim.world import World, WorldSettings
@@ -154,22 +160,26 @@ def open3d_planes(points: np.ndarray, distance: float, min_points: int = 500) ->
     return out
 
 
-def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
+def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int = 0) -> dict:
     """Fit one real cloud and check it against what is known (see the module docstring); with
     ``baselines``, run open3d's plane loop and pyransac3d's cylinder beside it; with
-    ``profiles``, fit with the cloud's sensor profile (:func:`sensor_profile`)."""
+    ``profiles``, fit with the cloud's sensor profile (:func:`sensor_profile`); ``seed``: the
+    segmentation's random stream of seeds."""
     points, labels, shape = load(path)
     valid = np.isfinite(points).all(axis=1)
     xyz = points[valid]
     lab = labels[valid] if labels is not None else None
     start = time.perf_counter()
-    rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None)
+    rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None,
+                      segmentation=SegmentationSettings(seed=seed))
     total = time.perf_counter() - start
     kinds = [rec.model.kind(sid) for sid in rec.model.surface_ids]
-    row = {"cloud": path.name, "points": len(xyz), "seconds": total, "stages": rec.seconds,
+    name = path.name if seed == 0 else f"{path.name} seed {seed}"
+    row = {"cloud": path.name, "name": name, "points": len(xyz), "seconds": total,
+           "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
            "checks": [], "baseline": [], "bowl_spheres": 0,
-           "bowl_cylinders": 0, "box_angles": [], "faces": []}
+           "bowl_cylinders": 0, "box_cylinders": 0, "box_angles": [], "faces": []}
     checks, sigma = row["checks"], rec.segmentation.noise_mm
     if baselines:
         start = time.perf_counter()
@@ -240,6 +250,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True) -> dict:
         row["faces"] = [xyz[rec.labels == int(s[1:])] for s, t in zip(largest, types)
                         if t == "plane"]
         row["pinhole_px"] = pinhole_focal_px(xyz)
+        row["box_cylinders"] = row["types"]["cylinder"]      # a box crop holds no cylinder
         checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
         enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
                     if c.constraint.type == "orthogonal"}
@@ -350,6 +361,9 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", help="cloud file names to run")
     parser.add_argument("--no-profiles", action="store_true",
                         help="fit every cloud with statistical error bars only")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="fit each cloud with this many segmentation seeds (0, 1, ...): a "
+                             "type choice that holds for one stream of seeds may not for others")
     args = parser.parse_args()
     directory = Path(args.directory)
     paths = sorted(p for p in directory.rglob("*") if p.suffix in (".pcd", ".ply")
@@ -357,11 +371,11 @@ def main() -> None:
     print(f"{'cloud':<40} {'points':>7} {'P':>3} {'C':>3} {'S':>3} {'K':>3} | {'seg s':>6} "
           f"{'fit s':>6} {'disc s':>6} {'total':>6} {'s/1e5':>6} | checks")
     rows = []
-    for path in paths:
-        row = check(path, profiles=not args.no_profiles)
+    for path, seed in itertools.product(paths, range(args.seeds)):
+        row = check(path, baselines=seed == 0, profiles=not args.no_profiles, seed=seed)
         rows.append(row)
         t, st = row["types"], row["stages"]
-        print(f"{row['cloud']:<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
+        print(f"{row['name']:<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
               f"{t['sphere']:>3} {t['cone']:>3} | {st.get('segmentation', 0):>6.1f} "
               f"{st.get('fit', 0):>6.1f} {st.get('discovery', 0):>6.1f} {row['seconds']:>6.1f} "
               f"{row['seconds'] / row['points'] * 1e5:>6.1f} | "
@@ -374,11 +388,14 @@ def main() -> None:
     curved = sum(r["types"]["sphere"] + r["types"]["cone"] - r["bowl_spheres"] for r in rows)
     bowls = sum(r["bowl_spheres"] for r in rows)
     bowl_cylinders = sum(r["bowl_cylinders"] for r in rows)
-    misses = np.array([m for r in rows for m in r["box_angles"]])
-    slow = [r["cloud"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
-    print(f"\n{len(rows)} clouds: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
-          f"{curved} (besides {bowls} spheres on bowls), cylinders on bowls {bowl_cylinders} "
-          f"(wrong types both); over 10 s per 10⁵ points: {', '.join(slow) or 'none'}")
+    box_cylinders = sum(r["box_cylinders"] for r in rows)
+    misses = np.array([m for r in rows for m in r["box_angles"] if r["name"] == r["cloud"]])
+    slow = [r["name"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
+    fits = f"{len(rows)} fits of {len(paths)} clouds" if args.seeds > 1 else f"{len(rows)} clouds"
+    print(f"\n{fits}: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
+          f"{curved} (besides {bowls} spheres on bowls), cylinders on bowls {bowl_cylinders}, "
+          f"on box crops {box_cylinders} (wrong types all); over 10 s per 10⁵ points: "
+          f"{', '.join(slow) or 'none'}")
     if len(misses):
         # each face tilts by surface_deg about each axis: a pair's miss has a variance of
         # 2·surface_deg² per direction that moves it
@@ -387,7 +404,7 @@ def main() -> None:
         print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
-    table = deprojection(rows)
+    table = deprojection([r for r in rows if r["name"] == r["cloud"]])
     if table:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
               "degrees: as given; at the other crops' best scale; at the crop's own")
