@@ -43,7 +43,8 @@ from .errors import FitError
 from .initial import estimate_normals, quick_fit
 from .model import Model
 from .primitives import PRIMITIVES
-from .type_selection import PREFERENCE, choose, fit_types, one_explains_both, simplest_close
+from .type_selection import (PREFERENCE, choose, fit_types, is_crease, one_explains_both,
+                             simplest_close)
 
 __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment"]
 
@@ -438,10 +439,14 @@ class _Segmenter:
         the winner if it changed. The winner stands even where it holds fewer points (a cone
         bent over a box's corner holds more than the face's plane): the points it leaves go
         back to the free ones. None when the winner cannot be grown into a surface there (the
-        support was more than one surface: other seeds will find them)."""
+        support was more than one surface: other seeds will find them), or is curved where two
+        planes explain the support as well (:func:`fitting.type_selection.is_crease`: a
+        cylinder laid round a box's edge; seeds on either side will find its faces)."""
         pts, nrm = self.g.points[support], self.g.normals[support]
         fits = fit_types(pts, nrm)
         best = choose(fits) if fits else kind
+        if best != "plane" and best in fits and is_crease(fits[best], pts, nrm):
+            return None
         if best == kind:
             return kind, theta, support, eps
         theta_best = self.local_fit(best, support)

@@ -6,13 +6,19 @@ samples the patch's residuals are worth (:mod:`fitting.noise_correlation`, measu
 residuals of the tightest candidate, which leaves only the noise). Counting every point as
 independent lets a flexible type (a near-flat cone, a huge sphere, a cylinder of a kilometre's
 radius) win on a plane's correlated ripple: real depth sensors bend a plane by more than their
-pixel noise over tens of millimetres. Three guards refuse more, never admit:
+pixel noise over tens of millimetres. Four guards refuse more, never admit:
 
 * facing: a type whose normals disagree with the points' own normals by more than 45° at the
   median is another surface (a plane laid through the thin ring of a bore's band fits its
   points within the band's height, with its normal across theirs);
 * curvature within reach: a curved type whose radius of curvature at its points is more than
   ``MAX_RADIUS_RATIO`` times the patch's footprint is a plane that bent to the noise;
+* a cone seen as a band: a machined cone (a countersink, a chamfer, a draft, a taper) is seen
+  as a band about its axis (its innermost radius 0.6 of its outermost on the library's
+  countersink; a chamfer's nearer 1). A cone whose points reach in toward its apex (innermost
+  radius under ``MIN_CONE_BAND`` of the outermost) is folded into the corner or crease where
+  faces meet, whose best smooth fit is a cone's tip: of the 14 cones segmented on the
+  RealSense box crops over five segmentation seeds, 12, at 0.08-0.22;
 * a real gain: a type is chosen over one preferred to it (:data:`PREFERENCE`: the plane, the
   cylinder, the cone, the sphere, in how often a machined part holds them) only if it lowers
   the RMS distance enough. Against a curved type by ``min_gain`` (10 %): a cone tends to a
@@ -29,6 +35,11 @@ pixel noise over tens of millimetres. Three guards refuse more, never admit:
   bend must be ten times the remaining RMS. Measured on real scans: box and carton faces bend
   by 1-4.5× their remaining RMS, the sides of cans and mugs by 30-40×; a bore on the simulated
   station by hundreds.
+
+Segmentation asks one more question of a curved winner (:func:`is_crease`): whether two planes
+explain its points as well, the split a cylinder bent round a box's edge hides. On the real
+scans two planes leave 1.4-4.3 times the RMS of the cans', mugs' and bowls' curved patches, and
+0.8-1.1 times that of the cylinders and cones laid round the RealSense boxes' edges.
 """
 
 from __future__ import annotations
@@ -38,12 +49,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FitError
+from .initial import initial_theta
 from .model import Model
 from .noise_correlation import CELLS_ACROSS, effective_samples, patch_cell_mm
 from .primitives import PRIMITIVES
 
 __all__ = ["TypeFit", "select_type", "fit_types", "choose", "simplest_close", "one_explains_both",
-           "KINDS", "PREFERENCE"]
+           "is_crease", "KINDS", "PREFERENCE"]
 
 KINDS = ("plane", "sphere", "cylinder", "cone")
 # A curved type whose radius of curvature is more than this many times the patch's footprint
@@ -58,6 +70,7 @@ PLANE_GAIN = 3.2
 # than the cylinder). Fitted to 50, such types took 30-40 % of segmentation.
 TYPE_ITERATIONS = 20
 MIN_FACING = np.cos(np.radians(45.0))
+MIN_CONE_BAND = 1.0 / 3.0
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
 # The order types are preferred in where the data cannot tell them apart: the plane (every
 # curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
@@ -69,8 +82,10 @@ PREFERENCE = ("plane", "cylinder", "cone", "sphere")
 class TypeFit:
     """One type fitted alone to a patch: its residuals over its inliers (mm), the inlier points
     (n, 3, mm), its radius of curvature at the points (mm; inf for a plane), the median
-    ``|cos|`` of the angle between its normals and the points' own (1 without normals), and
-    which of the patch's points are its inliers (bool, one per point given)."""
+    ``|cos|`` of the angle between its normals and the points' own (1 without normals), which
+    of the patch's points are its inliers (bool, one per point given), and for a cone the ratio
+    of the inliers' innermost to outermost radius about its axis (2nd and 98th percentiles; 1
+    for the other types)."""
 
     kind: str
     residuals: np.ndarray
@@ -78,6 +93,7 @@ class TypeFit:
     curvature_radius: float
     facing: float = 1.0
     kept: np.ndarray | None = None
+    band: float = 1.0
 
     @property
     def n(self) -> int:
@@ -100,18 +116,21 @@ def select_type(points: np.ndarray, normals: np.ndarray | None = None,
     return choose(fit_types(points, normals, candidates), min_gain)
 
 
-def _curvature_radius(model: Model, kind: str, points: np.ndarray) -> float:
-    """Radius of curvature (mm) of the fitted surface at its points: the radius for a sphere or
-    cylinder, the mean radial distance over cos(half-angle) for a cone."""
+def _curvature(model: Model, kind: str, points: np.ndarray) -> tuple[float, float]:
+    """Radius of curvature (mm) of the fitted surface at its points (the radius for a sphere or
+    cylinder, the mean radial distance over cos(half-angle) for a cone; inf for a plane), and
+    the band a cone's points cover (:attr:`TypeFit.band`; 1 for the other types)."""
     surface = model.surface("patch")
     if kind == "plane":
-        return np.inf
+        return np.inf, 1.0
     if kind in ("sphere", "cylinder"):
-        return float(surface.radius)
+        return float(surface.radius), 1.0
     axis = np.asarray(surface.axis_direction)
     w = points - np.asarray(surface.apex)
     radial = np.linalg.norm(w - np.outer(w @ axis, axis), axis=1)
-    return float(np.mean(radial) / max(np.cos(surface.half_angle), 1e-12))
+    inner, outer = np.percentile(radial, [2.0, 98.0])
+    return (float(np.mean(radial) / max(np.cos(surface.half_angle), 1e-12)),
+            float(inner / max(outer, 1e-12)))
 
 
 def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
@@ -131,8 +150,8 @@ def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
             theta = model.surface("patch").to_vector()
             cos = np.einsum("ij,ij->i", PRIMITIVES[kind].normals(theta, inliers), normals[keep])
             facing = float(np.median(np.abs(cos)))
-        out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers,
-                            _curvature_radius(model, kind, inliers), facing, keep)
+        radius, band = _curvature(model, kind, inliers)
+        out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers, radius, facing, keep, band)
     return out
 
 
@@ -152,15 +171,15 @@ def _preferred(kind: str, to: str) -> bool:
 
 def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
     """The type of the lowest BIC at the patch's effective number of samples, among the types
-    whose curvature is within reach and whose normals face the points' own, unless a type
-    preferred to it is within ``min_gain`` of its RMS (then the most preferred such type). See
-    the module docstring."""
+    whose curvature is within reach, whose normals face the points' own and (a cone) whose
+    points are a band about its axis, unless a type preferred to it is within ``min_gain`` of
+    its RMS (then the most preferred such type). See the module docstring."""
     if not fits:
         raise FitError("no surface type fits these points")
     tightest = min(fits.values(), key=lambda f: f.rms)
     n_eff = effective_samples(tightest.points, tightest.residuals)
     footprint = patch_cell_mm(tightest.points) * CELLS_ACROSS
-    within = {k: f for k, f in fits.items() if f.facing >= MIN_FACING
+    within = {k: f for k, f in fits.items() if f.facing >= MIN_FACING and f.band >= MIN_CONE_BAND
               and (k == "plane" or f.curvature_radius <= MAX_RADIUS_RATIO * footprint)} or fits
     best = min(within, key=lambda k: within[k].bic(n_eff))
     return simplest_close({k: f.rms for k, f in within.items() if k == best or _preferred(k, best)},
@@ -182,3 +201,41 @@ def one_explains_both(joint: TypeFit, a: TypeFit, b: TypeFit) -> bool:
     split = TypeFit(a.kind, residuals, np.vstack([a.points, b.points]), np.inf)
     dof = PRIMITIVES[a.kind].dof
     return joint.bic(n_eff) <= split.bic(n_eff) + dof * np.log(max(n_eff, 1.0))
+
+
+def _crease_residuals(points, normals, iterations: int = 10) -> np.ndarray | None:
+    """Distance (mm) of each of ``points`` (n, 3, mm) to the nearer of two planes fitted to them
+    as a crease (two faces meeting along an edge): the points split by their normals (two-means
+    of ``n nᵀ``, which is blind to a normal's sign, started from the normal farthest from their
+    mean and the one farthest from that), then each point given to the nearer plane and the
+    planes refitted, until no point moves. None when a side keeps fewer than three."""
+    features = np.einsum("ni,nj->nij", normals, normals).reshape(len(normals), 9)
+    first = features[np.argmax(np.sum((features - features.mean(axis=0)) ** 2, axis=1))]
+    centres = np.stack([first, features[np.argmax(np.sum((features - first) ** 2, axis=1))]])
+    for _ in range(iterations):
+        side = np.argmin(np.sum((features[:, None] - centres) ** 2, axis=-1), axis=1)
+        if np.bincount(side, minlength=2).min() == 0:
+            return None
+        centres = np.stack([features[side == k].mean(axis=0) for k in range(2)])
+    both = np.stack([points, points])
+    for _ in range(iterations):
+        masks = np.stack([side == 0, side == 1]).astype(float)
+        if masks.sum(axis=1).min() < 3:
+            return None
+        distance = np.abs(PRIMITIVES["plane"].distance(initial_theta("plane", both, w=masks), both))
+        nearer = np.argmin(distance, axis=0)
+        if np.array_equal(nearer, side):
+            break
+        side = nearer
+    return distance.min(axis=0)
+
+
+def is_crease(fit: TypeFit, points: np.ndarray, normals: np.ndarray, min_gain: float = 0.1) -> bool:
+    """Whether two planes (:func:`_crease_residuals`) explain ``points`` (n, 3, mm) nearly as well
+    as the curved ``fit`` of them (an RMS within ``min_gain`` of its, over as many of the points
+    as it keeps): a cylinder bent round a box's edge, not a surface."""
+    residuals = _crease_residuals(points, normals)
+    if residuals is None:
+        return False
+    kept = np.sort(residuals)[:fit.n]
+    return float(np.sqrt(np.mean(kept ** 2))) <= (1 + min_gain) * fit.rms

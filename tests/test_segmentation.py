@@ -7,7 +7,8 @@ import pytest
 from fitting import FitError, Model
 from fitting.segmentation import segment
 from fitting.noise_correlation import CELLS_ACROSS, patch_cell_mm
-from fitting.type_selection import MAX_RADIUS_RATIO, fit_types, one_explains_both, select_type
+from fitting.type_selection import (MAX_RADIUS_RATIO, MIN_CONE_BAND, choose, fit_types, is_crease,
+                                    one_explains_both, select_type)
 from hardware_sim.evaluate import match_segments
 from hardware_sim.labelled_clouds import labelled_cloud
 from hardware_sim.surface_samples import sample_cone, sample_cylinder, sample_plane, sample_sphere
@@ -110,6 +111,47 @@ def test_a_bores_short_band_is_a_cylinder_and_a_bowl_a_sphere(seed):
     bowl, _, outward = sample_sphere(rng, [0, 0, 80], 75.0, 3000, axis=(0, 0, -1),
                                      max_polar=1.2, sigma=2.0)
     assert select_type(bowl, -outward) == "sphere"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_cylinder_round_a_box_edge_is_a_crease_and_a_bore_or_a_can_is_not(seed):
+    """Two faces of a box at 90° with a RealSense's 2 mm of noise: a cylinder fitted round their
+    edge halves the plane's RMS, and two planes explain the points as well (a crease, refused
+    in segmentation). A quarter bore and a can's side seen over 120° are curved: two planes
+    leave their sagitta."""
+    rng = np.random.default_rng(seed)
+    top = sample_plane(rng, [0, 0, 1], 0.0, 800, centre=[-30, 0, 0], size=(60, 80), sigma=2.0)
+    side = sample_plane(rng, [1, 0, 0], 0.0, 800, centre=[0, 0, -30], size=(60, 80), sigma=2.0)
+    edge, normals = np.vstack([top[0], side[0]]), np.vstack([top[2], side[2]])
+    fits = fit_types(edge, normals)
+    assert choose(fits) == "cylinder" and fits["cylinder"].rms < 0.5 * fits["plane"].rms
+    assert is_crease(fits["cylinder"], edge, normals)
+    bore, _, inward = sample_cylinder(rng, [0, 0, 0], [0, 0, 1], 6.0, 1500, length=20,
+                                      arc=(0, np.pi / 2), sigma=SIGMA, inward=True)
+    can, _, outward = sample_cylinder(rng, [0, 0, 0], [0, 0, 1], 50.0, 1500, length=100,
+                                      arc=(0, 2 * np.pi / 3), sigma=1.0)
+    for points, normals in ((bore, inward), (can, outward)):
+        fits = fit_types(points, normals)
+        assert choose(fits) == "cylinder" and not is_crease(fits["cylinder"], points, normals)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_cone_folded_into_a_box_corner_is_refused_and_a_countersink_kept(seed):
+    """Three faces meeting at a box's corner: a cone with its tip in the corner fits them best
+    of all types, its points reaching in to its apex; a countersink is a band about its axis
+    (inner radius half the outer) and stays a cone."""
+    rng = np.random.default_rng(seed)
+    faces = [sample_plane(rng, n, 0.0, 600, centre=c, size=(60, 60), sigma=1.0)
+             for n, c in (([1, 0, 0], [0, -30, -30]), ([0, 1, 0], [-30, 0, -30]),
+                          ([0, 0, 1], [-30, -30, 0]))]
+    corner, normals = np.vstack([f[0] for f in faces]), np.vstack([f[2] for f in faces])
+    fits = fit_types(corner, normals)
+    assert fits["cone"].rms == min(f.rms for f in fits.values())
+    assert fits["cone"].band < MIN_CONE_BAND and choose(fits) != "cone"
+    sink, _, sink_normals = sample_cone(rng, [0, 0, 0], [0, 0, 1], np.radians(45), 1500,
+                                        heights=(4.0, 8.0), sigma=SIGMA)
+    fits = fit_types(sink, sink_normals)
+    assert fits["cone"].band == pytest.approx(0.5, abs=0.05) and choose(fits) == "cone"
 
 
 def test_a_large_plane_does_not_swallow_a_small_face_its_fit_trims_away():
