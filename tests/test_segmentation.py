@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from fitting import FitError, Model
-from fitting.segmentation import segment
+from fitting.initial import quick_fit
+from fitting.segmentation import SegmentationSettings, _Graph, _Segmenter, segment
 from fitting.noise_correlation import CELLS_ACROSS, patch_cell_mm
 from fitting.type_selection import (MAX_RADIUS_RATIO, MIN_CONE_BAND, choose, fit_types, is_crease,
                                     one_explains_both, select_type)
@@ -152,6 +153,26 @@ def test_a_cone_folded_into_a_box_corner_is_refused_and_a_countersink_kept(seed)
                                         heights=(4.0, 8.0), sigma=SIGMA)
     fits = fit_types(sink, sink_normals)
     assert fits["cone"].band == pytest.approx(0.5, abs=0.05) and choose(fits) == "cone"
+
+
+def test_a_plane_sure_to_win_the_type_choice_is_one_the_full_choice_keeps():
+    """Segmentation skips the four fits of a type choice for a plane within PLANE_GAIN /
+    SURE_MARGIN of its noise: a face bent by a growing sagitta (a cylinder's strip) is skipped
+    only while the full choice still says plane, and the full choice comes to a cylinder."""
+    rng = np.random.default_rng(7)
+    verdicts = []
+    for sagitta in (0.0, 0.5, 1.0, 2.0, 4.0, 8.0):
+        radius = 1e9 if sagitta == 0 else 40.0 ** 2 / (2 * sagitta)      # over ±40 mm
+        half = np.arcsin(min(40.0 / radius, 1.0))
+        points, _, normals = sample_cylinder(rng, [0, 0, -radius], [0, 1, 0], radius, 3000,
+                                             length=60, arc=(np.pi / 2 - half, np.pi / 2 + half),
+                                             sigma=0.5)
+        seg = _Segmenter(_Graph(points, normals, 10), SegmentationSettings(), 0.5)
+        plane = quick_fit("plane", points, normals)
+        verdicts.append((seg.surely_flat(plane, np.arange(len(points))),
+                         select_type(points, normals)))
+    assert all(kind == "plane" for sure, kind in verdicts if sure)
+    assert verdicts[0] == (True, "plane") and verdicts[-1] == (False, "cylinder")
 
 
 def test_a_large_plane_does_not_swallow_a_small_face_its_fit_trims_away():
