@@ -11,6 +11,13 @@ machine's own ceiling for this work: as many plain processes as workers (``scan2
 expected seconds so far (:func:`acquisition.refit.expected_seconds`), started together — what
 any fan-out over these cores can reach — and the share of it Dask gets.
 
+``cores`` is the serial refit's CPU seconds over its wall seconds (its nearest-neighbour queries
+run on every core): no fan-out over ``workers`` cores can beat ``bound`` = ``workers / cores``,
+the work being the same core-seconds however it is shared out. Where the plain processes'
+ceiling falls short of that bound, the machine's cores give less each when all are busy (a
+shared machine: on 4 of the 12 sessions the serial refit used 1.03 cores, a bound of 1.94,
+while two plain processes reached 1.39-1.76).
+
 A shared machine's speed drifts by ±10 % over minutes, more than the margins measured here, so
 the three runs are made ``--rounds`` times in turn and each figure's median is printed beside the
 rounds (the target is on the median of the rounds' speed-ups: a slow spell slows both runs of a
@@ -114,9 +121,10 @@ def one_round(sessions: list[Path], workers: int) -> dict:
     another, and what they say."""
     patterns = [str(s) for s in sessions]
     with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         serial = refit(patterns, Path(tmp) / "serial", workers=0, progress=False)
         serial_s = time.perf_counter() - start
+        serial_cores = (time.process_time() - cpu) / serial_s
         start = time.perf_counter()
         parallel = refit(patterns, Path(tmp) / "dask", workers=workers, progress=False)
         dask_s = time.perf_counter() - start
@@ -124,7 +132,8 @@ def one_round(sessions: list[Path], workers: int) -> dict:
                         for s in sessions] for run in ("serial", "dask")}
         ceiling_s = independent_processes(sessions, Path(tmp) / "plain", workers)
     task_s = sum(r["seconds"] for r in parallel)
-    return {"serial": serial_s, "dask": dask_s, "plain": ceiling_s,
+    return {"serial": serial_s, "cores": serial_cores, "bound": workers / serial_cores,
+            "dask": dask_s, "plain": ceiling_s,
             "speed_up": serial_s / dask_s, "ceiling": serial_s / ceiling_s,
             "share": ceiling_s / dask_s, "overhead": (dask_s * workers - task_s) / len(sessions),
             "same": models["serial"] == models["dask"],
@@ -140,18 +149,22 @@ def main() -> None:
     args = parser.parse_args()
     sessions = stored_sessions(Path(args.sessions), args.count)
     print(f"{len(sessions)} sessions, {args.workers} workers, {args.rounds} rounds")
-    print(f"{'round':>5} {'serial s':>9} {'dask s':>7} {'speed-up':>8} | {'overhead/session s':>18} "
-          f"| {'plain processes s':>17} {'ceiling':>7} {'dask/ceiling':>12} | same models")
+    print(f"{'round':>5} {'serial s':>9} {'cores':>5} {'bound':>5} {'dask s':>7} {'speed-up':>8} | "
+          f"{'overhead/session s':>18} | {'plain processes s':>17} {'ceiling':>7} "
+          f"{'dask/ceiling':>12} | same models")
     rounds = []
     for k in range(args.rounds):
         r = one_round(sessions, args.workers)
         rounds.append(r)
-        print(f"{k + 1:>5} {r['serial']:>9.1f} {r['dask']:>7.1f} {r['speed_up']:>8.2f} | "
+        print(f"{k + 1:>5} {r['serial']:>9.1f} {r['cores']:>5.2f} {r['bound']:>5.2f} "
+              f"{r['dask']:>7.1f} {r['speed_up']:>8.2f} | "
               f"{r['overhead']:>18.2f} | {r['plain']:>17.1f} {r['ceiling']:>7.2f} "
               f"{r['share']:>12.2f} | {r['same']}", flush=True)
     median = {key: statistics.median(r[key] for r in rounds)
-              for key in ("serial", "dask", "speed_up", "overhead", "plain", "ceiling", "share")}
-    print(f"{'median':>6}{median['serial']:>8.1f} {median['dask']:>7.1f} {median['speed_up']:>8.2f} | "
+              for key in ("serial", "cores", "bound", "dask", "speed_up", "overhead", "plain",
+                          "ceiling", "share")}
+    print(f"{'median':>6}{median['serial']:>8.1f} {median['cores']:>5.2f} {median['bound']:>5.2f} "
+          f"{median['dask']:>7.1f} {median['speed_up']:>8.2f} | "
           f"{median['overhead']:>18.2f} | {median['plain']:>17.1f} {median['ceiling']:>7.2f} "
           f"{median['share']:>12.2f} | {all(r['same'] for r in rounds)}")
     print(f"empty task round trip: {1000 * empty_task_round_trip(args.workers):.2f} ms")
