@@ -394,8 +394,8 @@ class _Segmenter:
 
     def kill(self, seed, grown=None):
         """A seed that found nothing: neither it nor its nearest neighbours are tried again, nor
-        the points of the support it ``grown`` (if any) that its type choice then refused: seeds
-        among them grow the same support again (on a RealSense box crop 17 of 24 refused
+        the points of ``grown``, the support it grew that its type choice then refused (seeds
+        among them grow the same support again: on a RealSense box crop 17 of 24 refused
         supports lay within earlier ones)."""
         _, near = self.g.tree.query(self.g.points[seed], k=min(16, len(self.free)))
         self.dead_seed[near] = True
