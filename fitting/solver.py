@@ -171,6 +171,8 @@ class Problem:
     def all_constraint_terms(self, delta: np.ndarray):
         """Every constraint row's residual and tangent Jacobian, scaled to order one, and which
         rows are kept as independent (``row_mask``)."""
+        if not self.constraints:
+            return np.zeros(0), np.zeros((0, self.dof)), np.zeros(0, bool)
         thetas, charts = self.thetas_at(delta), self.chart_jacobians(delta)
         res, jac, active = [], [], []
         for k, (c, idx) in enumerate(self.constraints):
@@ -182,8 +184,6 @@ class Problem:
             res.append(r * w)
             jac.append(j * w[:, None])
             active.append(self.row_mask.get(k, np.ones(len(r), bool)))
-        if not res:
-            return np.zeros(0), np.zeros((0, self.dof)), np.zeros(0, bool)
         return np.concatenate(res), np.vstack(jac), np.concatenate(active)
 
     def _row_weights(self, units: list[str]) -> np.ndarray:
@@ -211,7 +211,8 @@ MAX_ITERATIONS = 50     # Levenberg-Marquardt iterations of one penalised minimi
 
 
 def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float]:
-    """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares."""
+    """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares
+    (without constraints, its damped normal equations directly: the same step)."""
     zero = np.zeros(problem.dof)
     f, g, blocks = problem.data_terms(zero, want_hessian=True)
     h = scipy.linalg.block_diag(*blocks) if len(blocks) > 1 else blocks[0]
@@ -230,8 +231,6 @@ def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float
 
 def _penalised(problem: Problem, delta: np.ndarray, lam: float) -> float:
     f = problem.objective(delta)
-    if not problem.constraints:
-        return f
     c = problem.constraint_terms(delta)[0]
     return f + lam * c @ c
 
