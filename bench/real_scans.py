@@ -174,8 +174,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                       segmentation=SegmentationSettings(seed=seed))
     total = time.perf_counter() - start
     kinds = [rec.model.kind(sid) for sid in rec.model.surface_ids]
-    name = path.name if seed == 0 else f"{path.name} seed {seed}"
-    row = {"cloud": path.name, "name": name, "points": len(xyz), "seconds": total,
+    row = {"cloud": path.name, "seed": seed, "points": len(xyz), "seconds": total,
            "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
            "checks": [], "baseline": [], "bowl_spheres": 0,
@@ -268,6 +267,11 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
+
+
+def _name(row: dict) -> str:
+    """The cloud's name in the tables, with its seed stream after the first."""
+    return row["cloud"] if row["seed"] == 0 else f"{row['cloud']} seed {row['seed']}"
 
 
 def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
@@ -375,7 +379,7 @@ def main() -> None:
         row = check(path, baselines=seed == 0, profiles=not args.no_profiles, seed=seed)
         rows.append(row)
         t, st = row["types"], row["stages"]
-        print(f"{row['name']:<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
+        print(f"{_name(row):<40} {row['points']:>7} {t['plane']:>3} {t['cylinder']:>3} "
               f"{t['sphere']:>3} {t['cone']:>3} | {st.get('segmentation', 0):>6.1f} "
               f"{st.get('fit', 0):>6.1f} {st.get('discovery', 0):>6.1f} {row['seconds']:>6.1f} "
               f"{row['seconds'] / row['points'] * 1e5:>6.1f} | "
@@ -389,8 +393,8 @@ def main() -> None:
     bowls = sum(r["bowl_spheres"] for r in rows)
     bowl_cylinders = sum(r["bowl_cylinders"] for r in rows)
     box_cylinders = sum(r["box_cylinders"] for r in rows)
-    misses = np.array([m for r in rows for m in r["box_angles"] if r["name"] == r["cloud"]])
-    slow = [r["name"] for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
+    misses = np.array([m for r in rows if r["seed"] == 0 for m in r["box_angles"]])
+    slow = [_name(r) for r in rows if r["seconds"] > 10.0 * max(r["points"], 1e5) / 1e5]
     fits = f"{len(rows)} fits of {len(paths)} clouds" if args.seeds > 1 else f"{len(rows)} clouds"
     print(f"\n{fits}: checks passed {sum(checks)}/{len(checks)}; spheres and cones "
           f"{curved} (besides {bowls} spheres on bowls), cylinders on bowls {bowl_cylinders}, "
@@ -404,7 +408,7 @@ def main() -> None:
         print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
-    table = deprojection([r for r in rows if r["name"] == r["cloud"]])
+    table = deprojection([r for r in rows if r["seed"] == 0])
     if table:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
               "degrees: as given; at the other crops' best scale; at the crop's own")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fitting import FitError, Model
-from fitting.initial import quick_fit
+from fitting.initial import estimate_normals, quick_fit
 from fitting.segmentation import SegmentationSettings, _Graph, _Segmenter, segment
 from fitting.noise_correlation import CELLS_ACROSS, patch_cell_mm
 from fitting.type_selection import (MAX_RADIUS_RATIO, MIN_CONE_BAND, choose, fit_types, is_crease,
@@ -273,9 +273,6 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     reach exactly the points connected to the seeds through admitted points (two separate
     faces, 60 % of the points admitted, seeds on both faces and one not admitted)."""
     from scipy.sparse.csgraph import connected_components
-
-    from fitting.initial import estimate_normals
-    from fitting.segmentation import _Graph
 
     rng = np.random.default_rng(2)
     points = np.vstack([sample_plane(rng, [0, 0, 1], 0.0, 3000, centre=[0, 0, 0], size=(40, 40))[0],
