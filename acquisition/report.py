@@ -18,6 +18,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.colors import to_rgba  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from fitting.primitives import from_fields  # noqa: E402
 
@@ -29,8 +32,8 @@ _MAX_POINTS = 40_000
 
 
 def _png(fig) -> str:
-    """The figure as an inline PNG. Figures are laid out as they are made (``layout=
-    "constrained"``): a "tight" bounding box would draw each one once more to find it."""
+    """The figure as an inline PNG. Figures are laid out by hand (fixed margins): matplotlib's
+    constrained layout measures every tick label first, which took half of a report's time."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
@@ -41,37 +44,43 @@ def _sample(n: int) -> np.ndarray:
     return np.linspace(0, n - 1, min(n, _MAX_POINTS)).astype(int)
 
 
-def _surfaces_figure(points, labels, ids):
-    pick = _sample(len(points))
-    p, lab = points[pick], labels[pick]
-    fig = plt.figure(figsize=(11, 5), layout="constrained")
-    cmap = plt.get_cmap("tab20")
+def _two_views(fig, points, **scatter):
+    """The points from two sides (3D axes, mm): one scatter per side, so that its points are
+    drawn far to near, and without depth shading, so that a colour is the colour of its value
+    or surface. Returns the last scatter (for a colour bar)."""
     for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        ax.scatter(*p[lab < 0].T, s=0.3, c="lightgrey")
-        for i, sid in enumerate(ids):
-            sel = lab == i
-            ax.scatter(*p[sel].T, s=0.5, color=cmap(i % 20), label=sid if k == 0 else None)
+        sc = ax.scatter(*points.T, s=0.5, depthshade=False, **scatter)
         ax.view_init(elev, azim)
-        ax.set_box_aspect(np.ptp(p, axis=0) + 1e-9)
+        ax.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
         ax.set_xlabel("x mm")
         ax.set_ylabel("y mm")
         ax.set_zlabel("z mm")
-    fig.legend(loc="outside right center", markerscale=12, fontsize=8)
+        ax.zaxis.set_major_locator(MaxNLocator(4))
+    fig.subplots_adjust(left=0.0, right=0.86, bottom=0.02, top=0.92, wspace=0.05)
+    return sc
+
+
+def _surfaces_figure(points, labels, ids):
+    pick = _sample(len(points))
+    cmap = plt.get_cmap("tab20")
+    colours = np.asarray([cmap(i % 20) for i in range(len(ids))] + [to_rgba("lightgrey")])
+    fig = plt.figure(figsize=(11, 5))
+    _two_views(fig, points[pick], c=colours[labels[pick]])        # label -1: the last, grey
+    handles = [Line2D([], [], ls="", marker="o", color=colours[i], label=sid)
+               for i, sid in enumerate(ids)]
+    fig.legend(handles=handles, loc="center right", fontsize=8)
     fig.suptitle("surfaces found (grey: unassigned)")
     return _png(fig)
 
 
 def _deviation_figure(points, deviation):
     pick = _sample(len(points))
-    fig = plt.figure(figsize=(11, 5), layout="constrained")
+    fig = plt.figure(figsize=(11, 5))
     lim = max(float(np.percentile(np.abs(deviation), 99)), 1e-6)
-    for k, (elev, azim) in enumerate([(30, -60), (30, 120)]):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        sc = ax.scatter(*points[pick].T, s=0.5, c=deviation[pick], cmap="coolwarm", vmin=-lim, vmax=lim)
-        ax.view_init(elev, azim)
-        ax.set_box_aspect(np.ptp(points, axis=0) + 1e-9)
-    fig.colorbar(sc, ax=fig.axes, shrink=0.7, label="signed distance to its surface, mm")
+    sc = _two_views(fig, points[pick], c=deviation[pick], cmap="coolwarm", vmin=-lim, vmax=lim)
+    fig.colorbar(sc, cax=fig.add_axes((0.92, 0.15, 0.012, 0.7)),
+                 label="signed distance to its surface, mm")
     fig.suptitle("deviation of the points from the fitted model")
     return _png(fig)
 
@@ -79,15 +88,17 @@ def _deviation_figure(points, deviation):
 def _histograms(deviation, labels, ids):
     cols = min(4, max(len(ids), 1))
     rows = int(np.ceil(len(ids) / cols)) or 1
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), squeeze=False)
+    height = 2.3 * rows                           # inches; margins for the labels, in inches
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.5 / height, top=1 - 0.3 / height,
+                        wspace=0.25, hspace=0.55)
     for ax in axes.ravel():
         ax.set_visible(False)
     for i, sid in enumerate(ids):
         ax = axes.ravel()[i]
         ax.set_visible(True)
         r = deviation[labels == i]
-        ax.hist(r, bins=60, color="steelblue")
+        ax.stairs(*np.histogram(r, bins=60), fill=True, color="steelblue")
         ax.set_title(f"{sid}: rms {np.sqrt(np.mean(r ** 2)):.3f} mm", fontsize=9)
         ax.set_xlabel("mm", fontsize=8)
     return _png(fig)
@@ -96,7 +107,8 @@ def _histograms(deviation, labels, ids):
 def _coverage_figure(view_index, labels, ids, angles):
     views = sorted(set(int(v) for v in view_index))
     counts = np.array([[np.sum((view_index == v) & (labels == i)) for v in views] for i in range(len(ids))])
-    fig, ax = plt.subplots(figsize=(11, 3.5), layout="constrained")
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    fig.subplots_adjust(left=0.08, right=0.99, bottom=0.15, top=0.91)
     bottom = np.zeros(len(views))
     cmap = plt.get_cmap("tab20")
     for i, sid in enumerate(ids):
