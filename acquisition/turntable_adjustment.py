@@ -13,6 +13,7 @@ Millimetres and degrees; camera frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -35,6 +36,12 @@ class ViewCloud:
     points: np.ndarray
     normals: np.ndarray
     queries: np.ndarray
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        """KD-tree of the points in their own frame: built once for every iteration and every
+        adjustment of this view (the other views' queries are brought into its frame)."""
+        return cKDTree(self.points)
 
 
 def view_cloud(points: np.ndarray, above: tuple[np.ndarray, float] | None = None,
@@ -108,13 +115,7 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         state = (axis, point, scale, offsets, basis)
         poses = _poses(state, np.zeros(n_params), angles, per_view)
         moved = [transform(p, c.points) for p, c in zip(poses, clouds)]
-        trees = {i: cKDTree(moved[i]) for i in {i for i, _ in pairs}}
-        matches = []
-        for i, j in pairs:
-            q = clouds[j].queries
-            dist, idx = trees[i].query(moved[j][q], distance_upper_bound=distance_mm)
-            ok = np.isfinite(dist)
-            matches.append((i, j, q[ok], idx[ok]))
+        matches = _matches(clouds, poses, pairs, distance_mm)
 
         terms = [(moved[i][ii], moved[j][jj], clouds[i].normals[ii] @ poses[i][:3, :3].T)
                  for i, j, jj, ii in matches]
@@ -161,6 +162,30 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         axis_std_deg=axis_std, point_std_mm=point_std,
         scale_std=scale_std if not per_view else 0.0,
         rms_mm=float(np.sqrt(np.mean(r0 ** 2))), residuals=len(r0), systematic=systematic)
+
+
+def _matches(clouds: list[ViewCloud], poses: list[np.ndarray], pairs: list[tuple[int, int]],
+             distance_mm: float) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """(i, j, query indices into view j, their nearest points in view i) of each pair, matched
+    within ``distance_mm`` with the views at ``poses``: view j's queries brought into view i's
+    own frame, all of a view's pairs in one query of its tree."""
+    by_view: dict[int, list[int]] = {}
+    for k, (i, _) in enumerate(pairs):
+        by_view.setdefault(i, []).append(k)
+    matches = [None] * len(pairs)
+    for i, ks in by_view.items():
+        to_i = np.linalg.inv(poses[i])
+        queries = [transform(to_i @ poses[pairs[k][1]], clouds[pairs[k][1]].points[clouds[pairs[k][1]].queries])
+                   for k in ks]
+        dist, idx = clouds[i].tree.query(np.vstack(queries), distance_upper_bound=distance_mm)
+        start = 0
+        for k, q in zip(ks, queries):
+            j = pairs[k][1]
+            d, n = dist[start:start + len(q)], idx[start:start + len(q)]
+            ok = np.isfinite(d)
+            matches[k] = (i, j, clouds[j].queries[ok], n[ok])
+            start += len(q)
+    return matches
 
 
 def shared_stds(cov: np.ndarray) -> tuple[float, float, float]:
