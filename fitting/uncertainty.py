@@ -30,11 +30,22 @@ def information_blocks(problem: Problem) -> list[np.ndarray]:
 
 def projection(problem: Problem, blocks: list[np.ndarray]) -> np.ndarray:
     """``P = Z (Zᵀ JᵀJ Z)⁺ Zᵀ`` (dof, dof) at the chart point of ``problem``, ``blocks`` its
-    :func:`information_blocks`."""
+    :func:`information_blocks`.
+
+    The inverse is taken of the information scaled to a unit diagonal (Jacobi): a parameter's
+    information can span sixteen decades from another's (a cone of half-angle 0.3° has its apex
+    2 m from its points), where an unscaled pseudo-inverse drops the least informed direction as
+    if it were none, and with it the half-angle's variance (a standard deviation 300 times too
+    small). Directions the data leave undetermined stay so."""
     info = scipy.linalg.block_diag(*blocks)
     _, cj = problem.constraint_terms(np.zeros(problem.dof))
     z = scipy.linalg.null_space(cj) if len(cj) else np.eye(problem.dof)
-    return z @ np.linalg.pinv(z.T @ info @ z, hermitian=True) @ z.T
+    reduced = z.T @ info @ z
+    diag = np.diag(reduced)
+    scale = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 0.0)
+    inverse = scale[:, None] * np.linalg.pinv(scale[:, None] * reduced * scale[None, :],
+                                              hermitian=True) * scale[None, :]
+    return z @ inverse @ z.T
 
 
 def tangent_covariance(problem: Problem, sigma2: float) -> np.ndarray:

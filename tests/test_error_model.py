@@ -169,7 +169,9 @@ def test_total_std_is_statistical_and_systematic_together():
     for s in out["surfaces"]:
         total, stat, sys = (np.asarray(s[k]["location_mm"]) for k in ("std", "std_statistical",
                                                                        "std_systematic"))
-        assert total >= max(stat, sys) and total ** 2 <= stat ** 2 + sys ** 2 + 1e-12
+        # (to rounding: the parts are summed as covariances, each std taken apart)
+        assert total >= max(stat, sys) * (1 - 1e-12)
+        assert total ** 2 <= stat ** 2 + sys ** 2 + 1e-12
     assert out["error_model"]["statistical_only"] is False
     assert out["error_model"]["systematic"]["surface_mm"] == 0.05
 
@@ -223,3 +225,28 @@ def test_a_merged_point_carries_its_share_of_the_views_sensor_error():
         model.add_surface("top", "plane", points, views=views, view_weights=weights)
         stds.append(model.quantity_std(lambda s: s["top"].d, part="systematic"))
     assert stds[1] == pytest.approx(0.5 * stds[0], rel=1e-9)
+
+
+def test_a_near_cylindrical_cones_half_angle_std_is_its_spread():
+    """A cone of half-angle 0.3° has its apex 2 m from its points: its information spans
+    sixteen decades, and the half-angle's predicted standard deviation must still be the spread
+    of fitted half-angles over noise draws (it came out 300 times too small). The fits run to
+    convergence (Levenberg-Marquardt crawls along such a cone's valley from its start: some
+    draws need 230 iterations)."""
+    from hardware_sim.surface_samples import sample_cone
+
+    rng = np.random.default_rng(7)
+    alpha = np.radians(0.3)
+
+    def fit():
+        points = sample_cone(rng, [0, 0, -1900], [0, 0, 1], alpha, 1000, heights=(1900, 1920),
+                             arc=(0, 1.5 * np.pi), sigma=0.05)[0]
+        model = Model(fit_iterations=400)
+        model.add_surface("cone", "cone", points)
+        return model
+
+    predicted = fit().quantity_std(lambda s: s["cone"].half_angle, part="statistical")
+    drawn = [fit().surface("cone").half_angle for _ in range(DRAWS)]
+    assert abs(np.std(drawn, ddof=1) / predicted - 1) < STD_BAR
+    assert abs(np.mean(drawn) - alpha) < 4 * predicted / np.sqrt(DRAWS)
+
