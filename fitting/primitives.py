@@ -357,7 +357,12 @@ FIELDS: dict[str, list[tuple[str, slice | int]]] = {
 
 
 def to_fields(kind: str, vector: np.ndarray) -> dict:
-    """A parameter vector (or its standard deviations) as model.json's named fields."""
+    """A parameter vector (or its standard deviations) as model.json's named fields. A cone of
+    negative half-angle (a fit may end there: the same points, normals and signed distances)
+    is given as the cone about the reversed axis, with a positive one."""
+    if kind == "cone" and vector[6] < 0:
+        vector = np.array(vector, dtype=float)
+        vector[3:7] *= -1.0
     out = {}
     for name, index in FIELDS[kind]:
         value = vector[index]

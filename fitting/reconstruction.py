@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .constraints import Constraint
-from .discovery import Decision, DiscoverySettings, discover
+from .discovery import Decision, DiscoverySettings, _z, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
@@ -50,14 +50,41 @@ class Reconstruction:
         return out
 
 
-def _settled_type(kind: str, points: np.ndarray, normals: np.ndarray | None) -> str:
-    """A segmented cone decided again on all its points (mm) against the cylinder it tends to at
-    half-angle 0: segmentation decides on a subsample of the cloud, and a cup's side that was a
-    cone there (0.83 against a cylinder's 0.94 mm RMS on 405 points) is a cylinder of 0.926
-    against a cone of 0.930 on its 1153. Other types stay segmentation's: a sphere has no curved
-    limit (re-deciding a bowl's sphere against a cone turned a bowl into one), and the choice
-    between a plane and a curved type weighs the points' normals."""
-    return select_type(points, normals, candidates=("cylinder", "cone")) if kind == "cone" else kind
+def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | None,
+               views: np.ndarray | None, view_weights: np.ndarray | None, probe: Model,
+               confidence: float) -> str:
+    """The type the data give a surface through ``points`` (mm): segmentation's (``segmented``)
+    or, for a labelled surface, :func:`select_type`'s; then a cone is tested against the
+    cylinder it tends to at half-angle 0:
+
+    - a segmented cone is decided again on all its points: segmentation decides on a subsample
+      of the cloud, and a cup's side that was a cone there (0.83 against a cylinder's 0.94 mm
+      RMS on 405 points) is a cylinder of 0.926 against a cone of 0.930 on its 1153;
+    - every cone's half-angle is tested against its total standard deviation (statistical and
+      systematic: ``probe`` is a model without surfaces, with the reconstruction's error model;
+      ``views`` and ``view_weights`` as for :meth:`fitting.Model.add_surface`). Within the
+      two-sided normal quantile of ``confidence`` of 0 the data do not reject the cylinder,
+      and a cylinder it is, as a relation is enforced when the data do not reject it (a bolt
+      hole of the simulated flange, 129 points: 0.83° ± 1.68°).
+
+    Other types stay as chosen: a sphere has no curved limit (re-deciding a bowl's sphere
+    against a cone turned a bowl into one), and the choice between a plane and a curved type
+    weighs the points' normals."""
+    if segmented is None:
+        kind = select_type(points, normals)
+    elif segmented == "cone":
+        kind = select_type(points, normals, candidates=("cylinder", "cone"))
+    else:
+        kind = segmented
+    if kind != "cone":
+        return kind
+    try:
+        probe.add_surface("cone", "cone", points, normals, views, view_weights)
+    except FitError:
+        return "cylinder"
+    half_angle = probe.surface("cone").half_angle
+    std = probe.quantity_std(lambda surfaces: surfaces["cone"].half_angle)
+    return "cone" if abs(half_angle) > _z(confidence) * std else "cylinder"
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
@@ -118,10 +145,12 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         nrm = None if normals is None else normals[mask]
         if progress:
             progress(f"fitting {sid}")
-        kind = surface_types.get(sid) or (_settled_type(known[sid], pts, nrm) if sid in known
-                                          else select_type(pts, nrm))
-        model.add_surface(sid, kind, pts, nrm, None if views is None else views[mask],
-                          None if view_weights is None else view_weights[mask])
+        seen = None if views is None else views[mask]
+        weights = None if view_weights is None else view_weights[mask]
+        kind = surface_types.get(sid) or _data_type(
+            known.get(sid), pts, nrm, seen, weights, Model(solver=solver, systematic=systematic),
+            (discovery or DiscoverySettings()).confidence)
+        model.add_surface(sid, kind, pts, nrm, seen, weights)
     if constraints:
         _enforce_given(model, constraints, progress)
     else:

@@ -250,3 +250,24 @@ def test_a_near_cylindrical_cones_half_angle_std_is_its_spread():
     assert abs(np.std(drawn, ddof=1) / predicted - 1) < STD_BAR
     assert abs(np.mean(drawn) - alpha) < 4 * predicted / np.sqrt(DRAWS)
 
+
+@pytest.mark.parametrize("half_angle_deg,surface_deg,kind", [
+    (0.6, 0.0, "cone"),           # a taper the points resolve, with no sensor error
+    (0.6, 1.0, "cylinder"),       # the same within what the sensor's distortion can taper
+    (45.0, 1.0, "cone")])         # a countersink stands whatever the sensor
+def test_a_cone_is_a_cylinder_where_its_half_angle_is_within_its_total_std_of_zero(
+        half_angle_deg, surface_deg, kind):
+    """The type is decided as a relation is: the cylinder (the cone at half-angle 0) unless the
+    data, with the error model's statistical and systematic parts, reject it."""
+    from fitting.reconstruction import reconstruct
+    from hardware_sim.surface_samples import sample_cone
+
+    alpha = np.radians(half_angle_deg)
+    apex = 10.0 / np.tan(alpha)     # 10 mm radius at the top, 20 mm deep or down to 4 mm radius
+    points, _, normals = sample_cone(np.random.default_rng(3), [0, 0, -apex], [0, 0, 1], alpha,
+                                     3000, heights=(max(apex - 20, 0.4 * apex), apex),
+                                     arc=(0, 1.5 * np.pi), sigma=0.02)
+    systematic = Systematic(surface_mm=0.05, surface_deg=surface_deg) if surface_deg else None
+    result = reconstruct(points, normals, labels=np.zeros(len(points), int),
+                         discover_relations=False, systematic=systematic)
+    assert result.model.kind("S0") == kind

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fitting import PRIMITIVES, Cone, Cylinder, Plane, Sphere
+from fitting.primitives import from_fields, to_fields
 from fitting.unit_vectors import retract, retract_jacobian, tangent_basis
 
 RNG = np.random.default_rng(0)
@@ -88,6 +89,21 @@ def test_shifted_describes_the_same_surface():
         moved = kind.shifted(theta, origin)
         np.testing.assert_allclose(kind.distance(moved, points - origin),
                                    kind.distance(theta, points), atol=1e-12)
+
+
+def test_a_cone_of_negative_half_angle_is_written_about_the_reversed_axis():
+    """A fit may end at a negative half-angle: model.json gives the same cone (points,
+    normals, signed distances) with the axis reversed and the half-angle positive."""
+    theta = np.r_[1.0, 2.0, 3.0, 0.0, 0.6, 0.8, -0.3]
+    fields = to_fields("cone", theta)
+    assert fields["half_angle_deg"] == pytest.approx(np.degrees(0.3))
+    assert fields["axis_direction"] == pytest.approx([0.0, -0.6, -0.8])
+    cone = from_fields({"type": "cone", **fields})
+    points = RNG.normal(scale=10, size=(50, 3))
+    np.testing.assert_allclose(cone.distances(points), Cone.distance(theta, points), atol=1e-12)
+    np.testing.assert_allclose(Cone.normals(cone.to_vector(), points), Cone.normals(theta, points),
+                               atol=1e-12)
+    assert to_fields("cone", np.abs(theta))["half_angle_deg"] > 0     # a std vector as it is
 
 
 @pytest.mark.parametrize("kind", ["plane", "sphere", "cylinder", "cone"])
