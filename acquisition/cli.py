@@ -29,10 +29,12 @@ def _parser() -> argparse.ArgumentParser:
     fit = sub.add_parser("fit", help="fit surfaces with geometric relations to a labelled cloud")
     fit.add_argument("cloud", help="point cloud: PLY, PCD, XYZ, XYZN (with normals), PTS, E57, "
                      "LAS or LAZ")
-    fit.add_argument("--labels", metavar="FILE.npy|none",
-                     help=".npy with one integer label per point of the file (-1: unassigned), "
-                          "or 'none' to segment the cloud; default: the file's own 'label' field "
-                          "(PLY, PCD) when it has one, else the cloud is segmented")
+    fit.add_argument("--labels", metavar="FILE.npy|none|file",
+                     help=".npy with one integer label per point of the file (-1: unassigned); "
+                          "'none' to segment the cloud; 'file' for the file's own 'label' field "
+                          "(PLY, PCD), one surface per label; default: that field when it has "
+                          "one whose labels each lie on one surface (not labels per object), "
+                          "else the cloud is segmented")
     fit.add_argument("--constraints", help="constraint TOML (surface types and relations)")
     fit.add_argument("--no-discover", action="store_true",
                      help="do not add relations found in the data (only the given ones)")

@@ -21,8 +21,8 @@ from fitting.constraints import ANGLE_VALUED
 
 from .data_files import read_toml
 
-__all__ = ["Cloud", "read_cloud", "read_labels", "read_constraint_file", "ConstraintFile",
-           "write_cloud_ply", "write_labels", "ply_columns", "CLOUD_FORMATS"]
+__all__ = ["Cloud", "SURFACE_LABELS", "read_cloud", "read_labels", "read_constraint_file",
+           "ConstraintFile", "write_cloud_ply", "write_labels", "ply_columns", "CLOUD_FORMATS"]
 
 UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm",
@@ -34,17 +34,22 @@ MIN_SPACING_MM = 0.005     # ... nor one whose points are closer than 5 µm (med
 LOCAL_POINTS = 1000        # ... among this many points around one of them
 
 
+SURFACE_LABELS = "labels surfaces"     # a PLY comment: each label is one surface (scan2model's)
+
+
 @dataclass
 class Cloud:
     """Points (n, 3, mm), optional normals (n, 3) and optional per-point labels (n,);
     ``kept`` (m,) marks which of the file's m points these are (the others had NaN
-    coordinates); ``units``: the file's unit and where it came from."""
+    coordinates); ``units``: the file's unit and where it came from; ``surface_labels``: the
+    file says its labels are surfaces (a PLY :func:`write_cloud_ply` wrote with labels)."""
 
     points: np.ndarray
     normals: np.ndarray | None = None
     labels: np.ndarray | None = None
     kept: np.ndarray | None = None
     units: str = "mm (assumed)"
+    surface_labels: bool = False
 
 
 def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
@@ -61,13 +66,14 @@ def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
     if units is not None and units not in UNIT_SCALE:
         raise FitError(f"unknown units {units!r}; use one of {', '.join(UNIT_SCALE)}")
     suffix = path.suffix.lower()
+    surfaces = False
     try:
         if suffix == ".e57":
             points, normals, labels, declared = _read_e57(path), None, None, "m"
         elif suffix in (".las", ".laz"):
             points, normals, labels, declared = _read_las(path), None, None, "m"
         elif suffix == ".ply":
-            points, normals, labels, declared = _read_ply(path)
+            points, normals, labels, declared, surfaces = _read_ply(path)
         else:
             points, normals, labels = _read_open3d(path)
             declared = None
@@ -87,7 +93,7 @@ def read_cloud(path: str | Path, units: str | None = None) -> Cloud:
     if units is None and declared is None:
         _check_millimetres(path, points)
     source = "given" if units else ("from the file" if declared else "assumed")
-    return Cloud(points, normals, labels, keep, f"{unit} ({source})")
+    return Cloud(points, normals, labels, keep, f"{unit} ({source})", surfaces)
 
 
 def _read_open3d(path: Path):
@@ -132,10 +138,11 @@ def _read_las(path: Path) -> np.ndarray:
 
 
 def _read_ply(path: Path):
-    """A PLY's vertices: positions, normals and ``label`` where it has them, and the unit its
+    """A PLY's vertices: positions, normals and ``label`` where it has them, the unit its
     header's comments declare (``comment units mm``, ``comment unit: m``, ``obj_info units =
-    meters``), or None. plyfile reads it in a few milliseconds of start-up (open3d's import
-    alone takes most of a second)."""
+    meters``) or None, and whether they say the labels are surfaces (:data:`SURFACE_LABELS`).
+    plyfile reads it in a few milliseconds of start-up (open3d's import alone takes most of a
+    second)."""
     from plyfile import PlyData
 
     ply = PlyData.read(str(path))
@@ -149,11 +156,12 @@ def _read_ply(path: Path):
     normals = ply_columns(vertex, ("nx", "ny", "nz")) if {"nx", "ny", "nz"} <= set(names) else None
     labels = np.asarray(vertex["label"]).astype(int) if "label" in names else None
     declared = None
-    for line in [*ply.comments, *ply.obj_info, *(c for e in ply.elements for c in e.comments)]:
+    comments = [*ply.comments, *ply.obj_info, *(c for e in ply.elements for c in e.comments)]
+    for line in comments:
         match = re.match(r"\s*units?\s*[:=]?\s*([A-Za-z]+)", line, re.I)
         if match and match.group(1).lower() in UNIT_WORDS:
             declared = UNIT_WORDS[match.group(1).lower()]
-    return points, normals, labels, declared
+    return points, normals, labels, declared, labels is not None and SURFACE_LABELS in comments
 
 
 def ply_columns(vertex: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
@@ -202,8 +210,9 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
                     labels: np.ndarray | None = None, views: np.ndarray | None = None,
                     view_counts: np.ndarray | None = None) -> None:
     """Binary little-endian PLY, written atomically, its unit declared (``comment units mm``):
-    positions (mm, float32), and where given normals, ``label`` (−1 unassigned), ``view`` and
-    ``views_seen`` (how many views a merged point averages) per point (int32)."""
+    positions (mm, float32), and where given normals, ``label`` (−1 unassigned; the header
+    then says they are surfaces, :data:`SURFACE_LABELS`), ``view`` and ``views_seen`` (how many
+    views a merged point averages) per point (int32)."""
     import io
 
     from plyfile import PlyData, PlyElement
@@ -221,7 +230,7 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, normals: np.ndarray | 
         vertex[name] = values
     out = io.BytesIO()
     PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<",
-            comments=["units mm"]).write(out)
+            comments=["units mm"] + ([SURFACE_LABELS] if labels is not None else [])).write(out)
     atomic_write(Path(path), out.getvalue())
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fitting import Systematic
+from fitting import FitError, Systematic
 from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
@@ -29,8 +29,11 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     """The ``fit`` command: read, (segment,) fit, discover, write model.json; returns its dict.
 
     ``labels``: a .npy with one integer per point of the file (−1: unassigned); "none": segment
-    the cloud even if the file has a ``label`` field; None: the file's ``label`` field (PLY,
-    PCD) when any point carries one (≥ 0), else segment. ``units``: the file's unit, over what
+    the cloud even if the file has a ``label`` field; "file": the file's ``label`` field (PLY,
+    PCD), one surface per label; None: that field when any point carries one (≥ 0) and the
+    file says its labels are surfaces (scan2model wrote it) or each label's points lie on one
+    surface (:func:`fitting.segmentation.stray_labels`: not a data set's labels per object),
+    else segment. ``units``: the file's unit, over what
     the file says (:func:`acquisition.cloud_io.read_cloud`). ``progress``: "bar", "lines" or
     "quiet" (:class:`acquisition.progress.StageProgress`; None: by whether stderr is a
     terminal). ``labels_out``: where to write the label of every point
@@ -83,14 +86,33 @@ def _labels(labels: str | None, data, stages: StageProgress):
     """The per-point labels (of the points kept) from ``labels`` (see :func:`run_fit`)."""
     if labels == "none":
         return None
+    has_field = data.labels is not None and (data.labels >= 0).any()
+    if labels == "file":
+        if not has_field:
+            raise FitError("--labels file: the cloud file has no 'label' field with a label ≥ 0")
+        return data.labels
     if labels is not None:
         return read_labels(labels, len(data.kept))[data.kept]
-    if data.labels is not None and (data.labels >= 0).any():
-        count = len(np.unique(data.labels[data.labels >= 0]))
-        stages.note(f"using the file's own 'label' field: {count} surfaces "
-                    "(--labels none segments the cloud instead)")
-        return data.labels
-    return None
+    if not has_field:
+        return None
+    count = len(np.unique(data.labels[data.labels >= 0]))
+    if data.surface_labels:                # scan2model wrote them: one surface each
+        stray = []
+    else:                                  # labels of unknown meaning: the points tell
+        from fitting.segmentation import stray_labels
+
+        sigma, stray = stray_labels(data.points, data.labels)
+    if stray:
+        label, points, spread = max(stray, key=lambda s: s[1])
+        stages.note(f"the file's 'label' field is not one surface per label: {len(stray)} of its "
+                    f"{count} labels hold points no one surface explains (label {label}: 90 % of "
+                    f"its {points} points within {spread:.3g} mm of their best surface, against "
+                    f"a noise of {sigma:.2g} mm; labels per object?); segmenting the cloud "
+                    "(--labels file fits one surface per label)")
+        return None
+    stages.note(f"using the file's own 'label' field: {count} surfaces "
+                "(--labels none segments the cloud instead)")
+    return data.labels
 
 
 def write_model(result: Reconstruction, out: str | Path, read_seconds: float, cloud: dict) -> dict:

@@ -46,7 +46,7 @@ from .primitives import PRIMITIVES
 from .type_selection import (PLANE_GAIN, PREFERENCE, choose, fit_types, is_crease,
                              one_explains_both, simplest_close)
 
-__all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment"]
+__all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segment", "stray_labels"]
 
 _KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
@@ -640,6 +640,48 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     carried = {origin[k]: f"S{i}" for i, k in enumerate(order) if origin[k] is not None}
     return Segmentation(labels, patches, adjacency, float(seg.sigma), time.perf_counter() - start,
                         notes, carried)
+
+
+def stray_labels(points: np.ndarray, labels: np.ndarray,
+                 settings: SegmentationSettings | None = None
+                 ) -> tuple[float, list[tuple[int, int, float]]]:
+    """Which labels of a labelled cloud are not one surface each: what a data set's labels per
+    object (a tabletop scene's boxes and cans, each its faces together) are, and surface labels
+    are not. ``points`` (n, 3, mm), ``labels`` (n,), −1 unassigned.
+
+    Returns σ (mm), the noise :func:`segment` estimates (on a subsample of ``working_points``),
+    and (label, points, spread mm) for each label of at least ``min_points`` points of which
+    no surface type holds 90 % within ``distance_sigmas`` × ``max_spread_sigmas`` σ (9σ: the
+    band a surface spreading as much as segmentation allows would still fill): the spread is
+    the 90th percentile of the distances to the closest type's surface (a quick fit on at most
+    2000 of the label's points)."""
+    settings = settings or SegmentationSettings()
+    rng = np.random.default_rng(settings.seed)
+    sample = points if len(points) <= settings.working_points else \
+        points[rng.choice(len(points), settings.working_points, replace=False)]
+    sigma = max(_estimate_noise(sample, cKDTree(sample))[0], 1e-6)
+    limit = settings.distance_sigmas * settings.max_spread_sigmas * sigma
+    stray = []
+    order = np.argsort(labels, kind="stable")            # each label's points, in one sort
+    values, starts, counts = np.unique(labels[order], return_index=True, return_counts=True)
+    for label, start, count in zip(values, starts, counts):
+        if label < 0 or count < settings.min_points:
+            continue
+        fit_on = points[order[start + np.linspace(0, count - 1, min(2000, count)).astype(int)]]
+        spread, normals = np.inf, None
+        for kind in _KINDS:                     # a plane first: the usual case, and the cheapest
+            if kind != "plane" and normals is None:
+                normals = estimate_normals(fit_on)
+            with np.errstate(all="ignore"):
+                theta = quick_fit(kind, fit_on, normals)
+            if np.all(np.isfinite(theta)):
+                r = np.abs(PRIMITIVES[kind].distance(theta, fit_on))
+                spread = min(spread, float(np.percentile(r, 90)))
+            if spread <= limit:
+                break
+        if spread > limit:
+            stray.append((int(label), int(count), spread))
+    return sigma, stray
 
 
 def _merge_patches(found, work_labels, graph, seg):

@@ -175,3 +175,44 @@ def test_fit_imports_no_camera_library_and_no_plotting(tmp_path):
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "[]"
     assert "depthai" not in run.stderr and "USB" not in run.stderr
+
+
+def test_a_data_sets_labels_per_object_are_not_taken_for_surfaces(tmp_path, capsys):
+    """A tabletop data set's PCD carries a 'label' per object (the table 1, a box's faces all
+    20): ``fit`` tells them from surface labels by the points (a box's 90 % band is 12-16 mm
+    wide against a noise of 1 mm), says so and segments; --labels file takes them as given."""
+    from pathlib import Path
+
+    from fitting.segmentation import stray_labels
+
+    scene = Path(__file__).parent / "data" / "real" / "learn0.pcd"
+    cloud = read_cloud(scene, "m")
+    sigma, stray = stray_labels(cloud.points, cloud.labels)
+    assert sorted(label for label, _, _ in stray) == [20, 30]          # the two boxes, not the table
+    assert all(spread > 9 * sigma for _, _, spread in stray)
+    demo = read_cloud(CLOUD)
+    assert stray_labels(demo.points, demo.labels)[1] == []             # the demo's surface labels
+    models = {}
+    for given in ([], ["--labels", "file"]):
+        out = tmp_path / f"model{len(given)}.json"
+        assert main(["fit", str(scene), "--units", "m", "--no-discover", "--out", str(out),
+                     *given]) == 0
+        models[len(given)] = json.loads(out.read_text())
+        err = capsys.readouterr().err
+        assert ("is not one surface per label" in err) == (not given)
+    assert len(models[0]["surfaces"]) > len(np.unique(cloud.labels))   # segmented: faces
+    assert {s["id"] for s in models[2]["surfaces"]} == {f"S{k}" for k in np.unique(cloud.labels)}
+
+
+def test_labels_scan2model_wrote_are_surfaces_without_a_check(tmp_path):
+    """A PLY written with labels (a scan's merged.ply, ``--labels-out``) says they are surfaces
+    in its header; a PLY from elsewhere does not, and its labels are checked."""
+    from acquisition.cloud_io import write_cloud_ply
+
+    demo = read_cloud(CLOUD)
+    assert not demo.surface_labels
+    write_cloud_ply(tmp_path / "ours.ply", demo.points, demo.normals, demo.labels)
+    ours = read_cloud(tmp_path / "ours.ply")
+    assert ours.surface_labels and np.array_equal(ours.labels, demo.labels)
+    write_cloud_ply(tmp_path / "bare.ply", demo.points, demo.normals)
+    assert not read_cloud(tmp_path / "bare.ply").surface_labels
