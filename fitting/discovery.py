@@ -109,6 +109,11 @@ class DiscoverySettings:
     round_value_odds: float = 20.0
     min_points: int = 300
 
+    @property
+    def z(self) -> float:
+        """Two-sided normal quantile of ``confidence`` (3.29 at 0.999)."""
+        return float(np.sqrt(_chi2_quantile(self.confidence, 1)))
+
 
 @dataclass
 class Decision:
@@ -484,7 +489,7 @@ def _verdict(constraint: Constraint, test: "_Test", s: "_Settings",
     if not tolerances:
         return True, "still consistent with the data"
     step_mm = s.radius_step_mm if constraint.type in ("radius", "equal_radius") else s.distance_step_mm
-    z = _z(s.confidence)
+    z = s.z
     for (deviation, sigma, tolerance, step, unit), angles in zip(_by_unit(test, s, step_mm),
                                                                 (True, False)):
         if z * sigma <= tolerance:          # the data resolve the tolerance: it decides
@@ -542,7 +547,7 @@ def _round_value_log_odds(deviation: float, sigma: float, step: float, rows: int
 def _unresolved(test: "_Test", s: "_Settings") -> list[str]:
     """Why an accepted relation is unresolved, per unit where its data cannot rule out a
     designed near-miss (``near_miss_deg``, ``near_miss_mm``); empty when they can."""
-    z = _z(s.confidence)
+    z = s.z
     return [f"unresolved: off by {deviation:.3g}{unit} with σ = {sigma:.2g}{unit}, consistent "
             f"with both the exact relation and a miss of up to {z * sigma:.2g}{unit} (a designed "
             f"near-miss is {near_miss:g}{unit} or more)"
@@ -627,11 +632,6 @@ def _carry(model: Model, carried: list[Constraint], s: "_Settings") -> list[Deci
             [reason + " (carried over from the model before the last views)"] + unresolved),
             test, "carried"))
     return decisions
-
-
-def _z(confidence: float) -> float:
-    """Two-sided normal quantile of ``confidence``."""
-    return float(np.sqrt(_chi2_quantile(confidence, 1)))
 
 
 def _chi2_quantile(confidence: float, dof: int) -> float:

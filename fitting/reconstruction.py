@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .constraints import Constraint
-from .discovery import Decision, DiscoverySettings, _z, discover
+from .discovery import Decision, DiscoverySettings, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
@@ -52,7 +52,7 @@ class Reconstruction:
 
 def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | None,
                views: np.ndarray | None, view_weights: np.ndarray | None, probe: Model,
-               confidence: float) -> str:
+               z: float) -> str:
     """The type the data give a surface through ``points`` (mm): segmentation's (``segmented``)
     or, for a labelled surface, :func:`select_type`'s; then a cone is tested against the
     cylinder it tends to at half-angle 0:
@@ -62,8 +62,8 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
       RMS on 405 points) is a cylinder of 0.926 against a cone of 0.930 on its 1153;
     - every cone's half-angle is tested against its total standard deviation (statistical and
       systematic: ``probe`` is a model without surfaces, with the reconstruction's error model;
-      ``views`` and ``view_weights`` as for :meth:`fitting.Model.add_surface`). Within the
-      two-sided normal quantile of ``confidence`` of 0 the data do not reject the cylinder,
+      ``views`` and ``view_weights`` as for :meth:`fitting.Model.add_surface`). Within ``z``
+      of them (discovery's two-sided normal quantile) of 0 the data do not reject the cylinder,
       and a cylinder it is, as a relation is enforced when the data do not reject it (a bolt
       hole of the simulated flange, 129 points: 0.83° ± 1.68°).
 
@@ -84,7 +84,7 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
         return "cylinder"
     half_angle = probe.surface("cone").half_angle
     std = probe.quantity_std(lambda surfaces: surfaces["cone"].half_angle)
-    return "cone" if abs(half_angle) > _z(confidence) * std else "cylinder"
+    return "cone" if abs(half_angle) > z * std else "cylinder"
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
@@ -149,7 +149,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         weights = None if view_weights is None else view_weights[mask]
         kind = surface_types.get(sid) or _data_type(
             known.get(sid), pts, nrm, seen, weights, Model(solver=solver, systematic=systematic),
-            (discovery or DiscoverySettings()).confidence)
+            (discovery or DiscoverySettings()).z)
         model.add_surface(sid, kind, pts, nrm, seen, weights)
     if constraints:
         _enforce_given(model, constraints, progress)
