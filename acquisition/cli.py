@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         os.environ.setdefault("DEPTHAI_LEVEL", "error")
     try:
         if args.command == "fit":
-            from .fit_command import run_fit
+            from .fit_command import run_fit, summary_lines
             from .sensor_profile import fit_systematic, read_lateral_scale
 
             result = run_fit(args.cloud, args.labels, args.constraints, args.out, args.units,
@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{len(result['surfaces'])} surfaces, {len(result['constraints'])} constraints, "
                   f"rms {result['fit']['rms']:.4f} mm, solved in {result['fit']['seconds']:.2f} s"
                   f" -> {args.out}")
+            print("\n".join(summary_lines(result)))
             if result["error_model"]["statistical_only"]:
                 print("note: no sensor profile given: the stds are statistical only "
                       "(--sensor FILE.toml or --systematic-mm/--systematic-deg adds the "

@@ -18,7 +18,7 @@ from .progress import StageProgress
 from .durable import atomic_write
 from .sensor_profile import pinhole_focal_px, rescaled_laterally
 
-__all__ = ["run_fit"]
+__all__ = ["run_fit", "summary_lines"]
 
 
 def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
@@ -113,6 +113,26 @@ def _labels(labels: str | None, data, stages: StageProgress):
     stages.note(f"using the file's own 'label' field: {count} surfaces "
                 "(--labels none segments the cloud instead)")
     return data.labels
+
+
+def summary_lines(model: dict) -> list[str]:
+    """What ``fit`` found, for the terminal: one line per surface (type, points, RMS, and a
+    curved one's size ± its total std, radius mm and half-angle degrees, or that a relation
+    holds it), then the relations enforced (given or discovered, with their values)."""
+    lines = []
+    for s in model["surfaces"]:
+        line = f"  {s['id']:<4} {s['type']:<9} {s['points']:>8} points  rms {s['rms']:.3g} mm"
+        for key, unit in (("radius", " mm"), ("half_angle_deg", "°")):
+            if key in s:
+                name, std = key.removesuffix("_deg").replace("_", "-"), s["std"][key]
+                line += f"  {name} {s[key]:.4g}{unit} " + (f"± {std:.2g}{unit}" if std > 0 else
+                                                           "(a relation holds it)")
+        lines.append(line)
+    for c in model["constraints"]:
+        value = (f" = {c['value_deg']:.4g}°" if "value_deg" in c else
+                 f" = {c['value']:.4g} mm" if "value" in c else "")
+        lines.append(f"  {c['type']}({', '.join(c['surfaces'])}){value}  [{c['source']}]")
+    return lines
 
 
 def write_model(result: Reconstruction, out: str | Path, read_seconds: float, cloud: dict) -> dict:

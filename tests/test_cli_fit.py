@@ -207,3 +207,10 @@ def test_console_script_runs(tmp_path):
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "4 surfaces, " in result.stdout
+    # a line per surface and per relation: what was found, without opening model.json
+    model = json.loads(out.read_text())
+    lines = [line.split() for line in result.stdout.splitlines() if line.startswith("  ")]
+    assert [line[:2] for line in lines[:4]] == [[s["id"], s["type"]] for s in model["surfaces"]]
+    assert len(lines) == len(model["surfaces"]) + len(model["constraints"])
+    bore = next(s for s in model["surfaces"] if s["type"] == "cylinder")
+    assert f"radius {bore['radius']:.4g} mm" in result.stdout
