@@ -57,7 +57,7 @@ def _two_views(fig, points, **scatter):
         ax.set_ylabel("y mm")
         ax.set_zlabel("z mm")
         ax.zaxis.set_major_locator(MaxNLocator(4))
-    fig.subplots_adjust(left=0.0, right=0.86, bottom=0.02, top=0.92, wspace=0.05)
+    fig.subplots_adjust(left=0.02, right=0.86, bottom=0.08, top=0.92, wspace=0.15)
     return sc
 
 
