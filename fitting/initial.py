@@ -11,7 +11,7 @@ import numpy as np
 from .primitives import PRIMITIVES
 from .unit_vectors import along, tangent_basis
 
-__all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit"]
+__all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit", "cone_along_axis"]
 
 _INIT_SAMPLE = 4000  # points used for an initial estimate
 
@@ -107,6 +107,22 @@ def _best_axis(kind, for_axis):
 _ESTIMATORS = {"plane": _plane, "sphere": _sphere,
                "cylinder": _best_axis("cylinder", _cylinder_for_axis),
                "cone": _best_axis("cone", _cone_for_axis)}
+
+
+def cone_along_axis(theta: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The cone on ``theta``'s axis line (a cone's parameters, mm) whose half-angle and apex
+    along the axis come from the straight line of ``points``' radius against their height
+    (least squares): where a nearly cylindrical cone's fit crawls along the valley of
+    half-angle against apex distance (its apex metres off), the line is the valley's floor.
+    ``theta`` as it is when the radius does not grow along the axis."""
+    apex, axis = theta[:3], theta[3:6]
+    v = points - apex
+    h = v @ axis
+    rho = np.linalg.norm(v - np.outer(h, axis), axis=1)
+    slope, intercept = np.polyfit(h, rho, 1)
+    if not slope > 0:
+        return theta
+    return np.concatenate([apex - intercept / slope * axis, axis, [np.arctan(slope)]])
 
 
 def initial_theta(kind: str, points: np.ndarray, normals: np.ndarray | None = None,

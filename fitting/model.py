@@ -23,7 +23,7 @@ import numpy as np
 from .constraints import ANGLE_VALUED, Constraint, make_constraint
 from .error_model import SAMPLE_POINTS, SurfaceSample, Systematic, systematic_covariance
 from .errors import DegenerateSurfaceError, FitError
-from .initial import initial_theta
+from .initial import cone_along_axis, initial_theta
 from .noise_correlation import correlation_inflation, patch_cell_mm
 from .primitives import PRIMITIVES, Plane, Primitive, to_fields
 from .solver import (MAX_ITERATIONS, MIN_SCALE_MM, Problem, SolveReport, objective_scale,
@@ -251,16 +251,39 @@ class Model:
         return free
 
     def _fit_alone(self, sid: str) -> None:
+        """Fit one surface alone, trimming its outliers between solves. A cone whose solve ran
+        out of the full budget of iterations (:data:`fitting.solver.MAX_ITERATIONS`) goes on
+        from the floor of the valley it crawled along (:func:`fitting.initial.cone_along_axis`:
+        a cone of half-angle 0.3° needed 100-250 iterations, and the budget left its
+        half-angle's error 1.6 times its std). A scoring fit with a smaller budget (the type
+        choice's) stops where its budget leaves it: going on cost a real cloud's segmentation
+        10-20 % more, and changed no type."""
         surface = self._surfaces[sid]
         for _ in range(6):
             problem = self._problem([sid], [])
-            solve_penalty(problem, max_iter=self.fit_iterations)
+            report = solve_penalty(problem, max_iter=self.fit_iterations)
             surface.theta = problem.theta0[0]
             if not np.all(np.isfinite(surface.theta)):
                 raise DegenerateSurfaceError(sid, f"its points do not determine a {self.kind(sid)}",
                                              "check the labels or give the surface another type")
-            if not self._retrim(sid):
+            moved = (report.iterations >= self.fit_iterations >= MAX_ITERATIONS
+                     and self._to_valley_floor(sid))
+            if not self._retrim(sid) and not moved:
                 break
+
+    def _to_valley_floor(self, sid: str) -> bool:
+        """For a cone: move to :func:`fitting.initial.cone_along_axis` of its inliers where that
+        lies closer to them; True if it moved."""
+        surface = self._surfaces[sid]
+        if surface.kind.kind != "cone":
+            return False
+        points = surface.points[surface.inliers]
+        floor = surface.kind.canonical(cone_along_axis(surface.theta, points))
+        if not (np.mean(surface.kind.distance(floor, points) ** 2)
+                < np.mean(surface.kind.distance(surface.theta, points) ** 2)):
+            return False
+        surface.theta = floor
+        return True
 
     def _retrim(self, sid: str, min_change: float = 0.0) -> bool:
         """Recompute the inlier set of one surface; True if it changed (in more than

@@ -230,9 +230,10 @@ def test_a_merged_point_carries_its_share_of_the_views_sensor_error():
 def test_a_near_cylindrical_cones_half_angle_std_is_its_spread():
     """A cone of half-angle 0.3° has its apex 2 m from its points: its information spans
     sixteen decades, and the half-angle's predicted standard deviation must still be the spread
-    of fitted half-angles over noise draws (it came out 300 times too small). The fits run to
-    convergence (Levenberg-Marquardt crawls along such a cone's valley from its start: some
-    draws need 230 iterations)."""
+    of fitted half-angles over noise draws (it came out 300 times too small). The fits are
+    the default ones: Levenberg-Marquardt crawls along such a cone's valley of half-angle
+    against apex distance, and a fit that runs out of iterations goes on from the valley's
+    floor (without, the spread was 1.6 times the std)."""
     from hardware_sim.surface_samples import sample_cone
 
     rng = np.random.default_rng(7)
@@ -241,7 +242,7 @@ def test_a_near_cylindrical_cones_half_angle_std_is_its_spread():
     def fit():
         points = sample_cone(rng, [0, 0, -1900], [0, 0, 1], alpha, 1000, heights=(1900, 1920),
                              arc=(0, 1.5 * np.pi), sigma=0.05)[0]
-        model = Model(fit_iterations=400)
+        model = Model()
         model.add_surface("cone", "cone", points)
         return model
 
