@@ -175,16 +175,13 @@ def _matches(clouds: list[ViewCloud], poses: list[np.ndarray], pairs: list[tuple
     matches = [None] * len(pairs)
     for i, ks in by_view.items():
         to_i = np.linalg.inv(poses[i])
-        queries = [transform(to_i @ poses[pairs[k][1]], clouds[pairs[k][1]].points[clouds[pairs[k][1]].queries])
-                   for k in ks]
+        js = [pairs[k][1] for k in ks]
+        queries = [transform(to_i @ poses[j], clouds[j].points[clouds[j].queries]) for j in js]
         dist, idx = clouds[i].tree.query(np.vstack(queries), distance_upper_bound=distance_mm)
-        start = 0
-        for k, q in zip(ks, queries):
-            j = pairs[k][1]
-            d, n = dist[start:start + len(q)], idx[start:start + len(q)]
+        ends = np.cumsum([len(q) for q in queries])
+        for k, j, d, n in zip(ks, js, np.split(dist, ends[:-1]), np.split(idx, ends[:-1])):
             ok = np.isfinite(d)
             matches[k] = (i, j, clouds[j].queries[ok], n[ok])
-            start += len(q)
     return matches
 
 
