@@ -51,8 +51,8 @@ class Reconstruction:
 
 
 def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | None,
-               views: np.ndarray | None, view_weights: np.ndarray | None, probe: Model,
-               z: float) -> str:
+               views: np.ndarray | None, view_weights: np.ndarray | None,
+               systematic: Systematic | None, z: float) -> str:
     """The type the data give a surface through ``points`` (mm): segmentation's (``segmented``)
     or, for a labelled surface, :func:`select_type`'s; then a cone is tested against the
     cylinder it tends to at half-angle 0:
@@ -61,7 +61,7 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
       of the cloud, and a cup's side that was a cone there (0.83 against a cylinder's 0.94 mm
       RMS on 405 points) is a cylinder of 0.926 against a cone of 0.930 on its 1153;
     - every cone's half-angle is tested against its total standard deviation (statistical and
-      systematic: ``probe`` is a model without surfaces, with the reconstruction's error model;
+      ``systematic``, the reconstruction's error model, fitted alone in a model of its own;
       ``views`` and ``view_weights`` as for :meth:`fitting.Model.add_surface`). Within ``z``
       of them (discovery's two-sided normal quantile) of 0 the data do not reject the cylinder,
       and a cylinder it is, as a relation is enforced when the data do not reject it (a bolt
@@ -78,6 +78,7 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
         kind = segmented
     if kind != "cone":
         return kind
+    probe = Model(systematic=systematic)
     try:
         probe.add_surface("cone", "cone", points, normals, views, view_weights)
     except FitError:
@@ -147,9 +148,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
             progress(f"fitting {sid}")
         seen = None if views is None else views[mask]
         weights = None if view_weights is None else view_weights[mask]
-        kind = surface_types.get(sid) or _data_type(
-            known.get(sid), pts, nrm, seen, weights, Model(solver=solver, systematic=systematic),
-            (discovery or DiscoverySettings()).z)
+        kind = surface_types.get(sid) or _data_type(known.get(sid), pts, nrm, seen, weights,
+                                                    systematic, (discovery or DiscoverySettings()).z)
         model.add_surface(sid, kind, pts, nrm, seen, weights)
     if constraints:
         _enforce_given(model, constraints, progress)
