@@ -592,9 +592,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         notes.append(f"only {len(usable)} valid points, fewer than min_points = "
                      f"{settings.min_points}: no surface can be found")
         return Segmentation(labels, [], [], float("nan"), time.perf_counter() - start, notes)
-    rng = np.random.default_rng(settings.seed)
-    work = usable if len(usable) <= settings.working_points else \
-        np.sort(rng.choice(usable, settings.working_points, replace=False))
+    work = np.sort(_working_sample(usable, settings))
     wpts = points[work]
     wnrm = normals[work] if normals is not None else estimate_normals(wpts, k=settings.neighbours + 6)
     graph = _Graph(wpts, wnrm, settings.neighbours)
@@ -656,9 +654,7 @@ def stray_labels(points: np.ndarray, labels: np.ndarray,
     the 90th percentile of the distances to the closest type's surface (a quick fit on at most
     2000 of the label's points)."""
     settings = settings or SegmentationSettings()
-    rng = np.random.default_rng(settings.seed)
-    sample = points if len(points) <= settings.working_points else \
-        points[rng.choice(len(points), settings.working_points, replace=False)]
+    sample = points[_working_sample(np.arange(len(points)), settings)]
     sigma = max(_estimate_noise(sample, cKDTree(sample))[0], 1e-6)
     limit = settings.distance_sigmas * settings.max_spread_sigmas * sigma
     stray = []
@@ -682,6 +678,15 @@ def stray_labels(points: np.ndarray, labels: np.ndarray,
         if spread > limit:
             stray.append((int(label), int(count), spread))
     return sigma, stray
+
+
+def _working_sample(indices: np.ndarray, settings: SegmentationSettings) -> np.ndarray:
+    """``indices`` (of the points that can be segmented), or a random ``working_points`` of them
+    (the fixed stream of ``settings.seed``) where there are more."""
+    if len(indices) <= settings.working_points:
+        return indices
+    return np.random.default_rng(settings.seed).choice(indices, settings.working_points,
+                                                       replace=False)
 
 
 def _merge_patches(found, work_labels, graph, seg):
