@@ -428,8 +428,15 @@ class _Segmenter:
                 if len(support) < self.s.min_points:
                     continue
                 refined = self.refine(lkind, ltheta, support, np.array([seed]))
-                if refined is not None and len(refined[2]) >= self.s.min_points:
-                    grown.append(refined)
+                if refined is None or len(refined[2]) < self.s.min_points:
+                    continue
+                curved = [(k, t) for s_, k, t in local if k != "plane" and s_ >= 0.5 * sc]
+                if lkind == "plane" and self.surely_flat(*refined[1:3]) \
+                        and not self.reaches_past(*refined[1:3], curved):
+                    # no curved type would be chosen over it here or by the type choice:
+                    # the curved types' refits are not made (on a large face, 0.1-0.3 s)
+                    return refined
+                grown.append(refined)
             if not grown:
                 self.kill(seed)
                 continue
@@ -453,9 +460,8 @@ class _Segmenter:
         back to the free ones. None when the winner cannot be grown into a surface there (the
         support was more than one surface: other seeds will find them), or is curved where two
         planes explain the support as well (:func:`fitting.type_selection.is_crease`: a
-        cylinder laid round a box's edge; seeds on either side will find its faces)."""
-        if kind == "plane" and self.surely_flat(theta, support):
-            return kind, theta, support, eps
+        cylinder laid round a box's edge; seeds on either side will find its faces). A plane
+        here is not :meth:`surely_flat` (:meth:`next_patch` takes those as they are)."""
         pts, nrm = self.g.points[support], self.g.normals[support]
         fits = fit_types(pts, nrm)
         best = choose(fits) if fits else kind
@@ -484,25 +490,59 @@ class _Segmenter:
         noise = _local_sigma(_local_scatter(pts, cKDTree(pts), sample, k), k)
         return self.spread("plane", theta, support) <= PLANE_GAIN / SURE_MARGIN * noise
 
+    def reaches_past(self, theta, support, curved) -> bool:
+        """Whether one of the ``curved`` surfaces ((kind, theta): the seed's local fits) reaches
+        past the plane ``theta``'s ``support``: it is compatible with more than 5 % of the free
+        points next to the support, counting those the plane is not compatible with. Only such
+        a surface can grow larger than a flat plane (a plane along a countersink's cone holds a
+        strip of it, where the cone grows round; on a box face the curved fits end where the
+        plane does)."""
+        inside = np.zeros(len(self.free), bool)
+        inside[support] = True
+        border = np.unique(self.g.adj[support].indices)
+        border = border[self.free[border] & ~inside[border]]
+        if not len(border):
+            return False
+        plane = self.compatible("plane", theta, border)
+        return any((self.compatible(kind, t, border) & ~plane).mean() > 0.05 for kind, t in curved)
+
     def accept(self, kind, theta, support, eps):
         self.free[support] = False
 
     def detect(self, found: list, progress=None) -> list:
-        """Add surfaces found among the free points until rounds of seeds stop finding any."""
-        misses = 0
+        """Add surfaces found among the free points until rounds of seeds stop finding any, or
+        none can be left: a surface grows from its seed through free points, so it needs a
+        connected set of ``min_points`` free points that holds a seed still to be tried (on the
+        flange's 10⁶ points, the last 10 of 24 rounds had none)."""
+        misses, parts = 0, None
         while misses < 5:
             result = self.next_patch()
             if result is None:
                 break
             if result == "retry":
                 misses += 1
+                parts = self.free_components() if parts is None else parts   # until an accept
+                if not self.room_left(*parts):
+                    break
                 continue
-            misses = 0
+            misses, parts = 0, None
             self.accept(*result)
             found.append(list(result))
             if progress:
                 progress(len(found))
         return found
+
+    def free_components(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The free points, the label of the connected set of free points each is in, and the
+        sets' sizes."""
+        free = np.flatnonzero(self.free)
+        _, label = connected_components(self.g.adj[free][:, free], directed=False)
+        return free, label, np.bincount(label)
+
+    def room_left(self, free, label, sizes) -> bool:
+        """Whether a connected set of free points (:meth:`free_components`) holds
+        ``min_points`` and a seed still to be tried."""
+        return bool((sizes[label[~self.dead_seed[free]]] >= self.s.min_points).any())
 
     def resume(self, earlier_points: np.ndarray, earlier: "Segmentation") -> tuple[list, list]:
         """Grow the surfaces of an earlier segmentation of (most of) this cloud first, in their

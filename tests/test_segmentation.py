@@ -288,3 +288,21 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     held = np.unique(comp[np.isin(idx, seeds)])
     np.testing.assert_array_equal(grown, idx[np.isin(comp, held)])
     assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
+
+
+def test_segmentation_stops_where_no_free_points_can_hold_a_surface(monkeypatch):
+    """Once the surfaces are found, the 3 % outliers left are isolated points, no connected set
+    of ``min_points``: the first round of seeds that finds nothing ends each detection pass (the
+    fifth such round did before), and every surface is still found."""
+    rounds = []
+    next_patch = _Segmenter.next_patch
+
+    def counted(self):
+        result = next_patch(self)
+        rounds.append(result if isinstance(result, str) or result is None else result[0])
+        return result
+    monkeypatch.setattr(_Segmenter, "next_patch", counted)
+    points, _ = _scene(np.random.default_rng(3))
+    seg = segment(points)
+    assert sorted(p.kind for p in seg.patches) == ["cylinder", "plane", "sphere"]
+    assert rounds.count("retry") == 2 and None not in rounds       # one per pass: detect, reclaim, detect
