@@ -268,10 +268,13 @@ def _true_relations(rec, truth) -> set:
             for r in rec.model.records}
 
 
-def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits():
-    """Growing spreads from the seeds and tests only the points next to the region; it must
-    reach exactly the points connected to the seeds through admitted points (two separate
-    faces, 60 % of the points admitted, seeds on both faces and one not admitted)."""
+@pytest.mark.parametrize("disc_mm", [None, 6.0])
+def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits(disc_mm):
+    """Growing spreads from the seeds and tests only the points next to the region (a large
+    region is found in one pass over the graph instead); either way it must reach exactly the
+    points connected to the seeds through admitted points (two separate faces, 60 % of the
+    points admitted, or only those within ``disc_mm`` of two seeds, a region small enough to
+    spread to; seeds on both faces and one not admitted)."""
     from scipy.sparse.csgraph import connected_components
 
     rng = np.random.default_rng(2)
@@ -281,6 +284,9 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     admitted = rng.random(len(points)) < 0.6
     seeds = np.r_[np.flatnonzero(admitted[:3000])[:2], 3000 + np.flatnonzero(admitted[3000:])[:1],
                   np.flatnonzero(~admitted)[:1]]
+    if disc_mm is not None:
+        near = [np.linalg.norm(points - points[s], axis=1) <= disc_mm for s in seeds[1:3]]
+        admitted &= near[0] | near[1]
     grown = graph.flood(lambda idx: admitted[idx], seeds)
     # the truth: scipy's components of the graph on the admitted points, those holding a seed
     idx = np.flatnonzero(admitted)
@@ -288,6 +294,7 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     held = np.unique(comp[np.isin(idx, seeds)])
     np.testing.assert_array_equal(grown, idx[np.isin(comp, held)])
     assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
+    assert (len(grown) > len(points) / 10) == (disc_mm is None)     # both ways of growing tested
 
 
 def test_segmentation_stops_where_no_free_points_can_hold_a_surface(monkeypatch):
