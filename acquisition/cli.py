@@ -78,7 +78,8 @@ def _parser() -> argparse.ArgumentParser:
     refit = sub.add_parser("refit", help="re-model stored sessions with the current code and "
                            "settings (Dask: this machine's cores or a cluster)")
     refit.add_argument("sessions", nargs="+", metavar="SESSION_OR_GLOB",
-                       help="session directories, or globs of them (quote them: 'scans/*')")
+                       help="session directories, or globs of them (quote them: 'scans/*'); "
+                            "or fsspec URLs of sessions in object storage (s3://bucket/scans/*)")
     refit.add_argument("--out", required=True,
                        help="where each session's results go (OUT/<session name>/), with "
                             "refit.json and refit.csv; a refit run again skips what is done")

@@ -12,7 +12,10 @@ resumes by skipping the sessions whose directory is there.
 :func:`refit` runs it over many sessions: in this process (``workers=0``), on a Dask
 ``LocalCluster`` of this machine, or on a cluster at a scheduler address — the same function in
 every case, so the results are the same. The workers of a cluster need the package installed
-and the sessions' storage mounted at the same paths.
+and the sessions' storage: mounted at the same paths, or sessions named by fsspec URLs
+(``s3://bucket/scans/*``; the protocol's fsspec package, s3fs for S3, on every worker), each
+copied to the worker's temporary directory to be refitted (the files a kept registration reads,
+or the whole session to register again).
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ import io
 import json
 import os
 import shutil
+import tempfile
 import time
-from pathlib import Path
+from contextlib import contextmanager
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
@@ -36,10 +41,13 @@ from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
-__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "expected_seconds",
-           "REGISTRATION_MODES", "LOCAL_WORKER_CONFIG"]
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "session_name",
+           "expected_seconds", "REGISTRATION_MODES", "LOCAL_WORKER_CONFIG"]
 
 REGISTRATION_MODES = ("keep", "redo")
+# what a refit that keeps the registration reads of a session (a manifest's copy, if any, too)
+KEPT_FILES = ("manifest.json", "manifest.copy.json", "merged.ply", "registration.json",
+              "model.json")
 ROW_FILE = "refit_row.json"
 SUMMARY_EVERY_S = 30.0              # refit.json and refit.csv rewritten at most this often
 MATCH_DEG, MATCH_MM = 10.0, 5.0     # surfaces farther apart than this are not the same surface
@@ -61,18 +69,56 @@ CSV_COLUMNS = ("session", "status", "seconds", "surfaces_before", "surfaces_afte
                "largest_change", "error")
 
 
-def sessions_from(patterns: list[str]) -> list[Path]:
-    """The session directories named by ``patterns`` (paths or shell globs), in order, each
-    once; a pattern naming nothing is an error."""
-    out: list[Path] = []
+def sessions_from(patterns: list[str]) -> list[Path | str]:
+    """The sessions named by ``patterns`` (paths, shell globs, or fsspec URLs and globs of them),
+    in order, each once: a path for a session on a filesystem of this machine, the URL for one
+    in fsspec's storage. A pattern naming nothing is an error."""
+    out: list[Path | str] = []
     for pattern in patterns:
-        found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
-        found = [Path(p) for p in found if (Path(p) / "manifest.json").is_file()]
+        if _is_url(pattern):
+            import fsspec
+
+            fs, path = fsspec.core.url_to_fs(pattern)
+            found = [fs.unstrip_protocol(str(PurePosixPath(m).parent))
+                     for m in sorted(fs.glob(f"{path.rstrip('/')}/manifest.json"))]
+        else:
+            found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+            found = [Path(p) for p in found if (Path(p) / "manifest.json").is_file()]
         if not found:
             raise StationError(f"{pattern}: no scan session there (a directory with a "
                                "manifest.json); give session directories or a glob of them")
         out += [p for p in found if p not in out]
     return out
+
+
+def session_name(session: Path | str) -> str:
+    """A session's name (its directory's), from its path or URL."""
+    return PurePosixPath(str(session).rstrip("/")).name
+
+
+def _is_url(location: Path | str) -> bool:
+    return "://" in str(location)
+
+
+@contextmanager
+def _readable(session: Path | str, registration: str):
+    """The session as a local directory: itself, or, for a URL, a copy in a temporary directory
+    (removed after) of what the refit reads: the kept registration's files, or every file."""
+    if not _is_url(session):
+        yield Path(session)
+        return
+    import fsspec
+
+    fs, path = fsspec.core.url_to_fs(str(session))
+    with tempfile.TemporaryDirectory(prefix="scan2model-refit-") as tmp:
+        local = Path(tmp) / session_name(session)
+        if registration == "redo":
+            fs.get(path, str(local), recursive=True)
+        else:
+            local.mkdir()
+            names = [n for n in KEPT_FILES if fs.exists(f"{path}/{n}")]
+            fs.get([f"{path}/{n}" for n in names], [str(local / n) for n in names])
+        yield local
 
 
 def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str | None = None,
@@ -85,62 +131,63 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
     calibration corrected). ``registration``: "keep" (the session's merged cloud and
     registration.json) or "redo" (its views registered again; a self-calibrated session is
     calibrated again from its views)."""
-    directory = Path(session_dir)
+    name, where = session_name(session_dir), str(session_dir)
     start = time.perf_counter()
-    row: dict = {"session": directory.name, "path": str(directory), "status": "failed"}
+    row: dict = {"session": name, "path": where, "status": "failed"}
     try:
         if registration not in REGISTRATION_MODES:
             raise StationError(f"--registration {registration!r}: one of "
                                f"{', '.join(REGISTRATION_MODES)}")
-        session = ScanSession.open(directory)
-        source = config_path or session.manifest["config"]["source"]
-        if not Path(source).is_file():
-            raise StationError(f"{directory}: its config {source} is not here; give --config")
-        config = load_config(source)
-        calibration = session.manifest.get("calibration")
-        if not calibration:
-            raise StationError(f"{directory}: no calibration in its manifest (was the scan "
-                               "ever registered?)")
-        if config_path and config.calibration_path.is_file():
-            calibration = load_calibration(config.calibration_path).__dict__
-        if registration == "keep":
-            for name in ("merged.ply", "registration.json"):
-                if not (directory / name).is_file():
-                    raise StationError(f"{directory}: no {name}; refit it with "
-                                       "--registration redo")
-            merged, _ = read_merged(directory / "merged.ply")
-            record = read_json(directory / "registration.json", SessionError)
-        else:
-            from .scan import loaded_views, registered, self_calibration   # open3d: to register
-
-            records, clean = loaded_views(session)
-            if str(session.manifest.get("calibration_source", "")).startswith("self") \
-                    and not config_path:
-                turntable = self_calibration(records, clean, config)
+        with _readable(session_dir, registration) as directory:
+            session = ScanSession.open(directory)
+            source = config_path or session.manifest["config"]["source"]
+            if not Path(source).is_file():
+                raise StationError(f"{where}: its config {source} is not here; give --config")
+            config = load_config(source)
+            calibration = session.manifest.get("calibration")
+            if not calibration:
+                raise StationError(f"{where}: no calibration in its manifest (was the scan "
+                                   "ever registered?)")
+            if config_path and config.calibration_path.is_file():
+                calibration = load_calibration(config.calibration_path).__dict__
+            if registration == "keep":
+                for file in ("merged.ply", "registration.json"):
+                    if not (directory / file).is_file():
+                        raise StationError(f"{where}: no {file}; refit it with "
+                                           "--registration redo")
+                merged, _ = read_merged(directory / "merged.ply")
+                record = read_json(directory / "registration.json", SessionError)
             else:
-                turntable = TurntableCalibration(**calibration)
-            calibration = turntable.__dict__
-            result = registered(records, clean, turntable, config)
-            merged = merged_as_stored(result)
-            record = result.to_json()
-        systematic = config_systematic(config, record, calibration)
-        keep, result = model_cloud(merged, config, None, systematic)
-        partial = Path(out_dir) / f".{directory.name}.partial"
-        shutil.rmtree(partial, ignore_errors=True)
-        partial.mkdir(parents=True)
-        atomic_write(partial / "registration.json", json.dumps(record, indent=2).encode())
-        summary = {"refit_of": str(directory), "registration": registration,
-                   "config": config.source, "views": len(record["views"])}
-        after = deliver(partial, merged, keep, result, summary, record)
-        before_path = directory / "model.json"
-        before = read_json(before_path, SessionError) if before_path.is_file() else None
-        row.update(compare_models(before, after), status="done")
-        row["seconds"] = time.perf_counter() - start
-        atomic_write(partial / ROW_FILE, json.dumps(row, indent=2).encode())
-        target = Path(out_dir) / directory.name
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(partial, target)
+                from .scan import loaded_views, registered, self_calibration   # open3d: to register
+
+                records, clean = loaded_views(session)
+                if str(session.manifest.get("calibration_source", "")).startswith("self") \
+                        and not config_path:
+                    turntable = self_calibration(records, clean, config)
+                else:
+                    turntable = TurntableCalibration(**calibration)
+                calibration = turntable.__dict__
+                result = registered(records, clean, turntable, config)
+                merged = merged_as_stored(result)
+                record = result.to_json()
+            systematic = config_systematic(config, record, calibration)
+            keep, result = model_cloud(merged, config, None, systematic)
+            partial = Path(out_dir) / f".{name}.partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            partial.mkdir(parents=True)
+            atomic_write(partial / "registration.json", json.dumps(record, indent=2).encode())
+            summary = {"refit_of": where, "registration": registration,
+                       "config": config.source, "views": len(record["views"])}
+            after = deliver(partial, merged, keep, result, summary, record)
+            before_path = directory / "model.json"
+            before = read_json(before_path, SessionError) if before_path.is_file() else None
+            row.update(compare_models(before, after), status="done")
+            row["seconds"] = time.perf_counter() - start
+            atomic_write(partial / ROW_FILE, json.dumps(row, indent=2).encode())
+            target = Path(out_dir) / name
+            if target.exists():
+                shutil.rmtree(target)
+            os.replace(partial, target)
     except Exception as exc:   # noqa: BLE001 - a failed session is a row, never the end of a run
         row["error"] = f"{type(exc).__name__}: {exc}"
     row["seconds"] = time.perf_counter() - start
@@ -150,25 +197,26 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
 def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = None,
           registration: str = "keep", scheduler: str | None = None, workers: int | None = None,
           progress: bool = True) -> list[dict]:
-    """Re-model every session of ``patterns`` (paths or globs) into ``out_dir``; sessions done
-    by an earlier run (their output directory complete) are skipped and keep their row. Writes
-    ``refit.json`` and ``refit.csv`` (one row per session) and returns the rows.
+    """Re-model every session of ``patterns`` (paths, globs, fsspec URLs: :func:`sessions_from`)
+    into ``out_dir``; sessions done by an earlier run (their output directory complete) are
+    skipped and keep their row. Writes ``refit.json`` and ``refit.csv`` (one row per session)
+    and returns the rows.
 
     ``scheduler``: a Dask scheduler address ("tcp://host:8786"); else a ``LocalCluster`` of
     ``workers`` processes (default: one per core); ``workers=0``: in this process, no Dask."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sessions = sessions_from(patterns)
-    names = [s.name for s in sessions]
+    names = [session_name(s) for s in sessions]
     if len(set(names)) != len(names):
         raise StationError("two sessions share a name; their results would share "
                            f"{out}/<name>: refit them into different --out directories")
     rows: dict[str, dict] = {}
     todo = []
     for session in sessions:
-        done = out / session.name / ROW_FILE
+        done = out / session_name(session) / ROW_FILE
         if done.is_file():
-            rows[session.name] = {**read_json(done, SessionError), "status": "done before"}
+            rows[session_name(session)] = {**read_json(done, SessionError), "status": "done before"}
         else:
             todo.append(session)
     args = (str(out), config_path, registration)
@@ -212,14 +260,15 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
             # the longest sessions first, so that the last ones to finish are short
             sizes = {s: expected_seconds(s) for s in sessions}
             futures = {client.submit(refit_session, str(s), *args, pure=False,
-                                     key=f"refit-{s.name}", priority=sizes[s]): s
+                                     key=f"refit-{session_name(s)}", priority=sizes[s]): s
                        for s in sorted(sessions, key=sizes.get, reverse=True)}
             for future in as_completed(futures):
                 session = futures[future]
                 try:
                     row = future.result()
                 except Exception as exc:   # noqa: BLE001 - a worker lost, not a session's error
-                    row = {"session": session.name, "path": str(session), "status": "failed",
+                    row = {"session": session_name(session), "path": str(session),
+                           "status": "failed",
                            "error": f"{type(exc).__name__} on the cluster: {exc}"}
                 bar.update()
                 yield row
@@ -229,12 +278,16 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
         bar.close()
 
 
-def expected_seconds(session: Path) -> float:
+def expected_seconds(session: Path | str) -> float:
     """How long a session's refit will take, roughly: the seconds its stored model took to fit
     (model.json's ``fit.seconds``, on the machine that scanned it), or infinity where it has
     none (an unknown session goes first). Only the order matters: the longest refits first,
     so that the last ones to finish are short. On 12 sim sessions of 24 views each, the stored
-    seconds correlated 0.87 with the refit's seconds, the views' bytes −0.36."""
+    seconds correlated 0.87 with the refit's seconds, the views' bytes −0.36. A session named by
+    a URL is not read for it (a request per session before the first is given out): infinity,
+    so that such sessions go in the archive's order."""
+    if _is_url(session):
+        return float("inf")
     try:
         return float(read_json(session / "model.json", SessionError)["fit"]["seconds"])
     except (FileNotFoundError, SessionError, KeyError, TypeError, ValueError):

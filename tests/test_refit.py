@@ -69,6 +69,30 @@ def test_one_session_in_process_gives_the_sessions_own_model_and_leaves_it_untou
         assert b["angle_std_deg"] == pytest.approx(a["angle_std_deg"], rel=1e-3)
 
 
+def test_sessions_in_object_storage_are_refitted_from_their_fsspec_urls(archive, tmp_path):
+    """Sessions named by fsspec URLs (fsspec's in-memory filesystem standing in for s3://): a
+    glob of them finds the sessions, each is refitted from a copy of what it reads and gives the
+    model its local twin gives, its row names its URL, and the stored files are unchanged."""
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    fs.put(str(archive / "scan-a"), "/bucket/scans/scan-a", recursive=True)
+    stored = {p: fs.cat(p) for p in fs.find("/bucket/scans")}
+    rows = refit(["memory://bucket/scans/scan-*"], tmp_path / "url", workers=0, progress=False)
+    local = refit_session(archive / "scan-a", tmp_path / "local")
+    assert [(r["session"], r["status"]) for r in rows] == [("scan-a", "done")], rows
+    assert rows[0]["path"] == "memory:///bucket/scans/scan-a"
+    url_model, local_model = (json.loads((tmp_path / d / "scan-a" / "model.json").read_text())
+                              for d in ("url", "local"))
+    assert url_model["surfaces"] == local_model["surfaces"]
+    assert url_model["constraints"] == local_model["constraints"]
+    assert rows[0]["largest_change_sigma"] == local["largest_change_sigma"]
+    redo = refit_session("memory://bucket/scans/scan-a", tmp_path / "redo", registration="redo")
+    assert redo["status"] == "done", redo
+    assert {p: fs.cat(p) for p in fs.find("/bucket/scans")} == stored
+    fs.rm("/bucket", recursive=True)
+
+
 def test_compare_models_names_what_moved_and_what_was_added_or_dropped(archive):
     model = json.loads((archive / "scan-a" / "model.json").read_text())
     changed = json.loads(json.dumps(model))
