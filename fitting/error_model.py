@@ -164,14 +164,14 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
             column(lambda t, v=v, std=std: None if t.views is None else
                    np.where(t.views == v, _skew_rows(t.points, t.normals) @ z, 0.0) * std,
                    floor=False)
-    angles = {v: np.radians(systematic.view_angle_deg.get(v, 0.0)) for v in views}
+    angle_of = np.zeros(views[-1] + 1 if views else 0)      # each view's table angle (rad)
+    angle_of[views] = np.radians([systematic.view_angle_deg.get(v, 0.0) for v in views])
 
     def per_view(t, motion) -> np.ndarray | None:
         """Residual change of each point under ``motion(angle, points) -> δx`` of its view."""
         if t.views is None:
             return None
-        a = np.array([angles.get(int(v), 0.0) for v in t.views])
-        return np.einsum("ij,ij->i", motion(a, t.points), t.normals)
+        return np.einsum("ij,ij->i", motion(angle_of[t.views], t.points), t.normals)
 
     for j in range(2):
         tilt = np.eye(3)[j]
