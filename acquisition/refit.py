@@ -41,8 +41,8 @@ from .errors import SessionError, StationError
 from .session import ScanSession
 from .station import config_systematic, deliver, merged_as_stored, model_cloud, read_merged
 
-__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "session_name",
-           "expected_seconds", "REGISTRATION_MODES", "LOCAL_WORKER_CONFIG"]
+__all__ = ["refit", "refit_session", "compare_models", "sessions_from", "expected_seconds",
+           "REGISTRATION_MODES", "LOCAL_WORKER_CONFIG"]
 
 REGISTRATION_MODES = ("keep", "redo")
 # what a refit that keeps the registration reads of a session (a manifest's copy, if any, too)
@@ -91,7 +91,7 @@ def sessions_from(patterns: list[str]) -> list[Path | str]:
     return out
 
 
-def session_name(session: Path | str) -> str:
+def _session_name(session: Path | str) -> str:
     """A session's name (its directory's), from its path or URL."""
     return PurePosixPath(str(session).rstrip("/")).name
 
@@ -111,7 +111,7 @@ def _readable(session: Path | str, registration: str):
 
     fs, path = fsspec.core.url_to_fs(str(session))
     with tempfile.TemporaryDirectory(prefix="scan2model-refit-") as tmp:
-        local = Path(tmp) / session_name(session)
+        local = Path(tmp) / _session_name(session)
         if registration == "redo":
             fs.get(path, str(local), recursive=True)
         else:
@@ -131,7 +131,7 @@ def refit_session(session_dir: str | Path, out_dir: str | Path, config_path: str
     calibration corrected). ``registration``: "keep" (the session's merged cloud and
     registration.json) or "redo" (its views registered again; a self-calibrated session is
     calibrated again from its views)."""
-    name, where = session_name(session_dir), str(session_dir)
+    name, where = _session_name(session_dir), str(session_dir)
     start = time.perf_counter()
     row: dict = {"session": name, "path": where, "status": "failed"}
     try:
@@ -207,16 +207,16 @@ def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sessions = sessions_from(patterns)
-    names = [session_name(s) for s in sessions]
+    names = [_session_name(s) for s in sessions]
     if len(set(names)) != len(names):
         raise StationError("two sessions share a name; their results would share "
                            f"{out}/<name>: refit them into different --out directories")
     rows: dict[str, dict] = {}
     todo = []
     for session in sessions:
-        done = out / session_name(session) / ROW_FILE
+        done = out / _session_name(session) / ROW_FILE
         if done.is_file():
-            rows[session_name(session)] = {**read_json(done, SessionError), "status": "done before"}
+            rows[_session_name(session)] = {**read_json(done, SessionError), "status": "done before"}
         else:
             todo.append(session)
     args = (str(out), config_path, registration)
@@ -260,14 +260,14 @@ def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int 
             # the longest sessions first, so that the last ones to finish are short
             sizes = {s: expected_seconds(s) for s in sessions}
             futures = {client.submit(refit_session, str(s), *args, pure=False,
-                                     key=f"refit-{session_name(s)}", priority=sizes[s]): s
+                                     key=f"refit-{_session_name(s)}", priority=sizes[s]): s
                        for s in sorted(sessions, key=sizes.get, reverse=True)}
             for future in as_completed(futures):
                 session = futures[future]
                 try:
                     row = future.result()
                 except Exception as exc:   # noqa: BLE001 - a worker lost, not a session's error
-                    row = {"session": session_name(session), "path": str(session),
+                    row = {"session": _session_name(session), "path": str(session),
                            "status": "failed",
                            "error": f"{type(exc).__name__} on the cluster: {exc}"}
                 bar.update()
