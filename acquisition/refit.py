@@ -116,7 +116,8 @@ def _readable(session: Path | str, registration: str):
             fs.get(path, str(local), recursive=True)
         else:
             local.mkdir()
-            names = [n for n in KEPT_FILES if fs.exists(f"{path}/{n}")]
+            present = {PurePosixPath(p).name for p in fs.ls(path, detail=False)}   # one listing
+            names = [n for n in KEPT_FILES if n in present]
             fs.get([f"{path}/{n}" for n in names], [str(local / n) for n in names])
         yield local
 
@@ -213,10 +214,10 @@ def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = No
                            f"{out}/<name>: refit them into different --out directories")
     rows: dict[str, dict] = {}
     todo = []
-    for session in sessions:
-        done = out / _session_name(session) / ROW_FILE
+    for session, name in zip(sessions, names):
+        done = out / name / ROW_FILE
         if done.is_file():
-            rows[_session_name(session)] = {**read_json(done, SessionError), "status": "done before"}
+            rows[name] = {**read_json(done, SessionError), "status": "done before"}
         else:
             todo.append(session)
     args = (str(out), config_path, registration)

@@ -441,6 +441,7 @@ class _Segmenter:
         candidates.sort(key=lambda c: -c[0])
         for sc, seed, kind, theta, local in candidates:
             grown = []
+            curved = [(k, t) for c, k, t in local if k != "plane" and c >= 0.5 * sc]
             for lsc, lkind, ltheta in local:       # every type that explains enough near the seed
                 if lsc < 0.5 * sc:
                     continue
@@ -450,7 +451,6 @@ class _Segmenter:
                 refined = self.refine(lkind, ltheta, support, np.array([seed]))
                 if refined is None or len(refined[2]) < self.s.min_points:
                     continue
-                curved = [(k, t) for s_, k, t in local if k != "plane" and s_ >= 0.5 * sc]
                 if lkind == "plane" and self.surely_flat(*refined[1:3]) \
                         and not self.reaches_past(*refined[1:3], curved):
                     # no curved type would be chosen over it here or by the type choice:
