@@ -22,9 +22,9 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     from scipy.spatial import cKDTree      # imported here: a labelled fit does not need it
 
     _, idx = cKDTree(points).query(points, k=k, workers=-1)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
-    return np.linalg.eigh(cov)[1][:, :, 0]
+    nb = points[idx]
+    nb -= nb.mean(axis=1, keepdims=True)
+    return np.linalg.eigh(nb.swapaxes(1, 2) @ nb)[1][:, :, 0]   # twice einsum's speed
 
 
 def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -220,8 +221,9 @@ def _local_scatter(points, tree, sample, k) -> np.ndarray:
     """Eigenvalues (s, 3), ascending, of the scatter (mm²) of each ``sample`` point's ``k``
     nearest ``points`` about their centroid."""
     _, idx = tree.query(sample, k=k)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    return np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)
+    nb = points[idx]
+    nb -= nb.mean(axis=1, keepdims=True)
+    return np.linalg.eigvalsh(nb.swapaxes(1, 2) @ nb / k)
 
 
 def _local_sigma(lam: np.ndarray, k: int) -> float:
@@ -236,8 +238,9 @@ def _sample_planes(points, tree, k, samples):
     each (s, 3)."""
     seeds = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
     _, idx = tree.query(points[seeds], k=min(k, len(points)))
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    return idx, nb, np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))[1][:, :, 0]
+    nb = points[idx]
+    nb -= nb.mean(axis=1, keepdims=True)
+    return idx, nb, np.linalg.eigh(nb.swapaxes(1, 2) @ nb)[1][:, :, 0]
 
 
 def _normal_noise_deg(graph: _Graph, samples: int = 300, k: int = 64) -> float:
@@ -662,6 +665,13 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         notes.append(f"the points do not lie on surfaces (local surface variation "
                      f"{variation:.2f}, a surface gives < {MAX_SURFACE_VARIATION}): noise only?")
         return Segmentation(labels, [], [], sigma, time.perf_counter() - start, notes)
+    nearest = None                               # the working points are the cloud
+    if len(work) < len(usable):
+        # each point's nearest working point, looked up on the other core while the surfaces are
+        # found (a KD-tree query lets go of the interpreter): at 10⁶ points 0.8 s, not waited for
+        lookup = ThreadPoolExecutor(max_workers=1)
+        nearest = lookup.submit(graph.tree.query, points[usable], workers=1)
+        lookup.shutdown(wait=False)              # the lookup runs on; its result is taken below
     seg = _Segmenter(graph, settings, sigma)
     if earlier is None:
         found = seg.detect([], progress)
@@ -688,7 +698,8 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     remap[order] = np.arange(len(order))
     work_labels = remap[work_labels]
     found = [found[k] for k in order]
-    labels[usable] = _assign_all(points[usable], work_labels, graph, found)
+    nearest = np.arange(len(usable)) if nearest is None else nearest.result()[1]
+    labels[usable] = _assign_all(points[usable], work_labels[nearest], found)
     patches = []
     for k, (kind, theta, _, _) in enumerate(found):
         members = np.flatnonzero(labels == k)
@@ -795,10 +806,9 @@ def _touching_pairs(graph, work_labels, min_edges=3):
     return [(int(pairs[i, 0]), int(pairs[i, 1])) for i in order if counts[i] >= min_edges]
 
 
-def _assign_all(points, work_labels, graph, found):
-    """Label of every point: its nearest working point's surface, if within its band."""
-    _, nearest = graph.tree.query(points, k=1, workers=-1)   # 10⁶ points: 1.1 s on one core
-    labels = work_labels[nearest]
+def _assign_all(points, labels, found):
+    """Label of every point: its nearest working point's surface (``labels``), if within its
+    band."""
     for k, (kind, theta, _, eps) in enumerate(found):
         members = np.flatnonzero(labels == k)
         far = np.abs(PRIMITIVES[kind].distance(theta, points[members])) > eps
