@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .primitives import PRIMITIVES
-from .unit_vectors import along, tangent_basis
+from .unit_vectors import along, length, tangent_basis
 
 __all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit", "cone_along_axis"]
 
@@ -86,7 +86,7 @@ def _cone_for_axis(points, normals, w, axis):
     v = points - apex[..., None, :]
     axis = np.where(_mean(along(v, axis), w)[..., None] < 0, -axis, axis)
     h = along(v, axis)
-    rho = np.linalg.norm(v - h[..., None] * axis[..., None, :], axis=-1)
+    rho = length(v - h[..., None] * axis[..., None, :])
     angle = np.arctan2(_median(rho, w), _median(h, w))
     return np.concatenate([apex, axis, angle[..., None]], axis=-1)
 
@@ -118,7 +118,7 @@ def cone_along_axis(theta: np.ndarray, points: np.ndarray) -> np.ndarray:
     apex, axis = theta[:3], theta[3:6]
     v = points - apex
     h = v @ axis
-    rho = np.linalg.norm(v - np.outer(h, axis), axis=1)
+    rho = length(v - np.outer(h, axis))
     slope, intercept = np.polyfit(h, rho, 1)
     if not slope > 0:
         return theta
@@ -144,7 +144,8 @@ def initial_theta(kind: str, points: np.ndarray, normals: np.ndarray | None = No
 def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
               iterations: int = 6, valid: np.ndarray | None = None) -> np.ndarray:
     """A fast robust fit of a small patch: the closed-form start, damped Gauss-Newton steps on the
-    geometric distances, one 3σ-MAD trim, more steps. For scoring candidate surfaces (segmentation),
+    geometric distances, one 3σ-MAD trim, more steps (a plane: its closed form, the least-squares
+    plane, before and after the trim). For scoring candidate surfaces (segmentation),
     where :class:`fitting.Model`'s full robust fit would cost too much. Frame of ``points``, mm.
 
     ``points`` (n, 3) give one parameter vector (dim,). A stack of point sets (b, n, 3), with their
@@ -164,31 +165,12 @@ def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
         weight = given                               # 1 for the points kept, 0 for those trimmed
         done = np.zeros(len(x), bool)
         for stage in range(2):
-            mu = np.full(len(x), 1e-3)
-            r = prim.distance(theta, x)
-            cost = np.sum(weight * r ** 2, axis=-1)
-            for _ in range(iterations):
-                basis = prim.chart_basis(theta)
-                jac = prim.jacobian(theta, x) @ prim.retract_jacobian(theta, basis,
-                                                                      np.zeros((len(x), prim.dof)))
-                jw = jac * weight[..., None]
-                a = jw.swapaxes(-1, -2) @ jac
-                damped = a + (mu[:, None] * np.diagonal(a, axis1=-2, axis2=-1))[..., None] \
-                    * np.eye(prim.dof) + 1e-12 * np.eye(prim.dof)
-                step = -_solve(damped, jw.swapaxes(-1, -2) @ r[..., None])[..., 0]
-                trial = prim.canonical(prim.retract(theta, basis, step))
-                r_trial = prim.distance(trial, x)
-                trial_cost = np.sum(weight * r_trial ** 2, axis=-1)
-                better = ~done & (trial_cost < cost)
-                gain = cost - trial_cost
-                theta = np.where(better[:, None], trial, theta)
-                r = np.where(better[:, None], r_trial, r)
-                cost = np.where(better, trial_cost, cost)
-                mu = np.where(better, mu / 3, mu * 10)
-                # converged: further steps change nothing that counts
-                done |= better & (gain <= 1e-9 * trial_cost)
-                if done.all():
-                    break
+            if kind == "plane":      # the closed form (PCA) is the least-squares plane itself
+                if stage:
+                    theta = np.where(done[:, None], theta, prim.canonical(_plane(x, None, weight)))
+                r = prim.distance(theta, x)
+            else:
+                theta, r = _steps(prim, theta, x, weight, done, iterations)
             if stage == 0:
                 centre = _median(r, given)[:, None]
                 deviation = np.abs(r - centre)
@@ -197,6 +179,39 @@ def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
                 done = weight.sum(axis=-1) <= prim.dof + 1   # too few left to refit
         theta = prim.shifted(theta, -origin)
     return theta[0] if single else theta
+
+
+def _steps(prim, theta, x, weight, done, iterations):
+    """Damped Gauss-Newton steps of :func:`quick_fit` on the weighted squared distances of the
+    point sets ``x`` (b, n, 3) to the surfaces ``theta`` (b, dim), for the sets not ``done``
+    (b,); each stops where a step lowers its cost by under 10⁻⁹ of it. Returns the parameters
+    and their distances (b, n)."""
+    done = done.copy()
+    mu = np.full(len(x), 1e-3)
+    r = prim.distance(theta, x)
+    cost = np.sum(weight * r ** 2, axis=-1)
+    for _ in range(iterations):
+        basis = prim.chart_basis(theta)
+        jac = prim.jacobian(theta, x) @ prim.retract_jacobian(theta, basis,
+                                                              np.zeros((len(x), prim.dof)))
+        jw = jac * weight[..., None]
+        a = jw.swapaxes(-1, -2) @ jac
+        damped = a + (mu[:, None] * np.diagonal(a, axis1=-2, axis2=-1))[..., None] \
+            * np.eye(prim.dof) + 1e-12 * np.eye(prim.dof)
+        step = -_solve(damped, jw.swapaxes(-1, -2) @ r[..., None])[..., 0]
+        trial = prim.canonical(prim.retract(theta, basis, step))
+        r_trial = prim.distance(trial, x)
+        trial_cost = np.sum(weight * r_trial ** 2, axis=-1)
+        better = ~done & (trial_cost < cost)
+        gain = cost - trial_cost
+        theta = np.where(better[:, None], trial, theta)
+        r = np.where(better[:, None], r_trial, r)
+        cost = np.where(better, trial_cost, cost)
+        mu = np.where(better, mu / 3, mu * 10)
+        done |= better & (gain <= 1e-9 * trial_cost)   # converged: further steps change nothing
+        if done.all():
+            break
+    return theta, r
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:

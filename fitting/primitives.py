@@ -28,7 +28,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from .unit_vectors import along, norm, retract, retract_jacobian, tangent_basis
+from .unit_vectors import along, length, norm, retract, retract_jacobian, tangent_basis
 
 __all__ = ["Primitive", "Plane", "Sphere", "Cylinder", "Cone", "PRIMITIVES", "FIELDS", "to_fields",
            "from_fields"]
@@ -56,13 +56,18 @@ def _chart(theta0: np.ndarray, dim: int, dof: int) -> np.ndarray:
     return np.zeros(theta0.shape[:-1] + (dim, dof))
 
 
-def _about_axis(w: np.ndarray, a: np.ndarray):
-    """Offsets ``w`` (..., n, 3) from a point of an axis of unit direction ``a`` (..., 3), taken
-    apart: the height along the axis h (..., n), the unit radial direction (..., n, 3) and the
-    radial distance ρ (..., n)."""
+def _height_radius(w: np.ndarray, a: np.ndarray):
+    """Offsets ``w`` (..., n, 3) from a point of an axis of unit direction ``a`` (..., 3): the
+    height along the axis h (..., n), the radial offset (..., n, 3) and its length ρ (..., n)."""
     h = along(w, a)
     q = w - h[..., None] * a[..., None, :]
-    rho = np.linalg.norm(q, axis=-1)
+    return h, q, length(q)
+
+
+def _about_axis(w: np.ndarray, a: np.ndarray):
+    """``w`` taken apart about the axis (:func:`_height_radius`): ``w``, the height h, the unit
+    radial direction (..., n, 3) and the radial distance ρ."""
+    h, q, rho = _height_radius(w, a)
     return w, h, q / np.maximum(rho, _EPS)[..., None], rho
 
 
@@ -201,7 +206,7 @@ class Sphere(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        return np.linalg.norm(points - theta[..., None, :3], axis=-1) - theta[..., 3:4]
+        return length(points - theta[..., None, :3]) - theta[..., 3:4]
 
     @classmethod
     def normals(cls, theta, points):
@@ -257,7 +262,7 @@ class Cylinder(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        return cls._radial(theta, points)[3] - theta[..., 6:7]
+        return _height_radius(points - theta[..., None, 3:6], theta[..., :3])[2] - theta[..., 6:7]
 
     @classmethod
     def normals(cls, theta, points):
@@ -311,7 +316,7 @@ class Cone(Primitive):
 
     @classmethod
     def distance(cls, theta, points):
-        _, h, _, rho = cls._parts(theta, points)
+        h, _, rho = _height_radius(points - theta[..., None, :3], theta[..., 3:6])
         return rho * np.cos(theta[..., 6:7]) - h * np.sin(theta[..., 6:7])
 
     @classmethod

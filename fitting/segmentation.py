@@ -284,14 +284,21 @@ class _Segmenter:
 
     def compatible(self, kind, theta, idx, eps=None) -> np.ndarray:
         """Boolean over ``idx``: within ``eps`` (default 3σ) of the surface, normal within the
-        angle (for a stack of surfaces (b, dim), over a stack of index sets (b, m))."""
+        angle (for a stack of surfaces (b, dim), over a stack of index sets (b, m)). A single
+        surface's normals are computed only where the points are near it."""
         pts = self.g.points[idx]
         eps = self.eps if eps is None else eps
+        prim = PRIMITIVES[kind]
         with np.errstate(invalid="ignore"):
-            near = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
-            nrm = PRIMITIVES[kind].normals(theta, pts)
-            agree = np.abs(np.einsum("...j,...j->...", nrm, self.g.normals[idx])) >= self.cos_max
-        return near & agree
+            near = np.abs(prim.distance(theta, pts)) <= eps
+            if idx.ndim > 1:
+                nrm = prim.normals(theta, pts)
+                return near & (np.abs(np.einsum("...j,...j->...", nrm, self.g.normals[idx]))
+                               >= self.cos_max)
+            at = np.flatnonzero(near)
+            nrm = prim.normals(theta, pts[at])
+            near[at] = np.abs(np.einsum("ij,ij->i", nrm, self.g.normals[idx[at]])) >= self.cos_max
+        return near
 
     def grow(self, kind, theta, seeds, eps=None, within=None) -> np.ndarray:
         """The points compatible with the surface and connected to ``seeds`` through such
