@@ -11,7 +11,7 @@ import numpy as np
 from .primitives import PRIMITIVES
 from .unit_vectors import along, length, tangent_basis
 
-__all__ = ["estimate_normals", "initial_theta", "fit_circle", "quick_fit", "cone_along_axis"]
+__all__ = ["estimate_normals", "neighbourhood_normals", "initial_theta", "fit_circle", "quick_fit", "cone_along_axis"]
 
 _INIT_SAMPLE = 4000  # points used for an initial estimate
 
@@ -21,8 +21,13 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
     k = min(k, len(points))
     from scipy.spatial import cKDTree      # imported here: a labelled fit does not need it
 
-    _, idx = cKDTree(points).query(points, k=k, workers=-1)
-    nb = points[idx]
+    return neighbourhood_normals(points, cKDTree(points).query(points, k=k, workers=-1)[1])
+
+
+def neighbourhood_normals(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """Unit normals (n, 3) by PCA of each point's ``neighbours`` (n, k indices into ``points``;
+    sign arbitrary)."""
+    nb = points[neighbours]
     nb -= nb.mean(axis=1, keepdims=True)
     return np.linalg.eigh(nb.swapaxes(1, 2) @ nb)[1][:, :, 0]   # twice einsum's speed
 

@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import FitError
-from .initial import estimate_normals, quick_fit
+from .initial import estimate_normals, neighbourhood_normals, quick_fit
 from .model import Model
 from .primitives import PRIMITIVES
 from .type_selection import (PLANE_GAIN, PREFERENCE, choose, fit_types, is_crease,
@@ -105,8 +105,8 @@ class Patch:
 
 @dataclass
 class Adjacency:
-    """Two patches that meet: how many of the first one's points lie within a few point spacings
-    of the second (``edges``), and where they meet (``contact``: sample of contact points along
+    """Two patches that meet: how many of the smaller one's points lie within a few point
+    spacings of the larger (``edges``), and where they meet (``contact``: sample of contact points along
     the seam, mm; ``curve``: the analytic intersection where it is a line, for two planes)."""
 
     surfaces: tuple[str, str]
@@ -141,12 +141,22 @@ class Segmentation:
 
 
 class _Graph:
-    """The working subsample: points, normals, kNN graph (CSR, symmetric) and a KD-tree."""
+    """The working subsample: points, normals, kNN graph (CSR, symmetric) and a KD-tree. Normals
+    not given come from each point's ``normal_k`` nearest (:func:`neighbourhood_normals`), found
+    by the graph's own neighbour query."""
 
-    def __init__(self, points, normals, k):
-        self.points, self.normals = points, normals
+    def __init__(self, points, normals, k, normal_k=16):
+        self.points = points
         self.tree = cKDTree(points)
-        dist, idx = self.tree.query(points, k=k + 1, workers=-1)
+        dist, idx = self.tree.query(points, k=k + 1 if normals is not None else max(k + 1, normal_k),
+                                    workers=-1)
+        self._normals = normals
+        if normals is None:     # on the other core, while the graph is built and σ estimated
+            pool = ThreadPoolExecutor(max_workers=1)
+            self._pending = pool.submit(neighbourhood_normals, points,
+                                        idx[:, :min(normal_k, len(points))])
+            pool.shutdown(wait=False)
+        dist, idx = dist[:, :k + 1], idx[:, :k + 1]
         reach = float(np.median(dist[:, -1]))   # the k-th neighbour: robust to duplicate points
         self.spacing, self.reach = float(np.median(dist[:, 1])), reach
         ok = dist[:, 1:] < 2.5 * reach          # no edges across gaps (separate objects)
@@ -155,6 +165,12 @@ class _Graph:
         a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
         self.adj = (a + a.T).tocsr()
         self.edge_rows = np.repeat(np.arange(len(points)), np.diff(self.adj.indptr))
+
+    @property
+    def normals(self) -> np.ndarray:
+        if self._normals is None:
+            self._normals = self._pending.result()
+        return self._normals
 
     def flood(self, admit, seeds: np.ndarray) -> np.ndarray:
         """Indices (sorted) of the points connected to any of ``seeds`` through points that
@@ -169,19 +185,32 @@ class _Graph:
         front = front[admit(front)]
         members = [front]
         count = len(front)
-        indptr, indices = self.adj.indptr, self.adj.indices
         while len(front):
             if count > len(self.points) / 10:
                 return self._flood_all(admit, seeds)
-            starts, counts = indptr[front], indptr[front + 1] - indptr[front]
-            at = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
-            near = np.unique(indices[at])
+            near = np.unique(self.adj.indices[self._edge_slots(front)[0]])
             near = near[~seen[near]]
             seen[near] = True
             front = near[admit(near)]
             members.append(front)
             count += len(front)
         return np.sort(np.concatenate(members))
+
+    def _edge_slots(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the edges of ``nodes`` sit in the graph's CSR arrays, and how many each has."""
+        starts, counts = self.adj.indptr[nodes], np.diff(self.adj.indptr)[nodes]
+        return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum()), counts
+
+    def local_edges(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The edges among ``nodes`` (distinct indices): (rows, cols) as positions in ``nodes``
+        (what ``adj[nodes][:, nodes]`` holds, without scipy's cost per slice: 0.4 ms)."""
+        at, counts = self._edge_slots(nodes)
+        position = np.full(len(self.points), -1)
+        position[nodes] = np.arange(len(nodes))
+        cols = position[self.adj.indices[at]]
+        rows = np.repeat(np.arange(len(nodes)), counts)
+        keep = cols >= 0
+        return rows[keep], cols[keep]
 
     def _flood_all(self, admit, seeds: np.ndarray) -> np.ndarray:
         """:meth:`flood`'s region from every point tested at once: the components of the graph
@@ -331,7 +360,7 @@ class _Segmenter:
             stack[row] = np.resize(nears[j], width)
             real[row, :len(nears[j])] = True
         fit_width = min(96, width)
-        edges = [self.g.adj[nears[j]][:, nears[j]].tocoo() for j in fitted]
+        edges = [self.g.local_edges(nears[j]) for j in fitted]
         rows, cols, found = [], [], []
         for kind in _KINDS:
             thetas = self.local_fit(kind, stack[:, :fit_width], valid=real[:, :fit_width])
@@ -342,10 +371,10 @@ class _Segmenter:
                                  stack[ok_rows]) & real[ok_rows]
             for compatible, row in zip(ok, ok_rows):
                 offset = len(found) * width
-                e = edges[row]
-                keep = compatible[e.row] & compatible[e.col]
-                rows.append(e.row[keep] + offset)
-                cols.append(e.col[keep] + offset)
+                e_rows, e_cols = edges[row]
+                keep = compatible[e_rows] & compatible[e_cols]
+                rows.append(e_rows[keep] + offset)
+                cols.append(e_cols[keep] + offset)
                 found.append((row, kind, thetas[row], compatible))
         if not found:
             return out
@@ -658,14 +687,15 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         notes.append(f"{int((~valid).sum())} points with NaN/infinite coordinates or normals ignored")
     labels = np.full(len(points), -1, np.int64)
     usable = np.flatnonzero(valid)
+    measured = points if len(usable) == len(points) else points[usable]   # (no copy of 24 MB)
     if len(usable) < settings.min_points:
         notes.append(f"only {len(usable)} valid points, fewer than min_points = "
                      f"{settings.min_points}: no surface can be found")
         return Segmentation(labels, [], [], float("nan"), time.perf_counter() - start, notes)
     work = np.sort(_working_sample(usable, settings))
     wpts = points[work]
-    wnrm = normals[work] if normals is not None else estimate_normals(wpts, k=settings.neighbours + 6)
-    graph = _Graph(wpts, wnrm, settings.neighbours)
+    graph = _Graph(wpts, None if normals is None else normals[work], settings.neighbours,
+                   settings.neighbours + 6)
     sigma, variation = _estimate_noise(wpts, graph.tree)
     sigma = settings.noise_mm if settings.noise_mm is not None else max(sigma, 1e-6)
     if variation > MAX_SURFACE_VARIATION:
@@ -677,7 +707,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
         # each point's nearest working point, looked up on the other core while the surfaces are
         # found (a KD-tree query lets go of the interpreter): at 10⁶ points 0.8 s, not waited for
         lookup = ThreadPoolExecutor(max_workers=1)
-        nearest = lookup.submit(graph.tree.query, points[usable], workers=1)
+        nearest = lookup.submit(graph.tree.query, measured, workers=1)
         lookup.shutdown(wait=False)              # the lookup runs on; its result is taken below
     seg = _Segmenter(graph, settings, sigma)
     if earlier is None:
@@ -706,7 +736,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     work_labels = remap[work_labels]
     found = [found[k] for k in order]
     nearest = np.arange(len(usable)) if nearest is None else nearest.result()[1]
-    labels[usable] = _assign_all(points[usable], work_labels[nearest], found)
+    labels[usable] = _assign_all(measured, work_labels[nearest], found)
     patches = []
     for k, (kind, theta, _, _) in enumerate(found):
         members = np.flatnonzero(labels == k)
@@ -833,11 +863,13 @@ def _adjacency(graph, work_labels, patches, samples=32) -> list[Adjacency]:
     for a, b in itertools.combinations(range(len(patches)), 2):
         if trees[a] is None or trees[b] is None:
             continue
-        dist, nearest = trees[b].query(graph.points[members[a]], distance_upper_bound=reach)
+        few, many = (a, b) if len(members[a]) <= len(members[b]) else (b, a)   # fewer queries
+        dist, nearest = trees[many].query(graph.points[members[few]], distance_upper_bound=reach)
         close = np.isfinite(dist)
         if close.sum() < 3:
             continue
-        contact = 0.5 * (graph.points[members[a][close]] + graph.points[members[b][nearest[close]]])
+        contact = 0.5 * (graph.points[members[few][close]]
+                         + graph.points[members[many][nearest[close]]])
         seam = np.linalg.svd(contact - contact.mean(0), full_matrices=False)[2][0]   # its direction
         order = np.argsort(contact @ seam)
         contact = contact[order][np.linspace(0, close.sum() - 1, min(samples, close.sum())).astype(int)]
