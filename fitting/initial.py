@@ -50,8 +50,17 @@ def _centroid(points: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def _median(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``v`` (..., n), over the points where ``w`` is 1."""
-    return np.median(v, axis=-1) if w.all() else np.nanmedian(np.where(w > 0, v, np.nan), axis=-1)
+    """Median over the last axis of ``v`` (..., n), over the points where ``w`` is 1 (and ``v``
+    is not NaN, as ``np.nanmedian`` takes it, which is 5 times slower on these small stacks)."""
+    if w.all():
+        return np.median(v, axis=-1)
+    counted = (w > 0) & ~np.isnan(v)
+    ordered = np.sort(np.where(counted, v, np.inf), axis=-1)       # the counted ones first
+    k = counted.sum(axis=-1)[..., None]
+    lo = np.take_along_axis(ordered, np.maximum(k - 1, 0) // 2, axis=-1)[..., 0]
+    hi = np.take_along_axis(ordered, np.minimum(k // 2, v.shape[-1] - 1), axis=-1)[..., 0]
+    with np.errstate(invalid="ignore"):
+        return np.where(k[..., 0] > 0, (lo + hi) / 2, np.nan)
 
 
 def fit_circle(xy: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, float]:

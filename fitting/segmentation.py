@@ -145,6 +145,8 @@ class _Graph:
     not given come from each point's ``normal_k`` nearest (:func:`neighbourhood_normals`), found
     by the graph's own neighbour query."""
 
+    BULK_FLOOD = 300
+
     def __init__(self, points, normals, k, normal_k=16):
         self.points = points
         self.tree = cKDTree(points)
@@ -164,7 +166,6 @@ class _Graph:
         cols = idx[:, 1:].ravel()[ok.ravel()]
         a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
         self.adj = (a + a.T).tocsr()
-        self.edge_rows = np.repeat(np.arange(len(points)), np.diff(self.adj.indptr))
 
     @property
     def normals(self) -> np.ndarray:
@@ -177,8 +178,10 @@ class _Graph:
         ``admit`` accepts (a function from an index array to booleans), the admitted seeds among
         them: the connected components of the admitted points that hold a seed, found by
         spreading from the seeds, so that only the points next to the region are tested. A
-        region past a tenth of the points is found in one pass over the graph instead
-        (:meth:`_flood_all`: the 38 000 points of a face of 60 000 in 14 ms, not 42)."""
+        region that passes ``BULK_FLOOD`` points is found from every point tested at once
+        instead (:meth:`_flood_all`), whose cost does not grow with the region's width in edges:
+        on the flange at 10⁶ points the regions of 300-6000 points took 144 ms so, 299 level
+        by level."""
         seen = np.zeros(len(self.points), bool)
         front = np.unique(seeds)
         seen[front] = True
@@ -186,7 +189,7 @@ class _Graph:
         members = [front]
         count = len(front)
         while len(front):
-            if count > len(self.points) / 10:
+            if count > self.BULK_FLOOD:
                 return self._flood_all(admit, seeds)
             near = np.unique(self.adj.indices[self._edge_slots(front)[0]])
             near = near[~seen[near]]
@@ -202,8 +205,8 @@ class _Graph:
         return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum()), counts
 
     def local_edges(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The edges among ``nodes`` (distinct indices): (rows, cols) as positions in ``nodes``
-        (what ``adj[nodes][:, nodes]`` holds, without scipy's cost per slice: 0.4 ms)."""
+        """The edges among ``nodes`` (distinct, sorted indices): (rows, cols) as positions in
+        ``nodes`` (what ``adj[nodes][:, nodes]`` holds, without scipy's cost per slice)."""
         at, counts = self._edge_slots(nodes)
         position = np.full(len(self.points), -1)
         position[nodes] = np.arange(len(nodes))
@@ -214,16 +217,16 @@ class _Graph:
 
     def _flood_all(self, admit, seeds: np.ndarray) -> np.ndarray:
         """:meth:`flood`'s region from every point tested at once: the components of the graph
-        kept between admitted points that hold an admitted seed."""
+        among the admitted points that hold an admitted seed."""
         ok = admit(np.arange(len(self.points)))
-        kept = sp.csr_matrix((ok[self.edge_rows] & ok[self.adj.indices], self.adj.indices.copy(),
-                              self.adj.indptr.copy()), shape=self.adj.shape)
-        kept.eliminate_zeros()                        # in place: on copies of the graph's arrays
+        nodes = np.flatnonzero(ok)
+        rows, cols = self.local_edges(nodes)
+        kept = sp.csr_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(nodes),) * 2)
         _, label = connected_components(kept, directed=False)
         seeds = np.unique(seeds)
         held = np.zeros(label.max() + 1, bool)
-        held[label[seeds[ok[seeds]]]] = True
-        return np.flatnonzero(held[label] & ok)
+        held[label[np.searchsorted(nodes, seeds[ok[seeds]])]] = True
+        return nodes[held[label]]
 
 
 def _estimate_noise(points, tree, k=16, surface_k=400, samples=300) -> tuple[float, float]:

@@ -268,10 +268,10 @@ def _true_relations(rec, truth) -> set:
             for r in rec.model.records}
 
 
-@pytest.mark.parametrize("disc_mm", [None, 6.0])
+@pytest.mark.parametrize("disc_mm", [None, 5.0])
 def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits(disc_mm):
-    """Growing spreads from the seeds and tests only the points next to the region (a large
-    region is found in one pass over the graph instead); either way it must reach exactly the
+    """Growing spreads from the seeds and tests only the points next to the region (a region
+    past ``BULK_FLOOD`` points is found from every point tested at once instead); either way it must reach exactly the
     points connected to the seeds through admitted points (two separate faces, 60 % of the
     points admitted, or only those within ``disc_mm`` of two seeds, a region small enough to
     spread to; seeds on both faces and one not admitted)."""
@@ -294,7 +294,7 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     held = np.unique(comp[np.isin(idx, seeds)])
     np.testing.assert_array_equal(grown, idx[np.isin(comp, held)])
     assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
-    assert (len(grown) > len(points) / 10) == (disc_mm is None)     # both ways of growing tested
+    assert (len(grown) > _Graph.BULK_FLOOD) == (disc_mm is None)    # both ways of growing tested
 
 
 def test_segmentation_stops_where_no_free_points_can_hold_a_surface(monkeypatch):
