@@ -11,7 +11,8 @@ import numpy as np
 from .primitives import PRIMITIVES
 from .unit_vectors import along, length, tangent_basis
 
-__all__ = ["estimate_normals", "neighbourhood_normals", "initial_theta", "fit_circle", "quick_fit", "cone_along_axis"]
+__all__ = ["estimate_normals", "neighbourhood_normals", "initial_theta", "fit_circle", "quick_fit",
+           "cone_along_axis"]
 
 _INIT_SAMPLE = 4000  # points used for an initial estimate
 

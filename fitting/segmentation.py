@@ -106,8 +106,9 @@ class Patch:
 @dataclass
 class Adjacency:
     """Two patches that meet: how many of the smaller one's points lie within a few point
-    spacings of the larger (``edges``), and where they meet (``contact``: sample of contact points along
-    the seam, mm; ``curve``: the analytic intersection where it is a line, for two planes)."""
+    spacings of the larger (``edges``), and where they meet (``contact``: sample of contact
+    points along the seam, mm; ``curve``: the analytic intersection where it is a line, for two
+    planes)."""
 
     surfaces: tuple[str, str]
     edges: int
@@ -150,8 +151,8 @@ class _Graph:
     def __init__(self, points, normals, k, normal_k=16):
         self.points = points
         self.tree = cKDTree(points)
-        dist, idx = self.tree.query(points, k=k + 1 if normals is not None else max(k + 1, normal_k),
-                                    workers=-1)
+        wanted = k + 1 if normals is not None else max(k + 1, normal_k)
+        dist, idx = self.tree.query(points, k=wanted, workers=-1)
         self._normals = normals
         if normals is None:     # on the other core, while the graph is built and σ estimated
             pool = ThreadPoolExecutor(max_workers=1)
@@ -202,7 +203,8 @@ class _Graph:
     def _edge_slots(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the edges of ``nodes`` sit in the graph's CSR arrays, and how many each has."""
         starts, counts = self.adj.indptr[nodes], np.diff(self.adj.indptr)[nodes]
-        return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum()), counts
+        at = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        return at, counts
 
     def local_edges(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The edges among ``nodes`` (distinct, sorted indices): (rows, cols) as positions in
