@@ -11,7 +11,7 @@ For parts designed with near-misses (``drafted_block``: a draft, a turned face, 
 off a round radius, a counterbore 0.4 mm off coaxial), each near-miss between found surfaces:
 its size on the truth, the model's total σ for it, whether that resolves it (≥ 5 σ) and whether
 the model enforced it (a resolvable one must never be). Last, the segmentation time per 10⁶
-points.
+points (the median of three runs; target ≤ 2 s).
 
 The fits carry the simulated camera's sensor profile (its systematic error per surface), as the
 station's do; ``--sensor none`` leaves it out (statistical error bars only).
@@ -146,14 +146,19 @@ def main() -> None:
     rng = np.random.default_rng(0)
     pick = rng.choice(len(timing_cloud.points), 1_000_000)
     million = timing_cloud.points[pick] + rng.normal(0, 0.1 / np.sqrt(3), (1_000_000, 3))
-    start = time.perf_counter()
-    result = segment(million)
-    elapsed = time.perf_counter() - start
+    runs = []
+    for _ in range(3):                   # a loaded machine slows single runs: the median of three
+        start = time.perf_counter()
+        result = segment(million)
+        runs.append(time.perf_counter() - start)
     match = match_segments(result.labels, [p.kind for p in result.patches],
                            timing_cloud.labels[pick], timing_cloud.part)
+    elapsed = float(np.median(runs))
     print(f"segmentation of 10⁶ points ({timing_cloud.part.name} resampled): "
-          f"{elapsed:.1f} s, {len(result.patches)} surfaces, "
-          f"{len(match['found'])} of {len(match['found']) + len(match['missed'])} found")
+          f"{elapsed:.2f} s (runs {', '.join(f'{r:.2f}' for r in runs)}), "
+          f"{len(result.patches)} surfaces, "
+          f"{len(match['found'])} of {len(match['found']) + len(match['missed'])} found; "
+          f"target ≤ 2 s per 10⁶ points {'met' if elapsed <= 2.0 else 'MISSED'}")
 
 
 if __name__ == "__main__":

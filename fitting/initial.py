@@ -51,8 +51,9 @@ def _centroid(points: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def _median(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Median over the last axis of ``v`` (..., n), over the points where ``w`` is 1 (and ``v``
-    is not NaN, as ``np.nanmedian`` takes it, which is 5 times slower on these small stacks)."""
+    """Median over the last axis of ``v`` (..., n), over the points where ``w`` is 1: where all
+    are, ``np.median``; else over those whose ``v`` is not NaN either, as ``np.nanmedian``
+    (which is 5 times slower on these small stacks)."""
     if w.all():
         return np.median(v, axis=-1)
     counted = (w > 0) & ~np.isnan(v)

@@ -1,5 +1,7 @@
 """Analytic Jacobians of the primitives and of their charts, against numeric ones."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -148,3 +150,56 @@ def test_fits_on_a_stack_are_the_fits_one_at_a_time_and_padding_counts_for_nothi
     short = quick_fit(kind, points[1, :56], normals[1, :56])
     np.testing.assert_allclose(quick_fit(kind, padded, padded_normals, valid=valid)[1], short,
                                rtol=1e-9, atol=1e-9)
+
+
+def test_vector_helpers_and_the_weighted_median_give_numpys_values_to_the_last_bit():
+    """The cross products, lengths and weighted medians the fits use are written for speed on
+    small stacks; they must be ``np.cross``, ``np.linalg.norm`` and ``np.nanmedian`` exactly."""
+    from fitting.initial import _median
+    from fitting.unit_vectors import cross, length
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(4, 7, 3)), rng.normal(size=(7, 3))
+    np.testing.assert_array_equal(cross(a, b), np.cross(a, b))
+    np.testing.assert_array_equal(cross(a[0, 0], b[0]), np.cross(a[0, 0], b[0]))
+    np.testing.assert_array_equal(length(a), np.linalg.norm(a, axis=-1))
+    for shape in [(9,), (5, 8), (3, 4, 11)]:
+        v = rng.normal(size=shape)
+        v[rng.random(shape) < 0.1] = np.nan              # not counted, as by nanmedian
+        w = (rng.random(shape) < 0.7).astype(float)
+        w[..., -1] = 0.0                                 # (all counted: np.median's own path)
+        if len(shape) > 1:
+            rows = w.reshape(-1, shape[-1])              # (a view)
+            rows[0] = 0.0                                # a row with nothing counted
+            rows[1] = np.eye(shape[-1])[2]               # and one with a single point
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)      # nanmedian of an empty row
+            expected = np.nanmedian(np.where(w > 0, v, np.nan), axis=-1)
+        np.testing.assert_array_equal(_median(v, w), expected)
+
+
+def test_a_quick_plane_fit_is_the_least_squares_plane_of_its_inliers():
+    """A plane's closed form (the PCA plane) is its least-squares fit: the quick fit is that of
+    all the points, then that of the points within 3σ (MAD) of it."""
+    from fitting.initial import quick_fit
+    from hardware_sim.surface_samples import sample_plane
+
+    rng = np.random.default_rng(4)
+    points = sample_plane(rng, [0.1, -0.2, 1], 3.0, 400, centre=[0, 0, 3], size=(30, 20),
+                          sigma=0.2)[0]
+    points[:20] += [0.0, 0.0, 4.0]                        # outliers off the face
+    theta = quick_fit("plane", points)
+
+    def pca(p):
+        c = p.mean(axis=0)
+        n = np.linalg.eigh((p - c).T @ (p - c))[1][:, 0]
+        return n, n @ c
+
+    n, d = pca(points)
+    r = points @ n - d
+    spread = 1.4826 * np.median(np.abs(r - np.median(r)))
+    n, d = pca(points[np.abs(r - np.median(r)) <= 3 * spread])
+    if n @ theta[:3] < 0:
+        n, d = -n, -d
+    np.testing.assert_allclose(theta, np.r_[n, d], atol=1e-9)
+    assert not np.isin(np.arange(20), np.flatnonzero(np.abs(points @ n - d) <= 3 * spread)).any()

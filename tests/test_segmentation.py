@@ -290,7 +290,10 @@ def test_a_surface_grown_from_its_seeds_is_the_component_of_the_points_it_admits
     grown = graph.flood(lambda idx: admitted[idx], seeds)
     # the truth: scipy's components of the graph on the admitted points, those holding a seed
     idx = np.flatnonzero(admitted)
-    _, comp = connected_components(graph.adj[idx][:, idx], directed=False)
+    sub = graph.adj[idx][:, idx].tocoo()
+    rows, cols = graph.local_edges(idx)                 # the same edges, without scipy's slicing
+    assert sorted(zip(rows, cols)) == sorted(zip(sub.row, sub.col))
+    _, comp = connected_components(sub, directed=False)
     held = np.unique(comp[np.isin(idx, seeds)])
     np.testing.assert_array_equal(grown, idx[np.isin(comp, held)])
     assert (grown < 3000).any() and (grown >= 3000).any() and admitted[grown].all()
