@@ -144,22 +144,23 @@ class Segmentation:
 class _Graph:
     """The working subsample: points, normals, kNN graph (CSR, symmetric) and a KD-tree. Normals
     not given come from each point's ``normal_k`` nearest (:func:`neighbourhood_normals`), found
-    by the graph's own neighbour query."""
+    by the graph's own neighbour query, their eigenproblems solved on the other core while the
+    graph is built and σ estimated."""
 
     BULK_FLOOD = 300
 
     def __init__(self, points, normals, k, normal_k=16):
         self.points = points
         self.tree = cKDTree(points)
+        self._normals = normals
         wanted = k + 1 if normals is not None else max(k + 1, normal_k)
         dist, idx = self.tree.query(points, k=wanted, workers=-1)
-        self._normals = normals
-        if normals is None:     # on the other core, while the graph is built and σ estimated
+        if normals is None:
             pool = ThreadPoolExecutor(max_workers=1)
             self._pending = pool.submit(neighbourhood_normals, points,
                                         idx[:, :min(normal_k, len(points))])
             pool.shutdown(wait=False)
-        dist, idx = dist[:, :k + 1], idx[:, :k + 1]
+            dist, idx = self._nearest_of(dist, idx, k + 1)
         reach = float(np.median(dist[:, -1]))   # the k-th neighbour: robust to duplicate points
         self.spacing, self.reach = float(np.median(dist[:, 1])), reach
         ok = dist[:, 1:] < 2.5 * reach          # no edges across gaps (separate objects)
@@ -167,6 +168,20 @@ class _Graph:
         cols = idx[:, 1:].ravel()[ok.ravel()]
         a = sp.coo_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(points),) * 2)
         self.adj = (a + a.T).tocsr()
+
+    def _nearest_of(self, dist, idx, k):
+        """The ``k`` nearest as a query of ``k`` gives them, from a query of more (``dist``,
+        ``idx``): the same set where the k-th and the next lie at different distances and the
+        point has no twin (the first is then the point itself); the rows with a tie there are
+        asked again (a RealSense crop's grid of quantised depths has such ties, and its
+        segmentation changed with them)."""
+        if dist.shape[1] <= k:
+            return dist, idx
+        tied = np.flatnonzero((dist[:, k - 1] == dist[:, k]) | (dist[:, 1] == 0.0))
+        dist, idx = dist[:, :k].copy(), idx[:, :k].copy()
+        if len(tied):
+            dist[tied], idx[tied] = self.tree.query(self.points[tied], k=k, workers=-1)
+        return dist, idx
 
     @property
     def normals(self) -> np.ndarray:

@@ -316,3 +316,17 @@ def test_segmentation_stops_where_no_free_points_can_hold_a_surface(monkeypatch)
     seg = segment(points)
     assert sorted(p.kind for p in seg.patches) == ["cylinder", "plane", "sphere"]
     assert rounds.count("retry") == 2 and None not in rounds       # one per pass: detect, reclaim, detect
+
+
+def test_the_graph_is_the_same_whether_its_query_also_serves_the_normals():
+    """Without normals the graph's neighbour query is one of the normals' 16: its 10 nearest
+    must be the graph a query of 10 gives, on a sensor-like grid of quantised depths too, where
+    many neighbours tie in distance (and a twin of a point sits at distance 0)."""
+    rng = np.random.default_rng(8)
+    grid = np.stack(np.meshgrid(np.arange(60.0), np.arange(50.0)), axis=-1).reshape(-1, 2)
+    points = np.column_stack([grid, np.round(0.05 * grid[:, 0] + rng.normal(0, 0.3, len(grid)))])
+    points = np.vstack([points, points[:5]])                     # twins
+    own = _Graph(points, None, 10)
+    given = _Graph(points, own.normals, 10)                      # the graph's query of 10 alone
+    assert (own.adj != given.adj).nnz == 0
+    np.testing.assert_array_equal(own.normals, estimate_normals(points, k=16))
