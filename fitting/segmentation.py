@@ -756,12 +756,9 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     work_labels = remap[work_labels]
     found = [found[k] for k in order]
     nearest = np.arange(len(usable)) if nearest is None else nearest.result()[1]
-    labels[usable] = _assign_all(measured, work_labels[nearest], found)
-    patches = []
-    for k, (kind, theta, _, _) in enumerate(found):
-        members = np.flatnonzero(labels == k)
-        r = PRIMITIVES[kind].distance(theta, points[members])
-        patches.append(Patch(f"S{k}", kind, np.asarray(theta), members, float(np.sqrt(np.mean(r ** 2)))))
+    labels[usable], kept = _assign_all(measured, work_labels[nearest], found)
+    patches = [Patch(f"S{k}", kind, np.asarray(theta), usable[members], rms)
+               for k, ((kind, theta, _, _), (members, rms)) in enumerate(zip(found, kept))]
     adjacency = _adjacency(graph, work_labels, patches)
     carried = {origin[k]: f"S{i}" for i, k in enumerate(order) if origin[k] is not None}
     return Segmentation(labels, patches, adjacency, float(seg.sigma), time.perf_counter() - start,
@@ -865,12 +862,16 @@ def _touching_pairs(graph, work_labels, min_edges=3):
 
 def _assign_all(points, labels, found):
     """Label of every point: its nearest working point's surface (``labels``), if within its
-    band."""
+    band; and each surface's points so labelled (indices into ``points``) with their RMS
+    distance to it (mm)."""
+    kept = []
     for k, (kind, theta, _, eps) in enumerate(found):
         members = np.flatnonzero(labels == k)
-        far = np.abs(PRIMITIVES[kind].distance(theta, points[members])) > eps
+        r = PRIMITIVES[kind].distance(theta, points[members])
+        far = np.abs(r) > eps
         labels[members[far]] = -1
-    return labels
+        kept.append((members[~far], float(np.sqrt(np.mean(r[~far] ** 2)))))
+    return labels, kept
 
 
 def _adjacency(graph, work_labels, patches, samples=32) -> list[Adjacency]:
