@@ -238,7 +238,9 @@ class _Graph:
         ok = admit(np.arange(len(self.points)))
         nodes = np.flatnonzero(ok)
         rows, cols = self.local_edges(nodes)
-        kept = sp.csr_matrix((np.ones(len(rows), bool), (rows, cols)), shape=(len(nodes),) * 2)
+        indptr = np.zeros(len(nodes) + 1, np.int64)            # the rows come in order: CSR as
+        np.cumsum(np.bincount(rows, minlength=len(nodes)), out=indptr[1:])   # it stands
+        kept = sp.csr_matrix((np.ones(len(cols), bool), cols, indptr), shape=(len(nodes),) * 2)
         _, label = connected_components(kept, directed=False)
         seeds = np.unique(seeds)
         held = np.zeros(label.max() + 1, bool)
