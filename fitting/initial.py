@@ -200,21 +200,25 @@ def quick_fit(kind: str, points: np.ndarray, normals: np.ndarray | None = None,
 def _steps(prim, theta, x, weight, done, iterations):
     """Damped Gauss-Newton steps of :func:`quick_fit` on the weighted squared distances of the
     point sets ``x`` (b, n, 3) to the surfaces ``theta`` (b, dim), for the sets not ``done``
-    (b,); each stops where a step lowers its cost by under 10⁻⁹ of it. Returns the parameters
-    and their distances (b, n)."""
+    (b,); each stops where a step lowers its cost by under 10⁻⁹ of it. Where no set moved, the
+    next step is damped more on the same normal equations (a cone's fit: 89 of 492 steps).
+    Returns the parameters and their distances (b, n)."""
     done = done.copy()
     mu = np.full(len(x), 1e-3)
     r = prim.distance(theta, x)
     cost = np.sum(weight * r ** 2, axis=-1)
+    jac = None
     for _ in range(iterations):
-        basis = prim.chart_basis(theta)
-        jac = prim.jacobian(theta, x) @ prim.retract_jacobian(theta, basis,
-                                                              np.zeros((len(x), prim.dof)))
-        jw = jac * weight[..., None]
-        a = jw.swapaxes(-1, -2) @ jac
+        if jac is None:      # the first step, or some set moved: the normal equations anew
+            basis = prim.chart_basis(theta)
+            jac = prim.jacobian(theta, x) @ prim.retract_jacobian(theta, basis,
+                                                                  np.zeros((len(x), prim.dof)))
+            jw = jac * weight[..., None]
+            a = jw.swapaxes(-1, -2) @ jac
+            g = jw.swapaxes(-1, -2) @ r[..., None]
         damped = a + (mu[:, None] * np.diagonal(a, axis1=-2, axis2=-1))[..., None] \
             * np.eye(prim.dof) + 1e-12 * np.eye(prim.dof)
-        step = -_solve(damped, jw.swapaxes(-1, -2) @ r[..., None])[..., 0]
+        step = -_solve(damped, g)[..., 0]
         trial = prim.canonical(prim.retract(theta, basis, step))
         r_trial = prim.distance(trial, x)
         trial_cost = np.sum(weight * r_trial ** 2, axis=-1)
@@ -227,6 +231,8 @@ def _steps(prim, theta, x, weight, done, iterations):
         done |= better & (gain <= 1e-9 * trial_cost)   # converged: further steps change nothing
         if done.all():
             break
+        if better.any():
+            jac = None
     return theta, r
 
 

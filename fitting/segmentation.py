@@ -457,16 +457,17 @@ class _Segmenter:
         blurred normals kept points out of their faces (a cone fitted into a box corner), not a
         surface of its own. Returns the indices (into ``found``, in order) of the patches kept."""
         order = sorted(range(len(found)), key=lambda k: -len(found[k][2]))
-        trees = {k: cKDTree(self.g.points[found[k][2]]) for k in order}
-        keep = []
+        trees = {k: cKDTree(self.g.points[found[k][2]]) for k in order[:-1]}   # (the smallest:
+        keep = []                                                              # never asked)
         for rank, k in enumerate(order):
             pts = self.g.points[found[k][2]]
             covered = np.zeros(len(pts), bool)
             for j in order[:rank]:
                 kind, theta, _, eps = found[j]
-                near_surface = np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps
-                near_points = np.isfinite(trees[j].query(pts, distance_upper_bound=3 * self.g.reach)[0])
-                covered |= near_surface & near_points
+                near = np.flatnonzero(np.abs(PRIMITIVES[kind].distance(theta, pts)) <= eps)
+                # of the points within its band, those next to its points
+                covered[near] |= np.isfinite(trees[j].query(
+                    pts[near], distance_upper_bound=3 * self.g.reach)[0])
             if covered.mean() <= 0.5:
                 keep.append(k)
             else:
