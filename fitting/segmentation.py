@@ -24,8 +24,9 @@ A warm start (``earlier``: the same cloud before its last views) grows the earli
 first, seeded where they were, keeps their order and detects new ones in what they leave.
 
 Clouds above ``working_points`` are segmented on a fixed subsample; every point is then assigned
-to the surface of its nearest subsample neighbour if it lies within 3σ of it. Millimetres; the
-frame of the points given.
+to the surface of its nearest subsample neighbour if it lies within 3σ of it (the neighbours are
+looked up on a second thread while the surfaces are found, as are the normals' eigenproblems
+where the normals are estimated). Millimetres; the frame of the points given.
 """
 
 from __future__ import annotations
