@@ -196,9 +196,9 @@ class _Graph:
         them: the connected components of the admitted points that hold a seed, found by
         spreading from the seeds, so that only the points next to the region are tested. A
         region that passes ``BULK_FLOOD`` points is found from every point tested at once
-        instead (:meth:`_flood_all`), whose cost does not grow with the region's width in edges:
-        on the flange at 10⁶ points the regions of 300-6000 points took 144 ms so, 299 level
-        by level."""
+        instead (:meth:`_flood_all`), at a cost that does not grow with how many steps of the
+        graph the region spans: on the flange at 10⁶ points the regions of 300-6000 points took
+        144 ms so, 299 ms step by step."""
         seen = np.zeros(len(self.points), bool)
         front = np.unique(seeds)
         seen[front] = True
