@@ -234,7 +234,7 @@ def refit(patterns: list[str], out_dir: str | Path, config_path: str | None = No
     return ordered
 
 
-def _run(sessions: list[Path], args: tuple, scheduler: str | None, workers: int | None,
+def _run(sessions: list[Path | str], args: tuple, scheduler: str | None, workers: int | None,
          progress: bool):
     """Each session's row as it is done: in this process, or by Dask."""
     from tqdm import tqdm

@@ -11,8 +11,8 @@ import numpy as np
 from .primitives import PRIMITIVES
 from .unit_vectors import along, length, tangent_basis
 
-__all__ = ["estimate_normals", "neighbourhood_normals", "initial_theta", "fit_circle", "quick_fit",
-           "cone_along_axis"]
+__all__ = ["estimate_normals", "neighbourhood_normals", "neighbourhood_scatter", "initial_theta",
+           "fit_circle", "quick_fit", "cone_along_axis"]
 
 _INIT_SAMPLE = 4000  # points used for an initial estimate
 
@@ -28,9 +28,17 @@ def estimate_normals(points: np.ndarray, k: int = 16) -> np.ndarray:
 def neighbourhood_normals(points: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
     """Unit normals (n, 3) by PCA of each point's ``neighbours`` (n, k indices into ``points``;
     sign arbitrary)."""
+    return np.linalg.eigh(neighbourhood_scatter(points, neighbours)[1])[1][:, :, 0]
+
+
+def neighbourhood_scatter(points: np.ndarray, neighbours: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The points of each neighbourhood (``neighbours``: n, k indices into ``points``) about
+    their centroid (n, k, 3, mm), and their scatter matrices (n, 3, 3, mm²; by ``matmul``,
+    twice ``einsum``'s speed)."""
     nb = points[neighbours]
     nb -= nb.mean(axis=1, keepdims=True)
-    return np.linalg.eigh(nb.swapaxes(1, 2) @ nb)[1][:, :, 0]   # twice einsum's speed
+    return nb, nb.swapaxes(1, 2) @ nb
 
 
 def _lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +42,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import FitError
-from .initial import estimate_normals, neighbourhood_normals, quick_fit
+from .initial import estimate_normals, neighbourhood_normals, neighbourhood_scatter, quick_fit
 from .model import Model
 from .primitives import PRIMITIVES
 from .type_selection import (PLANE_GAIN, PREFERENCE, choose, fit_types, is_crease,
@@ -142,6 +142,15 @@ class Segmentation:
         return next(p for p in self.patches if p.id == sid)
 
 
+def _on_other_core(function, *args, **kwargs) -> Future:
+    """``function(*args, **kwargs)`` started on a thread of its own (numpy's and scipy's large
+    array work there lets go of the interpreter); its result is taken from the future."""
+    pool = ThreadPoolExecutor(max_workers=1)
+    future = pool.submit(function, *args, **kwargs)
+    pool.shutdown(wait=False)                # the work runs on; no more is given to the pool
+    return future
+
+
 class _Graph:
     """The working subsample: points, normals, kNN graph (CSR, symmetric) and a KD-tree. Normals
     not given come from each point's ``normal_k`` nearest (:func:`neighbourhood_normals`), found
@@ -157,10 +166,8 @@ class _Graph:
         wanted = k + 1 if normals is not None else max(k + 1, normal_k)
         dist, idx = self.tree.query(points, k=wanted, workers=-1)
         if normals is None:
-            pool = ThreadPoolExecutor(max_workers=1)
-            self._pending = pool.submit(neighbourhood_normals, points,
-                                        idx[:, :min(normal_k, len(points))])
-            pool.shutdown(wait=False)
+            self._pending = _on_other_core(neighbourhood_normals, points,
+                                           idx[:, :min(normal_k, len(points))])
             dist, idx = self._nearest_of(dist, idx, k + 1)
         reach = float(np.median(dist[:, -1]))   # the k-th neighbour: robust to duplicate points
         self.spacing, self.reach = float(np.median(dist[:, 1])), reach
@@ -208,7 +215,7 @@ class _Graph:
         while len(front):
             if count > self.BULK_FLOOD:
                 return self._flood_all(admit, seeds)
-            near = np.unique(self.adj.indices[self._edge_slots(front)[0]])
+            near = self.neighbours_of(front)
             near = near[~seen[near]]
             seen[near] = True
             front = near[admit(near)]
@@ -222,6 +229,10 @@ class _Graph:
         at = np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
         return at, counts
 
+    def neighbours_of(self, nodes: np.ndarray) -> np.ndarray:
+        """The distinct points (sorted) joined by an edge to any of ``nodes``."""
+        return np.unique(self.adj.indices[self._edge_slots(nodes)[0]])
+
     def local_edges(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The edges among ``nodes`` (distinct, sorted indices): (rows, cols) as positions in
         ``nodes`` (what ``adj[nodes][:, nodes]`` holds, without scipy's cost per slice)."""
@@ -233,16 +244,21 @@ class _Graph:
         keep = cols >= 0
         return rows[keep], cols[keep]
 
+    def components_among(self, nodes: np.ndarray) -> np.ndarray:
+        """The connected component of each of ``nodes`` (distinct, sorted indices) in the graph
+        kept among them: a label per node."""
+        rows, cols = self.local_edges(nodes)
+        indptr = np.zeros(len(nodes) + 1, np.int64)            # the rows come in order: CSR as
+        np.cumsum(np.bincount(rows, minlength=len(nodes)), out=indptr[1:])   # it stands
+        kept = sp.csr_matrix((np.ones(len(cols), bool), cols, indptr), shape=(len(nodes),) * 2)
+        return connected_components(kept, directed=False)[1]
+
     def _flood_all(self, admit, seeds: np.ndarray) -> np.ndarray:
         """:meth:`flood`'s region from every point tested at once: the components of the graph
         among the admitted points that hold an admitted seed."""
         ok = admit(np.arange(len(self.points)))
         nodes = np.flatnonzero(ok)
-        rows, cols = self.local_edges(nodes)
-        indptr = np.zeros(len(nodes) + 1, np.int64)            # the rows come in order: CSR as
-        np.cumsum(np.bincount(rows, minlength=len(nodes)), out=indptr[1:])   # it stands
-        kept = sp.csr_matrix((np.ones(len(cols), bool), cols, indptr), shape=(len(nodes),) * 2)
-        _, label = connected_components(kept, directed=False)
+        label = self.components_among(nodes)
         seeds = np.unique(seeds)
         held = np.zeros(label.max() + 1, bool)
         held[label[np.searchsorted(nodes, seeds[ok[seeds]])]] = True
@@ -273,9 +289,7 @@ def _local_scatter(points, tree, sample, k) -> np.ndarray:
     """Eigenvalues (s, 3), ascending, of the scatter (mm²) of each ``sample`` point's ``k``
     nearest ``points`` about their centroid."""
     _, idx = tree.query(sample, k=k)
-    nb = points[idx]
-    nb -= nb.mean(axis=1, keepdims=True)
-    return np.linalg.eigvalsh(nb.swapaxes(1, 2) @ nb / k)
+    return np.linalg.eigvalsh(neighbourhood_scatter(points, idx)[1] / k)
 
 
 def _local_sigma(lam: np.ndarray, k: int) -> float:
@@ -290,9 +304,8 @@ def _sample_planes(points, tree, k, samples):
     each (s, 3)."""
     seeds = np.random.default_rng(0).choice(len(points), min(samples, len(points)), replace=False)
     _, idx = tree.query(points[seeds], k=min(k, len(points)))
-    nb = points[idx]
-    nb -= nb.mean(axis=1, keepdims=True)
-    return idx, nb, np.linalg.eigh(nb.swapaxes(1, 2) @ nb)[1][:, :, 0]
+    nb, scatter = neighbourhood_scatter(points, idx)
+    return idx, nb, np.linalg.eigh(scatter)[1][:, :, 0]
 
 
 def _normal_noise_deg(graph: _Graph, samples: int = 300, k: int = 64) -> float:
@@ -582,7 +595,7 @@ class _Segmenter:
         plane does)."""
         inside = np.zeros(len(self.free), bool)
         inside[support] = True
-        border = np.unique(self.g.adj[support].indices)
+        border = self.g.neighbours_of(support)
         border = border[self.free[border] & ~inside[border]]
         if not len(border):
             return False
@@ -619,7 +632,7 @@ class _Segmenter:
         """The free points, the label of the connected set of free points each is in, and the
         sets' sizes."""
         free = np.flatnonzero(self.free)
-        _, label = connected_components(self.g.adj[free][:, free], directed=False)
+        label = self.g.components_among(free)
         return free, label, np.bincount(label)
 
     def room_left(self, free, label, sizes) -> bool:
@@ -730,9 +743,7 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
     if len(work) < len(usable):
         # each point's nearest working point, looked up on the other core while the surfaces are
         # found (a KD-tree query lets go of the interpreter): at 10⁶ points 0.8 s, not waited for
-        lookup = ThreadPoolExecutor(max_workers=1)
-        nearest = lookup.submit(graph.tree.query, measured, workers=1)
-        lookup.shutdown(wait=False)              # the lookup runs on; its result is taken below
+        nearest = _on_other_core(graph.tree.query, measured, workers=1)
     seg = _Segmenter(graph, settings, sigma)
     if earlier is None:
         found = seg.detect([], progress)
