@@ -53,8 +53,9 @@ def open_devices(config: StationConfig, part: str | None = None):
               else DepthaiCamera(config.camera.stereo, config.camera.capture, config.camera.device_id))
     try:
         with write_faults(bench.faults.write_error) if simulated else contextlib.nullcontext():
-            table.open()
+            table.open(wait=False)        # the table homes while the camera starts (boots)
             camera.connect()
+            table.ready()
             yield Devices(table, camera, bench)
     finally:
         table.close()

@@ -34,6 +34,7 @@ KNOWN_BOARDS = {(0x2341, 0x0043): "Arduino Uno", (0x2341, 0x0001): "Arduino Uno"
                 (0x1A86, 0x7523): "CH340 USB-serial (Uno/Nano clone)",
                 (0x0403, 0x6001): "FTDI USB-serial", (0x10C4, 0xEA60): "CP210x USB-serial"}
 POLL_PERIOD_S = 0.2            # ? at 5 Hz at most
+HOMING_TIMEOUT_S = 60.0        # a homing cycle: at most a turn at the seek rate, then the locate
 _SILENT = ("; the controller stopped answering (a loose cable, electrical noise on the line, a "
            "board that hung): check it, then resume the scan")
 _UNPLUGGED = "; check the board's USB cable and power, then resume the scan"
@@ -135,21 +136,42 @@ class GrblTurntable:
         self._alarm: int | None = None     # the last ALARM:N seen
         self._halted = False               # a limit alarm: GRBL serves nothing until a reset
         self._pending_wco: float | None = None   # the offset to set again once unlocked
+        # a $H sent and not yet answered (open(wait=False)): its deadline (monotonic) and timeout
+        self._homing: tuple[float, float] | None = None
         self.reconnects = 0
         self.banner = ""
 
     # --- connection ---------------------------------------------------------------------------
-    def open(self) -> "GrblTurntable":
+    def open(self, wait: bool = True) -> "GrblTurntable":
         """Open the port, wait for the banner, clear a start-up lock (home or unlock), read
-        ``$$``; a port lost or a board reset on the way is met as in a move (:meth:`_reopen`)."""
+        ``$$``; a port lost or a board reset on the way is met as in a move (:meth:`_reopen`).
+
+        ``wait`` False: where the table homes on opening, return as soon as ``$H`` is sent, so
+        that other devices connect while it turns (an OAK-D boots for seconds, homing takes up
+        to a turn at the seek rate); :meth:`ready`, or any exchange with the board, waits for
+        the homing cycle to end and reads ``$$``."""
         try:
-            return self._open()
+            self._open(wait)
         except (PortLost, TurntableReset) as exc:
             log.warning("turntable: %s while opening; opening again", exc)
             self._reopen()
-            return self
+        return self
 
-    def _open(self) -> "GrblTurntable":
+    def ready(self) -> "GrblTurntable":
+        """Wait for the homing cycle :meth:`open` left running (``wait=False``) to end, then
+        read ``$$`` and the work offset; at once if none is. A port lost or a board reset on
+        the way: opened again, as in :meth:`open`."""
+        if self._homing is None:
+            return self
+        try:
+            self._finish_homing()
+            self._read_state()
+        except (PortLost, TurntableReset) as exc:
+            log.warning("turntable: %s while homing; opening again", exc)
+            self._reopen()
+        return self
+
+    def _open(self, wait: bool = True) -> "GrblTurntable":
         try:
             self._serial = serial.Serial(self.port, self.baudrate, timeout=0.05, exclusive=True)
         except serial.SerialException as exc:
@@ -167,18 +189,31 @@ class GrblTurntable:
                 raise PortNotFound(f"no permission to open {self.port}; add your user to the "
                                    "dialout group (sudo usermod -aG dialout $USER) and log in again")
             raise PortNotFound(f"cannot open {self.port}: {text}; {describe_ports()}")
-        self._halted, self._pending_wco = False, None
+        self._halted, self._pending_wco, self._homing = False, None, None
         locked = self._await_banner()
-        if locked:
-            if self.home_on_open:
-                self.home()
-            elif self.unlock_on_alarm:
-                self.unlock()
-        self.settings = self.read_settings()
-        self._read_offset()           # none after a reboot; a board that did not reset keeps G92
+        if locked and self.home_on_open:
+            self._start_homing()
+            if not wait:
+                return self
+            self._finish_homing()
+        elif locked and self.unlock_on_alarm:
+            self.unlock()
+        self._read_state()
         return self
 
+    def _read_state(self) -> None:
+        self.settings = self.read_settings()
+        self._read_offset()           # none after a reboot; a board that did not reset keeps G92
+
     def close(self) -> None:
+        """Close the port; a homing cycle still running (``open(wait=False)``) is stopped
+        first by a soft reset, as GRBL allows."""
+        if self._homing is not None:
+            self._homing = None
+            try:
+                self._write(b"\x18")
+            except PortLost:
+                pass
         if self._serial is not None:
             try:
                 self._serial.close()
@@ -271,9 +306,14 @@ class GrblTurntable:
 
     def command(self, line: str, timeout_s: float | None = None) -> list[str]:
         """Send one line, return the lines before its ``ok``; ``error:N`` and ``ALARM:N`` raise."""
+        self.ready()
         self._write(line.encode("ascii") + b"\n")
         limit = self.reply_timeout_s if timeout_s is None else timeout_s
-        deadline = time.monotonic() + limit
+        return self._replies(line, time.monotonic() + limit, limit)
+
+    def _replies(self, line: str, deadline: float, limit: float) -> list[str]:
+        """The lines the board sends before its ``ok`` to ``line``, until ``deadline``
+        (``time.monotonic()``; ``limit`` s after sending)."""
         lines = []
         while time.monotonic() < deadline:
             reply = self._readline()
@@ -294,6 +334,7 @@ class GrblTurntable:
 
     def _status_now(self) -> TableStatus:
         """Send ``?`` and parse its report (skipping unrelated lines)."""
+        self.ready()
         for _ in range(2):
             self._write(b"?")
             deadline = time.monotonic() + self.reply_timeout_s / 2
@@ -418,11 +459,22 @@ class GrblTurntable:
             wco, self._pending_wco = self._pending_wco, None
             self._restore_offset(wco)
 
-    def home(self, timeout_s: float = 60.0) -> None:
+    def home(self, timeout_s: float = HOMING_TIMEOUT_S) -> None:
         """Run the homing cycle (``$H``; needs ``$22=1`` and a home switch); after a limit
         alarm, soft reset first. Machine zero is the switch; the work offset is cleared."""
+        self.ready()
+        self._start_homing(timeout_s)
+        self._finish_homing()
+
+    def _start_homing(self, timeout_s: float = HOMING_TIMEOUT_S) -> None:
         self._reset_if_halted()
-        self.command("$H", timeout_s=timeout_s)
+        self._write(b"$H\n")
+        self._homing = (time.monotonic() + timeout_s, timeout_s)
+
+    def _finish_homing(self) -> None:
+        """Wait for the ``ok`` that ends the homing cycle :meth:`_start_homing` began."""
+        (deadline, limit), self._homing = self._homing, None
+        self._replies("$H", deadline, limit)
         self._wco, self._pending_wco = 0.0, None
 
     def reset(self) -> None:
@@ -431,7 +483,7 @@ class GrblTurntable:
         set again (at once, or by :meth:`unlock` if the controller comes back locked)."""
         wco = self._wco
         self._write(b"\x18")
-        self._halted = False
+        self._halted, self._homing = False, None
         locked = self._await_banner()
         self._read_offset()
         if locked:

@@ -87,6 +87,28 @@ def test_home_on_open_with_a_home_switch():
             assert sim.table_angle_deg % 360 == pytest.approx(20.0)
 
 
+def test_opened_without_waiting_the_table_homes_while_the_caller_goes_on():
+    """open(wait=False) returns once $H is sent (the station starts its camera meanwhile);
+    ready() waits for the cycle and reads $$; a close before that stops the table."""
+    settings = {**TURNTABLE_SETTINGS, 22: 1.0, 25: 1800.0}        # seeks at 30°/s: 3 s to 90°
+    with GrblSimulator(settings=settings, boot_delay_s=0.05, home_switch_deg=90.0) as sim:
+        table = GrblTurntable(sim.port, home_on_open=True).open(wait=False)
+        assert sim.table_angle_deg % 360 < 60.0 and not table.settings   # still on its way
+        table.ready()
+        assert sim.table_angle_deg % 360 == pytest.approx(90.0)
+        assert table.settings[25] == 1800.0 and table.status().mpos == 0.0
+        table.move_to(-60.0)                           # 60° short of the switch
+        table.close()
+        time.sleep(0.3)                                # (the board sees the port closed)
+        table = GrblTurntable(sim.port, home_on_open=True).open(wait=False)
+        assert not table.settings                      # homing, not yet answered
+        table.close()                                  # a soft reset stops the cycle
+        time.sleep(0.3)
+        stopped = sim.table_angle_deg % 360
+        time.sleep(0.5)
+        assert sim.table_angle_deg % 360 == pytest.approx(stopped) and stopped < 80.0
+
+
 def test_missing_port_lists_the_ports_that_exist():
     with pytest.raises(PortNotFound, match="/dev/ttyNOPE does not exist; .*(ports that exist|no serial ports)"):
         GrblTurntable("/dev/ttyNOPE").open()
