@@ -38,11 +38,16 @@ face and cylinder found with the right type, 10⁵ points in ≤ 10 s and 2·10�
 summary counts the wrong curved types: spheres and cones anywhere but the spheres of bowls,
 cylinders on bowls and on the box crops (the RealSense crops and the milk carton).
 
+Then each object of the tabletop scenes, bowls aside, cut out with what lies round it
+(:func:`object_crops`: its image box ±40 px) and fitted as a cloud of its own, as a user fits one
+part of a frame: other sizes and other shares of table than the scenes they come from, checked
+as their objects are (``--no-crops`` skips them).
+
 Segmentation draws its seed points from a fixed random stream; ``--seeds N`` fits each cloud
 with N streams (the checks and wrong types summed over all; the baselines, the angles and the
 deprojection table from the first): a type that holds on one stream may not on others.
 
-    python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles] [--seeds N]
+    python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles] [--no-crops] [--seeds N]
 """
 
 from __future__ import annotations
@@ -72,6 +77,7 @@ LYING = {"learn32": {3}, "learn34": {2}, "learn37": {2}}
 BOWLS = {"learn33": {4}, "learn34": {4}, "learn35": {4}, "learn36": {3}, "learn37": {3}}
 SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 KINECT_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "kinect_class.toml"
+CROP_MARGIN_PX = 40     # the table and neighbours kept round an object's image box in its crop
 LATERAL_SCALES = np.round(np.arange(0.80, 1.05 + 1e-9, 0.0025), 4)
 
 
@@ -226,18 +232,11 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                                any(abs(r / half_width - 1) <= 0.2 for r in radii)))
                 continue
             lying = obj in LYING.get(path.stem, ())
+            checks.append(_object_check(rec, obj, surfaces, normal, not (cans or lying), lying))
             if not (cans or lying):
-                checks.append((f"object {obj}: {len(surfaces)} surfaces, {listed}",
-                               bool(types) and set(types) == {"plane"}))
                 planes = [s for s in surfaces if rec.model.kind(s) == "plane"]
                 row["box_angles"] += _square_misses([normal] + _raw_normals(xyz, rec, planes))
                 continue
-            cylinders = [s for s in surfaces if rec.model.kind(s) == "cylinder"]
-            tilt = [plane_angle_deg(rec.model.surface(s).axis_direction, normal) for s in cylinders]
-            text = ", ".join(f"{s} r {rec.model.surface(s).radius:.1f} mm, axis {t:.1f}° off "
-                             "the table's normal" for s, t in zip(cylinders, tilt))
-            checks.append((f"object {obj}{' (lying)' if lying else ''}: {listed}; {text}",
-                           any(abs(t - (90.0 if lying else 0.0)) <= 3.0 for t in tilt)))
             baseline = ransac_cylinder(xyz[members], 2 * sigma) if baselines else None
             if baseline is not None:
                 axis, radius = baseline
@@ -267,6 +266,58 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
+
+
+def _object_check(rec, obj: int, surfaces: list[str], normal: np.ndarray, box: bool,
+                  lying: bool) -> tuple[str, bool]:
+    """The check of a tabletop object that is not a bowl, from the surfaces drawn from it: a
+    box every one a plane; a tin or cup a cylinder with its axis orthogonal to the table's
+    ``normal`` (within 3°), or along the table when it is ``lying``."""
+    types = [rec.model.kind(s) for s in surfaces]
+    listed = ", ".join(types) or "no surface"
+    if box:
+        return (f"object {obj}: {len(surfaces)} surfaces, {listed}",
+                bool(types) and set(types) == {"plane"})
+    cylinders = [s for s in surfaces if rec.model.kind(s) == "cylinder"]
+    tilt = [plane_angle_deg(rec.model.surface(s).axis_direction, normal) for s in cylinders]
+    text = ", ".join(f"{s} r {rec.model.surface(s).radius:.1f} mm, axis {t:.1f}° off "
+                     "the table's normal" for s, t in zip(cylinders, tilt))
+    return (f"object {obj}{' (lying)' if lying else ''}: {listed}; {text}",
+            any(abs(t - (90.0 if lying else 0.0)) <= 3.0 for t in tilt))
+
+
+def object_crops(path: Path, margin_px: int = 40, profiles: bool = True) -> list[dict]:
+    """Each object of a labelled tabletop scene (mOSD) but its bowls, cut out as a cloud of its
+    own: the pixels of its image box grown by ``margin_px`` on every side, with the table and
+    whatever else lies there (a crop such as a user fits of one part of a frame: another
+    size, another share of table than any scene here). Fitted as :func:`check` fits a scene,
+    and checked as the scene's object is (:func:`_object_check`, against the table's normal
+    fitted to the crop's table points). Per crop: the check, its seconds, and the cones and
+    spheres among the object's surfaces (wrong types: none of these objects holds one)."""
+    points, labels, shape = load(path)
+    out = []
+    for obj in sorted({int(v) // 10 for v in np.unique(labels)} - {0}):
+        if obj in BOWLS.get(path.stem, ()):
+            continue
+        members = labels // 10 == obj
+        rows, cols = np.nonzero(members.reshape(shape))
+        window = np.zeros(shape, bool)
+        window[max(rows.min() - margin_px, 0):rows.max() + margin_px + 1,
+               max(cols.min() - margin_px, 0):cols.max() + margin_px + 1] = True
+        keep = window.ravel() & np.isfinite(points).all(axis=1)
+        xyz, lab = points[keep], labels[keep]
+        start = time.perf_counter()
+        rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None)
+        seconds = time.perf_counter() - start
+        normal = robust_plane(xyz[(lab >= 1) & (lab <= 9)])[0]
+        surfaces = _object_surfaces(rec, members[keep])
+        lying = obj in LYING.get(path.stem, ())
+        text, ok = _object_check(rec, obj, surfaces, normal, int(path.stem[5:]) < 33 and not lying,
+                                 lying)
+        out.append({"crop": f"{path.stem} object {obj}", "points": len(xyz), "seconds": seconds,
+                    "text": text, "ok": ok, "curved": sum(rec.model.kind(s) in ("cone", "sphere")
+                                                          for s in surfaces)})
+    return out
 
 
 def _name(row: dict) -> str:
@@ -365,6 +416,8 @@ def main() -> None:
     parser.add_argument("--only", nargs="*", help="cloud file names to run")
     parser.add_argument("--no-profiles", action="store_true",
                         help="fit every cloud with statistical error bars only")
+    parser.add_argument("--no-crops", action="store_true",
+                        help="skip the crops of the tabletop scenes' objects")
     parser.add_argument("--seeds", type=int, default=1,
                         help="fit each cloud with this many segmentation seeds (0, 1, ...): a "
                              "type choice that holds for one stream of seeds may not for others")
@@ -408,6 +461,20 @@ def main() -> None:
         print(f"boxes' faces and their table, each fitted alone: {len(miss)} pairs off square "
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
+    scenes = [p for p in paths if p.stem.startswith("learn")] if not args.no_crops else []
+    crops = [c for p in scenes for c in object_crops(p, CROP_MARGIN_PX, not args.no_profiles)]
+    if crops:
+        seconds = np.array([c["seconds"] for c in crops])
+        print(f"\nobject crops (each object's image box ±{CROP_MARGIN_PX} px, fitted alone): "
+              f"{len(crops)} crops of {len(scenes)} scenes, checks passed "
+              f"{sum(c['ok'] for c in crops)}/{len(crops)}, cones and spheres on the objects "
+              f"{sum(c['curved'] for c in crops)}; {np.median(seconds):.1f} s per crop (median), "
+              f"the slowest {seconds.max():.1f} s ({max(crops, key=lambda c: c['seconds'])['points']} "
+              "points)")
+        for c in crops:
+            if not c["ok"] or c["curved"]:
+                print(f"{'':<8}{'ok  ' if c['ok'] else 'FAIL'} {c['crop']} ({c['points']} points): "
+                      f"{c['text']}")
     table = deprojection([r for r in rows if r["seed"] == 0])
     if table:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
