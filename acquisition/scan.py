@@ -14,7 +14,6 @@ import json
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from tqdm import tqdm
@@ -368,9 +367,7 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
     """Capture every planned view not yet on disk; returns seconds spent connecting (homing
     the table), moving and capturing.
     Uses ``connection``'s devices, or connects for this call only; ``on_view()`` is called after
-    each view is on disk. Each view is written while the table turns to the next one (in a
-    thread of its own, one view at a time, in order): a write that fails raises after the next
-    view's capture, and one under way when the loop stops (an error, Ctrl-C) is finished first."""
+    each view is on disk."""
     todo = session.views_to_do()
     timings = {"motion": 0.0, "camera": 0.0}
     if not todo:
@@ -384,42 +381,28 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
         timings["connect"] = time.perf_counter() - start     # homing the table, if not yet
         truth = session.read_json("sim_truth.json") if devices.bench else None
         bar = tqdm(todo, desc="views", unit="view", disable=not progress)
-        with ThreadPoolExecutor(1, thread_name_prefix="view-writer") as writer:
-            written = None
-            for index in bar:
-                angle = plan[index]
-                bar.set_postfix_str(f"{angle:.1f}°")
-                start = time.perf_counter()
-                status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
-                timings["motion"] += time.perf_counter() - start
-                start = time.perf_counter()
-                view = devices.camera.capture_view()
-                timings["camera"] += time.perf_counter() - start
-                if devices.bench is not None:
-                    truth = _merge_truth(truth, devices.bench.truth([(index, view.sequences[0])]))
-                if written is not None:
-                    written.result()                # the view before is on disk
-                written = writer.submit(_store_view, session, index, view, angle, status.wpos,
-                                        truth, on_view)
-            if written is not None:
-                written.result()
+        for index in bar:
+            angle = plan[index]
+            bar.set_postfix_str(f"{angle:.1f}°")
+            start = time.perf_counter()
+            status = devices.turntable.move_to(angle, config.turntable.feed_deg_min)
+            timings["motion"] += time.perf_counter() - start
+            start = time.perf_counter()
+            view = devices.camera.capture_view()
+            timings["camera"] += time.perf_counter() - start
+            if devices.bench is not None:
+                # truth first: a kill between the two writes leaves a truth entry for a view
+                # that is captured again (and its entry replaced), never a view without truth
+                truth = _merge_truth(truth, devices.bench.truth([(index, view.sequences[0])]))
+                session.write_json("sim_truth.json", truth)
+            session.write_view(index, view, angle, status.wpos)
+            log.info("view %d at %.3f° (table reports %.3f°)", index, angle, status.wpos)
+            if on_view is not None:
+                on_view()
     finally:
         if own:
             connection.close()
     return timings
-
-
-def _store_view(session: ScanSession, index: int, view, angle: float, reported: float,
-                truth: dict | None, on_view) -> None:
-    """Write one captured view (and on the sim its truth) into the session, then ``on_view()``."""
-    if truth is not None:
-        # truth first: a kill between the two writes leaves a truth entry for a view that is
-        # captured again (and its entry replaced), never a view without truth
-        session.write_json("sim_truth.json", truth)
-    session.write_view(index, view, angle, reported)
-    log.info("view %d at %.3f° (table reports %.3f°)", index, angle, reported)
-    if on_view is not None:
-        on_view()
 
 
 def _merge_truth(old: dict | None, new: dict) -> dict:
