@@ -286,7 +286,7 @@ def _object_check(rec, obj: int, surfaces: list[str], normal: np.ndarray, box: b
             any(abs(t - (90.0 if lying else 0.0)) <= 3.0 for t in tilt))
 
 
-def object_crops(path: Path, margin_px: int = 40, profiles: bool = True) -> list[dict]:
+def object_crops(path: Path, margin_px: int = CROP_MARGIN_PX, profiles: bool = True) -> list[dict]:
     """Each object of a labelled tabletop scene (mOSD) but its bowls, cut out as a cloud of its
     own: the pixels of its image box grown by ``margin_px`` on every side, with the table and
     whatever else lies there (a crop such as a user fits of one part of a frame: another
