@@ -465,12 +465,12 @@ def main() -> None:
     crops = [c for p in scenes for c in object_crops(p, CROP_MARGIN_PX, not args.no_profiles)]
     if crops:
         seconds = np.array([c["seconds"] for c in crops])
+        slowest = max(crops, key=lambda c: c["seconds"])
         print(f"\nobject crops (each object's image box ±{CROP_MARGIN_PX} px, fitted alone): "
               f"{len(crops)} crops of {len(scenes)} scenes, checks passed "
               f"{sum(c['ok'] for c in crops)}/{len(crops)}, cones and spheres on the objects "
               f"{sum(c['curved'] for c in crops)}; {np.median(seconds):.1f} s per crop (median), "
-              f"the slowest {seconds.max():.1f} s ({max(crops, key=lambda c: c['seconds'])['points']} "
-              "points)")
+              f"the slowest {slowest['seconds']:.1f} s ({slowest['points']} points)")
         for c in crops:
             if not c["ok"] or c["curved"]:
                 print(f"{'':<8}{'ok  ' if c['ok'] else 'FAIL'} {c['crop']} ({c['points']} points): "
