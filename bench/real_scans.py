@@ -39,9 +39,10 @@ summary counts the wrong curved types: spheres and cones anywhere but the sphere
 cylinders on bowls and on the box crops (the RealSense crops and the milk carton).
 
 Then each object of the tabletop scenes, bowls aside, cut out with what lies round it
-(:func:`object_crops`: its image box ±40 px) and fitted as a cloud of its own, as a user fits one
-part of a frame: other sizes and other shares of table than the scenes they come from, checked
-as their objects are (``--no-crops`` skips them).
+(:func:`object_crops`: its image box ±40 px), and the stereo mug scene cut round its mug
+(:func:`mug_crop`: a ball of 120 mm), each fitted as a cloud of its own, as a user fits one part
+of a frame: other sizes and other shares of table than the scenes they come from, checked as
+their objects are (``--no-crops`` skips them).
 
 Segmentation draws its seed points from a fixed random stream; ``--seeds N`` fits each cloud
 with N streams (the checks and wrong types summed over all; the baselines, the angles and the
@@ -78,6 +79,7 @@ BOWLS = {"learn33": {4}, "learn34": {4}, "learn35": {4}, "learn36": {3}, "learn3
 SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 KINECT_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "kinect_class.toml"
 CROP_MARGIN_PX = 40     # the table and neighbours kept round an object's image box in its crop
+MUG_CROP_MM = 120.0     # the stereo mug scene cut round the mug (99 % of it within 87 mm)
 LATERAL_SCALES = np.round(np.arange(0.80, 1.05 + 1e-9, 0.0025), 4)
 
 
@@ -205,11 +207,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
             row["baseline"].append(f"open3d table: {plane_angle_deg(base[0], normal):.2f}° "
                                    f"{abs(base[0] @ centre - base[1]):.2f} mm")
         if lab is None:            # the stereo mug scene: its side stands on the table
-            tilt = {c: plane_angle_deg(rec.model.surface(c).axis_direction, normal)
-                    for c in rec.model.surface_ids if rec.model.kind(c) == "cylinder"}
-            checks.append(("cylinders: " + (", ".join(
-                f"{c} r {rec.model.surface(c).radius:.1f} mm, axis {t:.1f}° off the table's normal"
-                for c, t in tilt.items()) or "none"), any(t <= 3.0 for t in tilt.values())))
+            checks.append(_standing_cylinders(rec, normal))
         on_table = rec.labels == (int(sid[1:]) if sid else -2)
         objects = sorted({int(v) // 10 for v in np.unique(lab)} - {0}) if lab is not None else []
         cans = path.stem.startswith("learn") and int(path.stem[5:]) >= 33
@@ -266,6 +264,39 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
+
+
+def _standing_cylinders(rec, normal: np.ndarray) -> tuple[str, bool]:
+    """The stereo mug scene's check: its cylinders, and whether one stands on the table (its
+    axis within 3° of the table's ``normal``)."""
+    tilt = {c: plane_angle_deg(rec.model.surface(c).axis_direction, normal)
+            for c in rec.model.surface_ids if rec.model.kind(c) == "cylinder"}
+    return ("cylinders: " + (", ".join(
+        f"{c} r {rec.model.surface(c).radius:.1f} mm, axis {t:.1f}° off the table's normal"
+        for c, t in tilt.items()) or "none"), any(t <= 3.0 for t in tilt.values()))
+
+
+def mug_crop(path: Path, radius_mm: float = MUG_CROP_MM, profiles: bool = True) -> dict:
+    """The stereo mug scene cut round its mug: the points within ``radius_mm`` of the median of
+    those 10-150 mm above the table (its largest RANSAC plane, drawn with a fixed seed), fitted
+    as a cloud of its own and checked as the scene is (:func:`_standing_cylinders`). As
+    :func:`object_crops` gives a crop, with ``curved`` the cones and spheres among all its
+    surfaces (the mug holds neither) and ``surfaces`` their number."""
+    points, labels, _ = load(path)
+    xyz = points[np.isfinite(points).all(axis=1)]
+    o3d.utility.random.seed(0)
+    normal, centre, _ = robust_plane(xyz[table_of(xyz, None)])
+    height = (xyz - centre) @ normal * (1.0 if normal @ centre < 0 else -1.0)  # + to the camera
+    middle = np.median(xyz[(height > 10.0) & (height < 150.0)], axis=0)
+    crop = xyz[np.linalg.norm(xyz - middle, axis=1) <= radius_mm]
+    start = time.perf_counter()
+    rec = reconstruct(crop, systematic=sensor_profile(path) if profiles else None)
+    seconds = time.perf_counter() - start
+    text, ok = _standing_cylinders(rec, normal)
+    kinds = [rec.model.kind(s) for s in rec.model.surface_ids]
+    return {"crop": f"{path.stem} within {radius_mm:.0f} mm of the mug", "points": len(crop),
+            "seconds": seconds, "text": f"{len(kinds)} surfaces; {text}", "ok": ok,
+            "curved": kinds.count("cone") + kinds.count("sphere"), "surfaces": len(kinds)}
 
 
 def _object_check(rec, obj: int, surfaces: list[str], normal: np.ndarray, box: bool,
@@ -475,6 +506,11 @@ def main() -> None:
             if not c["ok"] or c["curved"]:
                 print(f"{'':<8}{'ok  ' if c['ok'] else 'FAIL'} {c['crop']} ({c['points']} points): "
                       f"{c['text']}")
+    mugs = [p for p in paths if p.stem == "table_scene_mug_stereo_textured"] \
+        if not args.no_crops else []
+    for c in (mug_crop(p, MUG_CROP_MM, not args.no_profiles) for p in mugs):
+        print(f"{c['crop']} ({c['points']} points, {c['seconds']:.1f} s): "
+              f"{'ok' if c['ok'] else 'FAIL'} {c['text']}; cones and spheres {c['curved']}")
     table = deprojection([r for r in rows if r["seed"] == 0])
     if table:
         print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
