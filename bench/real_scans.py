@@ -210,7 +210,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
             checks.append(_standing_cylinders(rec, normal))
         on_table = rec.labels == (int(sid[1:]) if sid else -2)
         objects = sorted({int(v) // 10 for v in np.unique(lab)} - {0}) if lab is not None else []
-        cans = path.stem.startswith("learn") and int(path.stem[5:]) >= 33
+        cans = _can_scene(path)
         for obj in objects:
             members = lab // 10 == obj
             apart = 1.0 - on_table[members].mean()
@@ -264,6 +264,12 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
+
+
+def _can_scene(path: Path) -> bool:
+    """Whether the cloud is one of the mOSD scenes of tins, cups and bowls (learn33 and up; the
+    ones before hold boxes)."""
+    return path.stem.startswith("learn") and int(path.stem[5:]) >= 33
 
 
 def _standing_cylinders(rec, normal: np.ndarray) -> tuple[str, bool]:
@@ -343,7 +349,7 @@ def object_crops(path: Path, margin_px: int = CROP_MARGIN_PX, profiles: bool = T
         normal = robust_plane(xyz[(lab >= 1) & (lab <= 9)])[0]
         surfaces = _object_surfaces(rec, members[keep])
         lying = obj in LYING.get(path.stem, ())
-        text, ok = _object_check(rec, obj, surfaces, normal, int(path.stem[5:]) < 33 and not lying,
+        text, ok = _object_check(rec, obj, surfaces, normal, not (_can_scene(path) or lying),
                                  lying)
         out.append({"crop": f"{path.stem} object {obj}", "points": len(xyz), "seconds": seconds,
                     "text": text, "ok": ok, "curved": sum(rec.model.kind(s) in ("cone", "sphere")
