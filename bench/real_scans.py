@@ -39,7 +39,8 @@ summary counts the wrong curved types: spheres and cones anywhere but the sphere
 cylinders on bowls and on the box crops (the RealSense crops and the milk carton).
 
 Then each object of the tabletop scenes, bowls aside, cut out with what lies round it
-(:func:`object_crops`: its image box ±40 px), and the stereo mug scene cut round its mug
+(:func:`object_crops`: its image box ±40 px) and alone (its own labelled points, no table: a
+frame of one object segmented from its background), and the stereo mug scene cut round its mug
 (:func:`mug_crop`: a ball of 120 mm), each fitted as a cloud of its own, as a user fits one part
 of a frame: other sizes and other shares of table than the scenes they come from, checked as
 their objects are (``--no-crops`` skips them).
@@ -323,37 +324,42 @@ def _object_check(rec, obj: int, surfaces: list[str], normal: np.ndarray, box: b
             any(abs(t - (90.0 if lying else 0.0)) <= 3.0 for t in tilt))
 
 
-def object_crops(path: Path, margin_px: int = CROP_MARGIN_PX, profiles: bool = True) -> list[dict]:
+def object_crops(path: Path, margin_px: int | None = CROP_MARGIN_PX,
+                 profiles: bool = True) -> list[dict]:
     """Each object of a labelled tabletop scene (mOSD) but its bowls, cut out as a cloud of its
     own: the pixels of its image box grown by ``margin_px`` on every side, with the table and
     whatever else lies there (a crop such as a user fits of one part of a frame: another
-    size, another share of table than any scene here). Fitted as :func:`check` fits a scene,
-    and checked as the scene's object is (:func:`_object_check`, against the table's normal
-    fitted to the crop's table points). Per crop: the check, its seconds, and the cones and
-    spheres among the object's surfaces (wrong types: none of these objects holds one)."""
+    size, another share of table than any scene here); with ``margin_px`` None, the object's
+    own labelled points alone (a frame of one object, segmented from its background: no
+    table at all). Fitted as :func:`check` fits a scene, and checked as the scene's object is
+    (:func:`_object_check`, against the normal of the scene's labelled table). Per crop: the
+    check, its seconds, and the cones and spheres among the object's surfaces (wrong types:
+    none of these objects holds one)."""
     points, labels, shape = load(path)
+    valid = np.isfinite(points).all(axis=1)
+    normal = robust_plane(points[valid & (labels >= 1) & (labels <= 9)])[0]
     out = []
     for obj in sorted({int(v) // 10 for v in np.unique(labels)} - {0}):
         if obj in BOWLS.get(path.stem, ()):
             continue
         members = labels // 10 == obj
-        rows, cols = np.nonzero(members.reshape(shape))
-        window = np.zeros(shape, bool)
-        window[max(rows.min() - margin_px, 0):rows.max() + margin_px + 1,
-               max(cols.min() - margin_px, 0):cols.max() + margin_px + 1] = True
-        keep = window.ravel() & np.isfinite(points).all(axis=1)
-        xyz, lab = points[keep], labels[keep]
+        window = members.copy()
+        if margin_px is not None:
+            rows, cols = np.nonzero(members.reshape(shape))
+            window = np.zeros(shape, bool)
+            window[max(rows.min() - margin_px, 0):rows.max() + margin_px + 1,
+                   max(cols.min() - margin_px, 0):cols.max() + margin_px + 1] = True
+        keep = window.ravel() & valid
         start = time.perf_counter()
-        rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None)
+        rec = reconstruct(points[keep], systematic=sensor_profile(path) if profiles else None)
         seconds = time.perf_counter() - start
-        normal = robust_plane(xyz[(lab >= 1) & (lab <= 9)])[0]
         surfaces = _object_surfaces(rec, members[keep])
         lying = obj in LYING.get(path.stem, ())
         text, ok = _object_check(rec, obj, surfaces, normal, not (_can_scene(path) or lying),
                                  lying)
-        out.append({"crop": f"{path.stem} object {obj}", "points": len(xyz), "seconds": seconds,
-                    "text": text, "ok": ok, "curved": sum(rec.model.kind(s) in ("cone", "sphere")
-                                                          for s in surfaces)})
+        out.append({"crop": f"{path.stem} object {obj}", "points": int(keep.sum()),
+                    "seconds": seconds, "text": text, "ok": ok,
+                    "curved": sum(rec.model.kind(s) in ("cone", "sphere") for s in surfaces)})
     return out
 
 
@@ -446,6 +452,21 @@ def _wall_depth(z_mm: float, k: np.ndarray, physics: DepthPhysics, rng) -> np.nd
     return render_depth(Wall(), 0.0, physics, k, rng)
 
 
+def _print_crops(crops: list[dict], title: str, scenes: int) -> None:
+    """The summary of :func:`object_crops`' crops, and each crop that failed or holds a cone
+    or a sphere."""
+    seconds = np.array([c["seconds"] for c in crops])
+    slowest = max(crops, key=lambda c: c["seconds"])
+    print(f"\n{title}: {len(crops)} crops of {scenes} scenes, checks passed "
+          f"{sum(c['ok'] for c in crops)}/{len(crops)}, cones and spheres on the objects "
+          f"{sum(c['curved'] for c in crops)}; {np.median(seconds):.1f} s per crop (median), "
+          f"the slowest {slowest['seconds']:.1f} s ({slowest['points']} points)")
+    for c in crops:
+        if not c["ok"] or c["curved"]:
+            print(f"{'':<8}{'ok  ' if c['ok'] else 'FAIL'} {c['crop']} ({c['points']} points): "
+                  f"{c['text']}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("directory", nargs="?", default=str(SHIPPED),
@@ -454,7 +475,7 @@ def main() -> None:
     parser.add_argument("--no-profiles", action="store_true",
                         help="fit every cloud with statistical error bars only")
     parser.add_argument("--no-crops", action="store_true",
-                        help="skip the crops of the tabletop scenes' objects")
+                        help="skip the crops of the tabletop scenes' objects and of the mug")
     parser.add_argument("--seeds", type=int, default=1,
                         help="fit each cloud with this many segmentation seeds (0, 1, ...): a "
                              "type choice that holds for one stream of seeds may not for others")
@@ -499,19 +520,11 @@ def main() -> None:
               f"by RMS {np.sqrt(np.mean(miss ** 2)):.2f}° (median {np.median(miss):.2f}°, max "
               f"{miss.max():.2f}°): per surface and axis {per_surface:.2f}° (surface_deg)")
     scenes = [p for p in paths if p.stem.startswith("learn")] if not args.no_crops else []
-    crops = [c for p in scenes for c in object_crops(p, CROP_MARGIN_PX, not args.no_profiles)]
-    if crops:
-        seconds = np.array([c["seconds"] for c in crops])
-        slowest = max(crops, key=lambda c: c["seconds"])
-        print(f"\nobject crops (each object's image box ±{CROP_MARGIN_PX} px, fitted alone): "
-              f"{len(crops)} crops of {len(scenes)} scenes, checks passed "
-              f"{sum(c['ok'] for c in crops)}/{len(crops)}, cones and spheres on the objects "
-              f"{sum(c['curved'] for c in crops)}; {np.median(seconds):.1f} s per crop (median), "
-              f"the slowest {slowest['seconds']:.1f} s ({slowest['points']} points)")
-        for c in crops:
-            if not c["ok"] or c["curved"]:
-                print(f"{'':<8}{'ok  ' if c['ok'] else 'FAIL'} {c['crop']} ({c['points']} points): "
-                      f"{c['text']}")
+    for margin, what in ((CROP_MARGIN_PX, f"each object's image box ±{CROP_MARGIN_PX} px"),
+                         (None, "each object's own points, no table")):
+        crops = [c for p in scenes for c in object_crops(p, margin, not args.no_profiles)]
+        if crops:
+            _print_crops(crops, f"object crops ({what}, fitted alone)", len(scenes))
     mugs = [p for p in paths if p.stem == "table_scene_mug_stereo_textured"] \
         if not args.no_crops else []
     for c in (mug_crop(p, MUG_CROP_MM, not args.no_profiles) for p in mugs):

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.real_scans import check, object_crops
+from bench.real_scans import CROP_MARGIN_PX, check, object_crops
 
 REAL = Path(__file__).parent / "data" / "real"
 
@@ -48,12 +48,14 @@ def test_cans_on_a_kinect_table_are_cylinders_standing_on_it_and_the_bowl_a_sphe
     assert row["types"]["sphere"] == row["bowl_spheres"] >= 1
 
 
-def test_each_object_cut_out_of_its_scene_is_what_it_was_in_the_scene():
+@pytest.mark.parametrize("margin_px", [CROP_MARGIN_PX, None], ids=["with_margin", "alone"])
+def test_each_object_cut_out_of_its_scene_is_what_it_was_in_the_scene(margin_px):
     """A crop of a frame round one object (its image box ±40 px: a third to a quarter of the
-    scene's points, a smaller share of table) is fitted as it was in the scene: the tin, the
-    pot and the cups of a can scene cylinders standing on the table, no cone or sphere on
-    them; the boxes of a box scene planes."""
-    crops = object_crops(REAL / "learn33.pcd") + object_crops(REAL / "learn0.pcd")
+    scene's points, a smaller share of table), or the object's own points alone (no table), is
+    fitted as it was in the scene: the tin, the pot and the cups of a can scene cylinders
+    standing on the table, no cone or sphere on them; the boxes of a box scene planes."""
+    crops = object_crops(REAL / "learn33.pcd", margin_px) + object_crops(REAL / "learn0.pcd",
+                                                                          margin_px)
     assert [c["crop"] for c in crops] == [f"learn33 object {k}" for k in (2, 3, 5, 6)] + \
         [f"learn0 object {k}" for k in (2, 3)]                  # the bowl (object 4) left out
     assert all(c["ok"] for c in crops), [c["text"] for c in crops]
