@@ -12,8 +12,8 @@ is known of it:
   axis orthogonal to the table (within 3°; the can scenes, learn33 and up); one lying on its
   side a cylinder with its axis along the table (within 3°); a bowl a sphere whose radius is
   within 20 % of half the bowl's width;
-* the stereo mug scene: the table (its largest RANSAC plane) within 1° and 3 mm, the mug's side a
-  cylinder orthogonal to it;
+* the stereo mug scene: the table (its largest RANSAC plane) within 1° and 3 mm, the mug's side
+  (the largest surface besides the table's) a cylinder orthogonal to it;
 * RealSense box crops (``caixa*.ply``) and the milk carton: their three largest faces planes,
   their raw angles beside the enforced 90° relations.
 
@@ -208,7 +208,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
             row["baseline"].append(f"open3d table: {plane_angle_deg(base[0], normal):.2f}° "
                                    f"{abs(base[0] @ centre - base[1]):.2f} mm")
         if lab is None:            # the stereo mug scene: its side stands on the table
-            checks.append(_standing_cylinders(rec, normal))
+            checks.append(_mug_side(rec, normal, sid))
         on_table = rec.labels == (int(sid[1:]) if sid else -2)
         objects = sorted({int(v) // 10 for v in np.unique(lab)} - {0}) if lab is not None else []
         cans = _can_scene(path)
@@ -273,20 +273,25 @@ def _can_scene(path: Path) -> bool:
     return path.stem.startswith("learn") and int(path.stem[5:]) >= 33
 
 
-def _standing_cylinders(rec, normal: np.ndarray) -> tuple[str, bool]:
-    """The stereo mug scene's check: its cylinders, and whether one stands on the table (its
-    axis within 3° of the table's ``normal``)."""
+def _mug_side(rec, normal: np.ndarray, table: str | None) -> tuple[str, bool]:
+    """The stereo mug scene's check: its side (the surface of the most points besides the
+    ``table``'s) and its cylinders, and whether the side is a cylinder standing on the table
+    (its axis within 3° of the table's ``normal``). The inside wall seen through the opening
+    stands there too, and does not pass for the side."""
     tilt = {c: plane_angle_deg(rec.model.surface(c).axis_direction, normal)
             for c in rec.model.surface_ids if rec.model.kind(c) == "cylinder"}
-    return ("cylinders: " + (", ".join(
+    side = max((s for s in rec.model.surface_ids if s != table),
+               key=lambda s: int(rec.model.inliers(s).sum()), default=None)
+    kind = rec.model.kind(side) if side else "none"
+    return (f"side {side} a {kind}; cylinders: " + (", ".join(
         f"{c} r {rec.model.surface(c).radius:.1f} mm, axis {t:.1f}° off the table's normal"
-        for c, t in tilt.items()) or "none"), any(t <= 3.0 for t in tilt.values()))
+        for c, t in tilt.items()) or "none"), tilt.get(side, 90.0) <= 3.0)
 
 
 def mug_crop(path: Path, radius_mm: float = MUG_CROP_MM, profiles: bool = True) -> dict:
     """The stereo mug scene cut round its mug: the points within ``radius_mm`` of the median of
     those 10-150 mm above the table (its largest RANSAC plane, drawn with a fixed seed), fitted
-    as a cloud of its own and checked as the scene is (:func:`_standing_cylinders`). As
+    as a cloud of its own and checked as the scene is (:func:`_mug_side`). As
     :func:`object_crops` gives a crop, with ``curved`` the cones and spheres among all its
     surfaces (the mug holds neither) and ``surfaces`` their number."""
     points, labels, _ = load(path)
@@ -299,7 +304,7 @@ def mug_crop(path: Path, radius_mm: float = MUG_CROP_MM, profiles: bool = True) 
     start = time.perf_counter()
     rec = reconstruct(crop, systematic=sensor_profile(path) if profiles else None)
     seconds = time.perf_counter() - start
-    text, ok = _standing_cylinders(rec, normal)
+    text, ok = _mug_side(rec, normal, table_surface(rec, normal, centre)[0])
     kinds = [rec.model.kind(s) for s in rec.model.surface_ids]
     return {"crop": f"{path.stem} within {radius_mm:.0f} mm of the mug", "points": len(crop),
             "seconds": seconds, "text": f"{len(kinds)} surfaces; {text}", "ok": ok,

@@ -6,7 +6,7 @@ samples the patch's residuals are worth (:mod:`fitting.noise_correlation`, measu
 residuals of the tightest candidate, which leaves only the noise). Counting every point as
 independent lets a flexible type (a near-flat cone, a huge sphere, a cylinder of a kilometre's
 radius) win on a plane's correlated ripple: real depth sensors bend a plane by more than their
-pixel noise over tens of millimetres. Four guards refuse more, never admit:
+pixel noise over tens of millimetres. Five guards refuse more, never admit:
 
 * facing: a type whose normals disagree with the points' own normals by more than 45° at the
   median is another surface (a plane laid through the thin ring of a bore's band fits its
@@ -19,6 +19,14 @@ pixel noise over tens of millimetres. Four guards refuse more, never admit:
   radius under ``MIN_CONE_BAND`` of the outermost) is folded into the corner or crease where
   faces meet, whose best smooth fit is a cone's tip: of the 14 cones segmented on the
   RealSense box crops over five segmentation seeds, 12, at 0.08-0.22;
+* a cone along its length: a cone that wins over the types preferred to it must win again on
+  the RMS of their points between its ends (heights along its axis within the middle
+  ``1 − 2·END_SHARE`` of its points'), as a taper runs the whole length of the surface. A
+  cylinder whose end differs (a lip turned in, a stereo sensor's smear at the depth edge
+  there) is bent into a tilted cone by a fit over all its points: the stereo mug scene's side,
+  whose last 16 mm below the rim turn in by up to 4 mm, was a cone of 11° tilted 12° off the
+  cylinder's axis, 10.5 % tighter than the cylinder over all its points, 4.4 % between its
+  ends;
 * a real gain: a type is chosen over one preferred to it (:data:`PREFERENCE`: the plane, the
   cylinder, the cone, the sphere, in how often a machined part holds them) only if it lowers
   the RMS distance enough. Against a curved type by ``min_gain`` (10 %): a cone tends to a
@@ -71,6 +79,7 @@ PLANE_GAIN = 3.2
 TYPE_ITERATIONS = 20
 MIN_FACING = np.cos(np.radians(45.0))
 MIN_CONE_BAND = 1.0 / 3.0
+END_SHARE = 0.1        # of a cone's points at each end along its axis, left out of its gain
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
 # The order types are preferred in where the data cannot tell them apart: the plane (every
 # curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
@@ -85,7 +94,7 @@ class TypeFit:
     ``|cos|`` of the angle between its normals and the points' own (1 without normals), which
     of the patch's points are its inliers (bool, one per point given), and for a cone the ratio
     of the inliers' innermost to outermost radius about its axis (2nd and 98th percentiles; 1
-    for the other types)."""
+    for the other types) and its apex and unit axis direction (None for the other types)."""
 
     kind: str
     residuals: np.ndarray
@@ -94,6 +103,7 @@ class TypeFit:
     facing: float = 1.0
     kept: np.ndarray | None = None
     band: float = 1.0
+    axis: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def n(self) -> int:
@@ -151,7 +161,11 @@ def fit_types(points: np.ndarray, normals: np.ndarray | None = None,
             cos = np.einsum("ij,ij->i", PRIMITIVES[kind].normals(theta, inliers), normals[keep])
             facing = float(np.median(np.abs(cos)))
         radius, band = _curvature(model, kind, inliers)
-        out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers, radius, facing, keep, band)
+        surface = model.surface("patch")
+        axis = (np.asarray(surface.apex), np.asarray(surface.axis_direction)) \
+            if kind == "cone" else None
+        out[kind] = TypeFit(kind, model.residuals("patch")[keep], inliers, radius, facing, keep,
+                            band, axis)
     return out
 
 
@@ -173,7 +187,8 @@ def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
     """The type of the lowest BIC at the patch's effective number of samples, among the types
     whose curvature is within reach, whose normals face the points' own and (a cone) whose
     points are a band about its axis, unless a type preferred to it is within ``min_gain`` of
-    its RMS (then the most preferred such type). See the module docstring."""
+    its RMS (a cone's: between its ends) (then the most preferred such type). See the module
+    docstring."""
     if not fits:
         raise FitError("no surface type fits these points")
     tightest = min(fits.values(), key=lambda f: f.rms)
@@ -182,8 +197,22 @@ def choose(fits: dict[str, TypeFit], min_gain: float = 0.1) -> str:
     within = {k: f for k, f in fits.items() if f.facing >= MIN_FACING and f.band >= MIN_CONE_BAND
               and (k == "plane" or f.curvature_radius <= MAX_RADIUS_RATIO * footprint)} or fits
     best = min(within, key=lambda k: within[k].bic(n_eff))
-    return simplest_close({k: f.rms for k, f in within.items() if k == best or _preferred(k, best)},
-                          min_gain)
+    rivals = {k: f for k, f in within.items() if k == best or _preferred(k, best)}
+    chosen = simplest_close({k: f.rms for k, f in rivals.items()}, min_gain)
+    if chosen != "cone":
+        return chosen
+    return simplest_close({k: _rms_between_ends(f, within["cone"]) for k, f in rivals.items()
+                           if not _preferred("cone", k)}, min_gain)   # it must win there too
+
+
+def _rms_between_ends(fit: TypeFit, cone: TypeFit) -> float:
+    """The RMS (mm) of ``fit``'s residuals at its points between ``cone``'s ends: heights along
+    the cone's axis within the middle ``1 − 2·END_SHARE`` of the cone's inliers'."""
+    apex, direction = cone.axis
+    lo, hi = np.quantile((cone.points - apex) @ direction, [END_SHARE, 1.0 - END_SHARE])
+    height = (fit.points - apex) @ direction
+    between = fit.residuals[(height >= lo) & (height <= hi)]
+    return float(np.sqrt(np.mean(between ** 2))) if len(between) else fit.rms
 
 
 def one_explains_both(joint: TypeFit, a: TypeFit, b: TypeFit) -> bool:

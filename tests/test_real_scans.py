@@ -98,3 +98,14 @@ def test_fit_writes_labels_and_a_report_for_a_real_cloud(tmp_path):
     assert "deviation map" in page and "Coverage" not in page
     assert main(["fit", str(REAL / "milk.pcd"), "--units", "m", "--out", str(out),
                  "--labels-out", str(tmp_path / "labels.txt")]) == 2
+
+
+def test_the_stereo_mugs_side_is_a_cylinder_standing_on_the_table_not_a_cone():
+    """On seed stream 0 the mug's side with its lip was a cone of 11° tilted 12° off the
+    table's normal, 10.5 % tighter than the cylinder over all its points and 4.4 % between its
+    ends: the lip's last 16 mm turn in by up to 4 mm. A cone must win between its ends too, and
+    the side is the cylinder it is (r 41 mm; 40.7 mm in the bench's crop round the mug)."""
+    row = check(REAL / "table_scene_mug_stereo_textured.pcd", baselines=False, seed=0)
+    assert row["passed"], row["checks"]
+    side = next(text for text, _ in row["checks"] if text.startswith("side "))
+    assert " a cylinder;" in side, side
