@@ -19,6 +19,9 @@ RANSAC, with the connected-component step done on a k-nearest-neighbour graph):
    surface explains as well are merged; ids ``S0``,
    ``S1`` ... by decreasing size (the same cloud gives the same ids every run: the seeds come from
    a fixed random stream). Points no patch explains (platter, fixtures, noise) keep label −1.
+4. Where σ is more than ``NOISE_OVER_SURFACES`` times the RMS of the surfaces found (a small
+   part with no flat region as large as the large neighbourhoods: their planes measured its
+   curvature), the cloud is segmented again at that RMS, and a note says so.
 
 A warm start (``earlier``: the same cloud before its last views) grows the earlier surfaces
 first, seeded where they were, keeps their order and detects new ones in what they leave.
@@ -34,7 +37,7 @@ from __future__ import annotations
 import itertools
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -53,6 +56,13 @@ __all__ = ["SegmentationSettings", "Patch", "Adjacency", "Segmentation", "segmen
 _KINDS = ("plane", "sphere", "cylinder", "cone")
 MAX_SURFACE_VARIATION = 0.1   # median local surface variation above which there is no surface
 SURE_MARGIN = 1.25            # how far a curved fit could beat 16-point planes' noise, at most
+# The cloud's σ (its spread about 400-point planes, :func:`_estimate_noise`) against the RMS of
+# the surfaces found in it (the median over their points): 0.82-1.12 on the sim's library parts,
+# 0.34-0.69 on the real scans (their surfaces keep the sensors' bends); 2.4 and 3.5 on a 46 mm
+# hexagonal part and a 30 mm turned one (cylinder, cone, sphere of 8 mm), where no 400 points
+# lie flat and the planes measured the part's curvature. Past this the surfaces' RMS is the
+# noise, and the cloud is segmented again at it.
+NOISE_OVER_SURFACES = 2.0
 
 
 @dataclass
@@ -776,8 +786,26 @@ def segment(points: np.ndarray, normals: np.ndarray | None = None,
                for k, ((kind, theta, _, _), (members, rms)) in enumerate(zip(found, kept))]
     adjacency = _adjacency(graph, work_labels, patches)
     carried = {origin[k]: f"S{i}" for i, k in enumerate(order) if origin[k] is not None}
+    surfaces_noise = _surfaces_noise(patches)
+    if settings.noise_mm is None and sigma > NOISE_OVER_SURFACES * surfaces_noise > 0:
+        again = segment(points, normals, replace(settings, noise_mm=surfaces_noise), progress,
+                        earlier)
+        again.notes.insert(0, f"noise σ {sigma:.3f} mm from 400-point planes is "
+                              f"{sigma / surfaces_noise:.1f} × the RMS of the surfaces found "
+                              f"({surfaces_noise:.3f} mm): the part's curvature, not noise (no "
+                              f"flat region that large); segmented again at σ "
+                              f"{surfaces_noise:.3f} mm")
+        again.seconds = time.perf_counter() - start           # both segmentations
+        return again
     return Segmentation(labels, patches, adjacency, float(seg.sigma), time.perf_counter() - start,
                         notes, carried)
+
+
+def _surfaces_noise(patches: list[Patch]) -> float:
+    """The median over the points of the patches of their patch's RMS (mm); 0 without any."""
+    if not patches:
+        return 0.0
+    return float(np.median(np.repeat([p.rms for p in patches], [len(p.indices) for p in patches])))
 
 
 def stray_labels(points: np.ndarray, labels: np.ndarray,

@@ -330,3 +330,26 @@ def test_the_graph_is_the_same_whether_its_query_also_serves_the_normals():
     given = _Graph(points, own.normals, 10)                      # the graph's query of 10 alone
     assert (own.adj != given.adj).nnz == 0
     np.testing.assert_array_equal(own.normals, estimate_normals(points, k=16))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_small_turned_part_is_segmented_at_its_noise_not_its_curvature(seed):
+    """A 30 mm turned part seen from one side (a Ø30 rim, a 15° taper, a ball of radius 8 and a
+    3 mm shoulder; σ 0.15 mm): no 400 of its points lie flat, so planes through them spread
+    0.34 mm, its curvature. The surfaces found spread by the noise, and the cloud is segmented
+    again at it: σ is the sensor's, and every surface is found with its type."""
+    rng = np.random.default_rng(seed)
+    sigma, half = 0.15, np.radians(15.0)
+    reach = 12 / np.tan(half)                         # apex to the taper's foot (mm)
+    rim = sample_cylinder(rng, [0, 0, 0], [0, 0, 1], 15.0, 2000, length=10, arc=(0, np.pi),
+                          sigma=sigma)[0]
+    taper = sample_cone(rng, [0, 0, 10 + reach], [0, 0, -1], half, 3000,
+                        heights=(reach - 20, reach), arc=(0, np.pi), sigma=sigma)[0]
+    ball = sample_sphere(rng, [0, 0, 34], 8.0, 1500, max_polar=2.0, sigma=sigma)[0]
+    radius, phi = np.sqrt(rng.uniform(12 ** 2, 15 ** 2, 400)), rng.uniform(0, np.pi, 400)
+    shoulder = np.column_stack([radius * np.cos(phi), radius * np.sin(phi),
+                                10 + rng.normal(0, sigma, 400)])
+    seg = segment(np.vstack([rim, taper, ball, shoulder]))
+    assert seg.noise_mm == pytest.approx(sigma, rel=0.1)
+    assert "segmented again" in seg.notes[0]
+    assert sorted(p.kind for p in seg.patches) == ["cone", "cylinder", "plane", "sphere"]
