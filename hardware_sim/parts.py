@@ -215,6 +215,28 @@ def ball_end_shaft() -> Part:
     return Part("ball_end_shaft", *_mesh_of(solid), surfaces, relations)
 
 
+def tapered_knob() -> Part:
+    """A small turned part: a Ø30×10 base, on it a taper of 15° half-angle narrowing from radius
+    12 over 20 mm, ending in a ball of radius 8 centred 34 mm up. Its only flat faces are the
+    bottom and the 3 mm shoulder round the taper's foot."""
+    half = np.radians(15.0)
+    base = m3.Manifold.cylinder(10, 15, 15, SEGMENTS)
+    taper = m3.Manifold.cylinder(20, 12, 12 - 20 * np.tan(half), SEGMENTS).translate([0, 0, 10])
+    ball = m3.Manifold.sphere(8, SEGMENTS).translate([0, 0, 34])
+    solid = base + taper + ball
+    surfaces = [_plane("bottom", [0, 0, -1], [0, 0, 0]), _plane("shoulder", [0, 0, 1], [0, 0, 10]),
+                _cyl("base_rim", [0, 0, 0], [0, 0, 1], 15),
+                _cone("taper", [0, 0, 10 + 12 / np.tan(half)], [0, 0, -1], 15.0),
+                _sphere("ball", [0, 0, 34], 8)]
+    relations = [_rel("parallel", "shoulder", "bottom"),
+                 _rel("distance", "shoulder", "bottom", value=10),
+                 _rel("coaxial", "taper", "base_rim"), _rel("parallel", "base_rim", "shoulder"),
+                 _rel("concentric", "ball", "taper"), _rel("radius", "base_rim", value=15),
+                 _rel("radius", "ball", value=8), _rel("half_angle", "taper", value_deg=15),
+                 _rel("distance", "shoulder", "ball", value=24)]
+    return Part("tapered_knob", *_mesh_of(solid), surfaces, relations)
+
+
 def chamfered_block() -> Part:
     """50×40×25 block whose top front edge is cut by a chamfer at 30° to the top face."""
     # The chamfer plane meets the top face 8 mm in from the front.
@@ -283,6 +305,7 @@ PART_LIBRARY: dict[str, Callable[[], Part]] = {
     "stepped_block": stepped_block, "countersunk_block": countersunk_block,
     "l_bracket": l_bracket, "flange": flange, "ball_end_shaft": ball_end_shaft,
     "chamfered_block": chamfered_block, "drafted_block": drafted_block,
+    "tapered_knob": tapered_knob,
 }
 
 
