@@ -62,6 +62,19 @@ def _parser() -> argparse.ArgumentParser:
     fit.add_argument("--systematic-deg", type=float, metavar="DEG",
                      help="systematic error of a surface's direction (1σ, degrees; over the "
                           "profile's). Without these and --sensor the stds are statistical only")
+    prof = sub.add_parser("sensor-profile", help="measure a depth sensor's profile (lateral "
+                          "scale, systematic tilt per surface) on its clouds of boxes, for fit "
+                          "--sensor")
+    prof.add_argument("clouds", nargs="+", help="clouds of square-cornered boxes (on a floor or "
+                      "table) as the sensor gave them, in its camera frame; formats as for fit")
+    prof.add_argument("--out", default="sensor.toml",
+                      help="profile TOML to write (default sensor.toml)")
+    prof.add_argument("--name", help="the sensor's name in the profile (default: the clouds')")
+    prof.add_argument("--units", choices=["mm", "cm", "m"], help="unit of the cloud files, as for fit")
+    prof.add_argument("--no-lateral-scale", action="store_true",
+                      help="do not seek a lateral scale (a cloud not in its camera's frame, or "
+                           "a camera whose focal length is known right)")
+    prof.add_argument("--quiet", action="store_true", help="no progress output")
     scan = sub.add_parser("scan", help="scan the part on the table into a session")
     scan.add_argument("--config", help="station config (default config/sim.toml)")
     scan.add_argument("--part", help="simulated part: library name or mesh file")
@@ -171,6 +184,16 @@ def main(argv: list[str] | None = None) -> int:
                 print("note: no sensor profile given: the stds are statistical only "
                       "(--sensor FILE.toml or --systematic-mm/--systematic-deg adds the "
                       "sensor's systematic error)")
+        elif args.command == "sensor-profile":
+            from .profile_command import run_sensor_profile
+
+            m = run_sensor_profile(args.clouds, args.out, args.name, args.units,
+                                   not args.no_lateral_scale, "quiet" if args.quiet else None)
+            rms = (sum(x * x for x in m.given_deg) / len(m.given_deg)) ** 0.5, \
+                (sum(x * x for x in m.misses_deg) / len(m.misses_deg)) ** 0.5
+            print(f"{len(m.misses_deg)} pairs of faces of {m.faces} in {m.clouds} clouds: off "
+                  f"square by RMS {rms[0]:.2f}° as given, {rms[1]:.2f}° at lateral scale "
+                  f"{m.lateral_scale:.4f}; surface_deg {m.surface_deg:.2f}° -> {args.out}")
         elif args.command == "scan":
             from .scan import run_scan
 

@@ -21,24 +21,44 @@ focal length f_used instead of the camera's f has every x and y too large by f/f
 z (angles between faces come out wrong by degrees: 90° corners read 83-87° at 10 %). The
 cloud must be in the camera's frame (the camera at the origin, z along its optical axis), as a
 sensor's own cloud is; lateral_scale = f_used / f.
+
+A profile can be measured (:func:`measure_profile`, ``scan2model sensor-profile``) on the
+sensor's own clouds of square-cornered boxes (a box on a floor or table: the floor, the box's
+faces): the lateral scale that squares their corners best, and ``surface_deg`` from how far
+the corners stay off square at that scale (a cardboard box's own lack of square counted as
+the sensor's, as any part's would be). A profile measured on some clouds is for others: the
+clouds it was measured on fit its scale by construction.
 """
 
 from __future__ import annotations
 
+import json
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from fitting import FitError, Systematic
+from fitting.segmentation import SegmentationSettings, segment
+
+from .depth_noise import robust_plane
 
 __all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "pinhole_focal_px",
-           "fit_systematic"]
+           "fit_systematic", "plane_angle_deg", "square_pairs", "square_misses", "face_normals", "box_faces",
+           "measure_profile", "MeasuredProfile"]
 
 _KEYS = {"surface_mm", "surface_deg", "depth_scale"}
 _CALIBRATION_KEYS = {"lateral_scale"}
 MAX_PROFILE_BYTES = 64 * 1024
 MIN_FOCAL_PX, MAX_FOCAL_PX = 50.0, 20_000.0     # a depth camera's focal length, pixels
+SQUARE_WITHIN_DEG = 15.0     # two faces this near 90° or 0° are taken for a corner or parallel
+# lateral scales tried: a coarse sweep over focal lengths 30 % either way, then a fine one
+# round its best (a focal length to 0.05 %: 0.03° on a 45° ray)
+COARSE_SCALES = np.round(np.arange(0.70, 1.30 + 1e-9, 0.01), 4)
+FINE_STEP = 0.0005
+MIN_FACE_POINTS, MAX_FACES = 500, 3     # a box shows three faces at most (two and its floor)
+FACE_SAMPLE = 4000      # points of a face its plane is fitted to (0.01° on a RealSense face)
 
 
 def read_sensor_profile(path: str | Path) -> Systematic:
@@ -109,6 +129,130 @@ def pinhole_focal_px(points: np.ndarray, sample: int = 20_000) -> float | None:
     if abs(steps[0] / steps[1] - 1.0) > 0.01:
         return None
     return float(2.0 / (steps[0] + steps[1]))
+
+
+def plane_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle (degrees, 0-90) between two planes of unit normals ``a`` and ``b``."""
+    return float(np.degrees(np.arccos(np.clip(abs(np.dot(a, b)), 0.0, 1.0))))
+
+
+def square_misses(normals: list[np.ndarray],
+                  pairs: list[tuple[int, int, int]] | None = None) -> list[tuple[float, int]]:
+    """How far (degrees) each pair of the unit ``normals`` (of a box's faces and its floor) is
+    from square, and in how many directions a tilt of one face moves it: 1 for faces at 90°
+    (only the tilt towards the other face), 2 for parallel ones. ``pairs``: which pairs, as
+    (a, b, directions) from :func:`square_pairs`; None: those of these normals."""
+    out = []
+    for a, b, directions in square_pairs(normals) if pairs is None else pairs:
+        angle = plane_angle_deg(normals[a], normals[b])
+        out.append((abs(90.0 - angle) if directions == 1 else angle, directions))
+    return out
+
+
+def square_pairs(normals: list[np.ndarray]) -> list[tuple[int, int, int]]:
+    """The pairs (a, b, directions) of the unit ``normals`` that are a box's corner (within
+    ``SQUARE_WITHIN_DEG`` of 90°; directions 1) or two parallel faces (within it of 0°;
+    directions 2); the others are not two faces of one box."""
+    out = []
+    for a in range(len(normals)):
+        for b in range(a + 1, len(normals)):
+            angle = plane_angle_deg(normals[a], normals[b])
+            if min(angle, 90.0 - angle) <= SQUARE_WITHIN_DEG:
+                out.append((a, b, 1 if angle > 45.0 else 2))
+    return out
+
+
+def face_normals(faces: list[np.ndarray], scale: float = 1.0) -> list[np.ndarray]:
+    """The unit normal of each face (points (n, 3), mm, camera frame), its plane fitted alone
+    and robustly to at most ``FACE_SAMPLE`` of its points, x and y rescaled by ``scale``
+    (:func:`rescaled_laterally`)."""
+    return [robust_plane(rescaled_laterally(_sample(f), None, scale)[0])[0] for f in faces]
+
+
+def _sample(points: np.ndarray) -> np.ndarray:
+    """At most ``FACE_SAMPLE`` of ``points``, evenly spread through them."""
+    return points[np.linspace(0, len(points) - 1, min(len(points), FACE_SAMPLE)).astype(int)]
+
+
+def box_faces(points: np.ndarray, seed: int = 0) -> list[np.ndarray]:
+    """The points (each (n, 3), mm) of the planar faces of a cloud of a box (and the floor it
+    stands on), found by :func:`fitting.segmentation.segment`: its ``MAX_FACES`` largest plane
+    surfaces of ``MIN_FACE_POINTS`` points or more. ``seed``: the segmentation's stream."""
+    seg = segment(points, settings=SegmentationSettings(seed=seed))
+    planes = sorted((p for p in seg.patches if p.kind == "plane"), key=lambda p: -len(p.indices))
+    return [points[p.indices] for p in planes[:MAX_FACES] if len(p.indices) >= MIN_FACE_POINTS]
+
+
+@dataclass(frozen=True)
+class MeasuredProfile:
+    """A sensor profile measured on clouds of square-cornered boxes (:func:`measure_profile`).
+
+    ``lateral_scale``: the x, y scale (camera frame) that squares the corners best, 1.0 where
+    it was not sought; ``surface_deg``: the per-surface, per-axis tilt (1σ, degrees) that the
+    corners' misses from square at that scale show; ``given_deg`` and ``misses_deg``: each
+    corner's (or parallel pair's) miss from square as the clouds were and at the scale;
+    ``clouds`` and ``faces``: how many went into it."""
+
+    lateral_scale: float
+    surface_deg: float
+    given_deg: tuple[float, ...]
+    misses_deg: tuple[float, ...]
+    clouds: int
+    faces: int
+
+    def toml(self, name: str) -> str:
+        """The profile as a sensor profile TOML (see the module docstring), with how it was
+        measured in its comments."""
+        misses = np.array(self.misses_deg)
+        lines = [f"# Measured with `scan2model sensor-profile` on {self.clouds} clouds of "
+                 f"square-cornered boxes: {self.faces} faces,",
+                 f"# {len(misses)} pairs off square by RMS {np.sqrt(np.mean(misses ** 2)):.2f}° "
+                 f"(max {misses.max():.2f}°) at lateral scale {self.lateral_scale:.4f}, "
+                 f"{np.sqrt(np.mean(np.square(self.given_deg))):.2f}° as given.",
+                 "# surface_mm is not measured by it (no known length): give it if you know it.",
+                 "[sensor]", f"name = {json.dumps(name)}",     # a JSON string is TOML's too
+                 "", "[systematic]",
+                 f"surface_deg = {self.surface_deg:.3f}"]
+        if self.lateral_scale != 1.0:
+            lines += ["", "[calibration]", f"lateral_scale = {self.lateral_scale:.4f}"]
+        return "\n".join(lines) + "\n"
+
+
+def measure_profile(faces: list[list[np.ndarray]], lateral: bool = True) -> MeasuredProfile:
+    """A sensor profile from clouds of square-cornered boxes: ``faces`` holds, per cloud, the
+    points (n, 3, mm, camera frame) of each of its planar faces (a box's faces and the floor it
+    stands on). With ``lateral``, the lateral scale (:func:`rescaled_laterally`) that minimises
+    the summed misses from square of all clouds' corners and parallel pairs
+    (:func:`square_misses`; each face's plane fitted alone, robustly); ``surface_deg`` is then
+    the tilt per face and axis that explains the misses left (a corner's miss varies by
+    2·surface_deg² per direction that moves it; one degree of freedom taken by the scale).
+    Raises :class:`FitError` when the clouds show fewer than two corners."""
+    faces = [[_sample(f) for f in cloud] for cloud in faces]
+    corners = [square_pairs(face_normals(cloud)) for cloud in faces]   # the same at any scale
+
+    def misses(scale: float) -> list[list[tuple[float, int]]]:
+        return [square_misses(face_normals(cloud, scale), pairs)
+                for cloud, pairs in zip(faces, corners)]
+
+    def cost(scale: float) -> float:
+        return sum(m for cloud in misses(scale) for m, _ in cloud)
+
+    given = [pair for cloud in misses(1.0) for pair in cloud]
+    if len(given) < 2:
+        raise FitError(f"{len(given)} pair(s) of faces near square (within "
+                       f"{SQUARE_WITHIN_DEG:g}° of 90° or 0°) in {len(faces)} cloud(s): a profile "
+                       "needs at least two; give clouds of boxes that show two or three faces "
+                       "(or one face and the floor) as planes of 500 points or more")
+    scale = 1.0
+    if lateral:
+        coarse = min(COARSE_SCALES, key=cost)
+        scale = float(min(np.round(coarse + FINE_STEP * np.arange(-20, 21), 4), key=cost))
+    pairs = [pair for cloud in misses(scale) for pair in cloud]
+    miss, directions = np.array(pairs).T
+    dof = max(np.sum(directions) - (1 if lateral else 0), 1.0)
+    return MeasuredProfile(scale, float(np.sqrt(np.sum(miss ** 2) / (2 * dof))),
+                           tuple(m for m, _ in given), tuple(miss.tolist()), len(faces),
+                           sum(len(cloud) for cloud in faces))
 
 
 def _read_profile(path: Path) -> dict:

@@ -154,6 +154,39 @@ def test_a_profiles_lateral_scale_mends_a_cloud_deprojected_with_the_wrong_focal
             assert not orthogonal and min(abs(np.array(raw) - 90.0)) > 2.0
 
 
+def test_a_sensor_profile_measured_on_a_cube_corner_finds_its_focal_lengths_error(tmp_path, capsys):
+    """``sensor-profile`` on a cube's corner deprojected with a focal length 10 % short (faces
+    3.0-5.0° off square) finds the lateral scale 0.9 to its grid step and no tilt left over; the
+    profile it writes makes ``fit`` enforce the three right angles. Without the lateral scale,
+    the same misses are taken for the sensor's tilt per face instead."""
+    from acquisition.sensor_profile import FINE_STEP, read_lateral_scale, read_sensor_profile
+
+    cloud, profile = _cube_corner(tmp_path, 1 / 0.9), tmp_path / "sensor.toml"
+    assert main(["sensor-profile", str(cloud), "--out", str(profile), "--name", "bench camera",
+                 "--quiet"]) == 0
+    assert "at lateral scale 0.9000" in capsys.readouterr().out
+    assert abs(read_lateral_scale(profile) - 0.9) <= FINE_STEP
+    systematic = read_sensor_profile(profile)
+    assert systematic.surface_deg < 0.05 and "bench camera" in systematic.source
+    out = tmp_path / "m.json"
+    assert main(["fit", str(cloud), "--sensor", str(profile), "--out", str(out), "--quiet"]) == 0
+    assert sum(c["type"] == "orthogonal" for c in json.loads(out.read_text())["constraints"]) == 3
+    assert main(["sensor-profile", str(cloud), "--out", str(profile), "--no-lateral-scale",
+                 "--quiet"]) == 0
+    assert read_lateral_scale(profile) == 1.0
+    assert 2.0 < read_sensor_profile(profile).surface_deg < 4.0     # misses of 3.0-5.0° as tilt
+
+
+def test_a_sensor_profile_needs_two_faces_near_square(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    plane = np.column_stack([rng.uniform(-200, 200, (5000, 2)), 1000 + rng.normal(0, 0.3, 5000)])
+    np.savetxt(tmp_path / "floor.xyz", plane)
+    assert main(["sensor-profile", str(tmp_path / "floor.xyz"), "--out",
+                 str(tmp_path / "s.toml"), "--quiet"]) == 2
+    assert "a profile needs at least two" in capsys.readouterr().err
+    assert not (tmp_path / "s.toml").exists()
+
+
 def test_fit_notes_the_pinhole_a_depth_image_was_deprojected_with(tmp_path, capsys):
     """A depth image (a floor and a box's slanted face, 0.5 mm noise) deprojected with a
     600 px pinhole: ``fit`` finds that focal length from the points' rays, says how to mend a
