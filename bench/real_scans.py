@@ -19,16 +19,19 @@ is known of it:
 
 The RealSense crops lie on the pixel rays of a 525 px pinhole (open3d's PrimeSense default, not
 a RealSense's intrinsics) and their box corners read 81-87°: they look deprojected with another
-focal length than their camera's. A table after the results shows it (:func:`deprojection`):
-the angles of each crop's largest faces as given and with x, y rescaled against depth (a
-sensor profile's ``[calibration] lateral_scale``) by the scale that squares the *other* crops
-best (leave one out) and by its own.
+focal length than their camera's. Each crop is fitted as its sensor's user would fit it after
+measuring the sensor's profile on the sensor's *other* clouds of boxes (``scan2model
+sensor-profile`` on the other crops: leave one out, so that no crop is fitted with a figure
+measured on itself): its lateral scale (``[calibration] lateral_scale``) mends the cloud, its
+``surface_deg`` is the sensor's systematic tilt per face. A table after the results
+(:func:`realsense_table`) shows each crop's profile and its faces' misses from square as
+given, at the profile's scale and at the scale that would square its own faces best.
 
-Each cloud is fitted as its sensor's user would fit it (:func:`sensor_profile`): the
-Kinect-class clouds with that sensor's profile (``config/sensors/kinect_class.toml``, whose
-angle figure this bench measures on the boxes' faces: printed after the table), so that
-discovery tests a relation against the sensor's total error; ``--no-profiles`` fits all with
-statistical error bars only.
+The mOSD scenes and the milk carton are fitted with the Kinect-class profile
+(``config/sensors/kinect_class.toml``, whose angle figure this bench measures on the boxes'
+faces: printed after the table), so that discovery tests a relation against the sensor's total
+error; ``--no-profiles`` fits all with statistical error bars only (and the RealSense crops as
+given).
 
 Beside them, in the same run: open3d's ``segment_plane`` loop (planes only: how many planes, the
 table), a RANSAC cylinder from ``pyransac3d`` on each can (radius, axis to the table), and the
@@ -47,7 +50,7 @@ their objects are (``--no-crops`` skips them).
 
 Segmentation draws its seed points from a fixed random stream; ``--seeds N`` fits each cloud
 with N streams (the checks and wrong types summed over all; the baselines, the angles and the
-deprojection table from the first): a type that holds on one stream may not on others.
+RealSense table from the first): a type that holds on one stream may not on others.
 
     python bench/real_scans.py [DIR] [--only NAME ...] [--no-profiles] [--no-crops] [--seeds N]
 """
@@ -55,6 +58,7 @@ deprojection table from the first): a type that holds on one stream may not on o
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import time
 from pathlib import Path
@@ -64,7 +68,10 @@ import open3d as o3d
 
 from acquisition.config import DEFAULT_CONFIG
 from acquisition.depth_noise import measure_depth_noise, organized_from_depth, robust_plane
-from acquisition.sensor_profile import pinhole_focal_px, read_sensor_profile, rescaled_laterally
+from acquisition.sensor_profile import (MeasuredProfile, box_faces, face_normals, measure_profile,
+                                        pinhole_focal_px, plane_angle_deg, read_sensor_profile,
+                                        rescaled_laterally, square_misses, square_pairs)
+from fitting import Systematic
 from fitting.reconstruction import reconstruct
 from fitting.segmentation import SegmentationSettings
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
@@ -81,15 +88,52 @@ SHIPPED = Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
 KINECT_PROFILE = DEFAULT_CONFIG.parent / "sensors" / "kinect_class.toml"
 CROP_MARGIN_PX = 40     # the table and neighbours kept round an object's image box in its crop
 MUG_CROP_MM = 120.0     # the stereo mug scene cut round the mug (99 % of it within 87 mm)
-LATERAL_SCALES = np.round(np.arange(0.80, 1.05 + 1e-9, 0.0025), 4)
 
 
-def sensor_profile(path: Path):
+def sensor_profile(path: Path) -> Systematic | None:
     """The systematic errors a user of the cloud's sensor gives ``fit``: the Kinect-class profile
-    for the mOSD scenes and the milk carton; none (statistical only) for the RealSense crops and
-    the stereo mug, whose sensors no independent scan here measures."""
-    kinect = path.stem.startswith("learn") or path.stem == "milk"
-    return read_sensor_profile(KINECT_PROFILE) if kinect else None
+    for the mOSD scenes and the milk carton; for a RealSense crop, the profile measured on the
+    other RealSense crops beside it (:func:`realsense_profile`); none (statistical only) for the
+    stereo mug, whose sensor no independent scan here measures."""
+    if path.stem.startswith("learn") or path.stem == "milk":
+        return read_sensor_profile(KINECT_PROFILE)
+    measured = realsense_profile(path)
+    if measured is None:
+        return None
+    return Systematic(surface_deg=measured.surface_deg,
+                      source=f"profile measured on {', '.join(measured_on(path))}")
+
+
+def lateral_scale(path: Path) -> float:
+    """The deprojection correction of the cloud's profile (a RealSense crop's, measured on the
+    others: :func:`realsense_profile`); 1.0 for the rest."""
+    measured = realsense_profile(path)
+    return 1.0 if measured is None else measured.lateral_scale
+
+
+def measured_on(path: Path) -> list[str]:
+    """The RealSense crops beside ``path`` (``caixa*.ply`` in its folder) but itself."""
+    if not path.stem.startswith("caixa"):
+        return []
+    return [p.name for p in sorted(path.parent.glob("caixa*.ply")) if p != path]
+
+
+@functools.cache
+def realsense_profile(path: Path) -> MeasuredProfile | None:
+    """For a RealSense crop, the profile its sensor's user measures on the sensor's other clouds
+    of boxes (``scan2model sensor-profile``, :func:`acquisition.sensor_profile.measure_profile`):
+    the lateral scale and the per-surface tilt of the other crops beside it (leave one out), so
+    that no crop is fitted with a figure measured on itself. None for other clouds, or a crop
+    alone in its folder."""
+    others = measured_on(path)
+    return measure_profile([crop_faces(path.parent / name) for name in others]) if others else None
+
+
+@functools.cache
+def crop_faces(path: Path) -> list[np.ndarray]:
+    """A box crop's planar faces as given (:func:`acquisition.sensor_profile.box_faces`)."""
+    points = load(path)[0]
+    return box_faces(points[np.isfinite(points).all(axis=1)])
 
 
 def load(path: Path) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:
@@ -99,10 +143,6 @@ def load(path: Path) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:
     labels = pcd.point.label.numpy().ravel().astype(int) if "label" in pcd.point else None
     shape = (480, 640) if len(points) == 480 * 640 else None
     return points, labels, shape
-
-
-def plane_angle_deg(n1, n2) -> float:
-    return float(np.degrees(np.arccos(np.clip(abs(np.dot(n1, n2)), 0.0, 1.0))))
 
 
 def table_of(points: np.ndarray, labels: np.ndarray | None) -> np.ndarray:
@@ -176,7 +216,9 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
     segmentation's random stream of seeds."""
     points, labels, shape = load(path)
     valid = np.isfinite(points).all(axis=1)
-    xyz = points[valid]
+    given = points[valid]
+    scale = lateral_scale(path) if profiles else 1.0
+    xyz = rescaled_laterally(given, None, scale)[0]          # the cloud as its profile mends it
     lab = labels[valid] if labels is not None else None
     start = time.perf_counter()
     rec = reconstruct(xyz, systematic=sensor_profile(path) if profiles else None,
@@ -187,7 +229,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
            "stages": rec.seconds,
            "types": {k: kinds.count(k) for k in ("plane", "cylinder", "sphere", "cone")},
            "checks": [], "baseline": [], "bowl_spheres": 0,
-           "bowl_cylinders": 0, "box_cylinders": 0, "box_angles": [], "faces": []}
+           "bowl_cylinders": 0, "box_cylinders": 0, "box_angles": []}
     checks, sigma = row["checks"], rec.segmentation.noise_mm
     if baselines:
         start = time.perf_counter()
@@ -234,7 +276,7 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
             checks.append(_object_check(rec, obj, surfaces, normal, not (cans or lying), lying))
             if not (cans or lying):
                 planes = [s for s in surfaces if rec.model.kind(s) == "plane"]
-                row["box_angles"] += _square_misses([normal] + _raw_normals(xyz, rec, planes))
+                row["box_angles"] += square_misses([normal] + _raw_normals(xyz, rec, planes))
                 continue
             baseline = ransac_cylinder(xyz[members], 2 * sigma) if baselines else None
             if baseline is not None:
@@ -244,14 +286,11 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
     else:
         largest = sorted(rec.model.surface_ids, key=lambda s: -int(rec.model.inliers(s).sum()))[:3]
         types = [rec.model.kind(s) for s in largest]
-        row["faces"] = [xyz[rec.labels == int(s[1:])] for s, t in zip(largest, types)
-                        if t == "plane"]
-        row["pinhole_px"] = pinhole_focal_px(xyz)
         row["box_cylinders"] = row["types"]["cylinder"]      # a box crop holds no cylinder
         checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
         enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
                     if c.constraint.type == "orthogonal"}
-        raw = _raw_normals(xyz, rec, largest)
+        raw, as_given = _raw_normals(xyz, rec, largest), _raw_normals(given, rec, largest)
         for a, b in [(0, 1), (0, 2), (1, 2)]:
             if types[a] != "plane" or types[b] != "plane":
                 continue
@@ -260,8 +299,10 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
             now = 90.0 - plane_angle_deg(rec.model.surface(largest[a]).normal,
                                          rec.model.surface(largest[b]).normal)
             held = pair in enforced or abs(now) < 1e-4        # enforced, or implied by others
-            checks.append((f"{largest[a]}-{largest[b]}: raw {90 - angle:.2f}°, model {90 - now:.2f}°"
-                           f"{' (orthogonal enforced)' if pair in enforced else ''}",
+            mended = (f" at lateral scale {scale:.4f} (as given "
+                      f"{plane_angle_deg(as_given[a], as_given[b]):.2f}°)" if scale != 1.0 else "")
+            checks.append((f"{largest[a]}-{largest[b]}: raw {90 - angle:.2f}°{mended}, model "
+                           f"{90 - now:.2f}°{' (orthogonal enforced)' if pair in enforced else ''}",
                            abs(angle) > 10 or held))
     row["passed"] = all(ok for _, ok in checks)
     return row
@@ -373,42 +414,24 @@ def _name(row: dict) -> str:
     return row["cloud"] if row["seed"] == 0 else f"{row['cloud']} seed {row['seed']}"
 
 
-def _square_misses(normals: list[np.ndarray]) -> list[tuple[float, int]]:
-    """How far (degrees) each pair of a box's faces and its table is from square, and in how
-    many directions a tilt of one face moves it: 1 for faces at 90° (only the tilt towards the
-    other face), 2 for parallel ones. Pairs more than 15° from both are left out (not two faces
-    of one box)."""
+def realsense_table(paths: list[Path]) -> list[dict]:
+    """Per RealSense crop of ``paths``: the focal length (px) of the pinhole its points' rays lie
+    on (:func:`acquisition.sensor_profile.pinhole_focal_px`), the profile it is fitted with
+    (measured on the other crops: :func:`realsense_profile`), the lateral scale that would
+    square its own faces best (a profile measured on itself), and its faces' misses from square
+    (:func:`acquisition.sensor_profile.square_misses`, each face's plane fitted alone) as given,
+    at the profile's scale and at its own."""
     out = []
-    for a in range(len(normals)):
-        for b in range(a + 1, len(normals)):
-            angle = plane_angle_deg(normals[a], normals[b])
-            if min(angle, 90.0 - angle) <= 15.0:
-                out.append((min(angle, 90.0 - angle), 1 if angle > 45.0 else 2))
-    return out
-
-
-def deprojection(rows: list[dict]) -> list[dict]:
-    """Per RealSense crop (rows of :func:`check`): the focal length (px) of the pinhole its
-    points' rays lie on (``pinhole_px``, :func:`acquisition.sensor_profile.pinhole_focal_px`),
-    and the misses from square of its largest planar faces (:func:`_square_misses`, each face
-    fitted alone) as given, at the lateral scale (of :data:`LATERAL_SCALES`) that squares the
-    other crops' faces best (least sum of absolute misses; leave one out), and at its own."""
-    crops = {r["cloud"]: r for r in rows if r["cloud"].startswith("caixa") and len(r["faces"]) >= 2}
-    misses = {name: [_square_misses([robust_plane(rescaled_laterally(f, None, a)[0])[0]
-                                     for f in r["faces"]]) for a in LATERAL_SCALES]
-              for name, r in crops.items()}
-    cost = {name: np.array([sum(abs(m) for m, _ in at) for at in by_scale])
-            for name, by_scale in misses.items()}
-    given = int(np.flatnonzero(LATERAL_SCALES == 1.0)[0])
-    out = []
-    for name, r in crops.items():
-        others = sum(c for other, c in cost.items() if other != name)
-        loo, own = int(np.argmin(others)), int(np.argmin(cost[name]))
-        out.append({"cloud": name, "focal_px": r["pinhole_px"],
-                    "loo_scale": float(LATERAL_SCALES[loo]),
-                    "own_scale": float(LATERAL_SCALES[own]),
-                    **{key: [m for m, _ in misses[name][i]]
-                       for key, i in (("given", given), ("loo", loo), ("own", own))}})
+    for path in (p for p in paths if p.stem.startswith("caixa")):
+        faces, profile = crop_faces(path), realsense_profile(path)
+        points = load(path)[0]
+        own = measure_profile([faces])                    # as given and at its own best scale
+        profiled = square_misses(face_normals(faces, profile.lateral_scale),
+                                 square_pairs(face_normals(faces))) if profile else []
+        out.append({"cloud": path.name,
+                    "focal_px": pinhole_focal_px(points[np.isfinite(points).all(axis=1)]),
+                    "profile": profile, "own_scale": own.lateral_scale, "given": own.given_deg,
+                    "profiled": [m for m, _ in profiled], "own": own.misses_deg})
     return out
 
 
@@ -535,15 +558,18 @@ def main() -> None:
     for c in (mug_crop(p, MUG_CROP_MM, not args.no_profiles) for p in mugs):
         print(f"{c['crop']} ({c['points']} points, {c['seconds']:.1f} s): "
               f"{'ok' if c['ok'] else 'FAIL'} {c['text']}; cones and spheres {c['curved']}")
-    table = deprojection([r for r in rows if r["seed"] == 0])
+    table = realsense_table(paths)
     if table:
-        print(f"\n{'RealSense deprojection':<24} {'pinhole px':>10} | faces' misses from square, "
-              "degrees: as given; at the other crops' best scale; at the crop's own")
+        print(f"\n{'RealSense crop':<16} {'pinhole px':>10} | profile from the other crops: "
+              "lateral scale, surface_deg | faces' misses from square, degrees: as given; at the "
+              "profile's scale; at the crop's own best")
         for t in table:
-            print(f"{t['cloud']:<24} {t['focal_px'] or float('nan'):>10.1f} | "
+            profile = t["profile"]
+            fitted = (f"× {profile.lateral_scale:.4f}, {profile.surface_deg:.2f}°" if profile
+                      else "none (no other crop)")
+            print(f"{t['cloud']:<16} {t['focal_px'] or float('nan'):>10.1f} | {fitted:<16} | "
                   + "; ".join(f"{label} {' '.join(f'{m:.1f}' for m in t[key])}"
-                              for label, key in (("as given", "given"),
-                                                 (f"× {t['loo_scale']:.4f}", "loo"),
+                              for label, key in (("as given", "given"), ("profile's", "profiled"),
                                                  (f"× {t['own_scale']:.4f}", "own"))))
     print(f"\n{'error structure':<34} {'depth':>6} {'σ_z mm':>7} {'σ_d px':>7} {'corr 1':>6} "
           f"{'5':>5} {'20':>5} {'40':>5} {'len px':>6} {'fine':>5} {'step px':>7} {'flying':>6} "

@@ -1,15 +1,16 @@
 """Segmentation, type choice and discovery on real sensor scans (tests/data/real: Kinect-class
-tabletop frames with per-object labels, a RealSense box crop, a milk carton), against what is
+tabletop frames with per-object labels, RealSense box crops, a milk carton), against what is
 known of them: the table plane from its labelled points, objects apart from it, box faces
 planes, can sides cylinders standing on the table, a bowl a sphere, a carton's faces square
-within the Kinect-class sensor's profile. The same checks as bench/real_scans.py."""
+within the Kinect-class sensor's profile, a RealSense crop's square within the profile measured
+on the other crops. The same checks as bench/real_scans.py."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.real_scans import CROP_MARGIN_PX, check, object_crops
+from bench.real_scans import CROP_MARGIN_PX, check, object_crops, realsense_table
 
 REAL = Path(__file__).parent / "data" / "real"
 
@@ -65,7 +66,7 @@ def test_each_object_cut_out_of_its_scene_is_what_it_was_in_the_scene(margin_px)
 
 @pytest.mark.parametrize("name", ["caixa2.ply", "milk.pcd"])
 def test_box_and_carton_faces_are_planes(name):
-    row = check(REAL / name, baselines=False)
+    row = check(REAL / name, baselines=False, profiles=name == "milk.pcd")      # as given
     checks = dict(row["checks"])
     assert checks["three largest faces: plane, plane, plane"]
     assert row["types"]["sphere"] == row["types"]["cone"] == 0
@@ -80,6 +81,22 @@ def test_a_cartons_faces_are_square_within_its_sensors_profile_and_not_without()
     assert sum("orthogonal enforced" in text for text, _ in with_profile["checks"]) == 2
     without = check(REAL / "milk.pcd", baselines=False, profiles=False)
     assert not any("orthogonal enforced" in text for text, _ in without["checks"])
+
+
+def test_the_realsense_crops_share_one_lateral_scale_and_a_crop_is_square_at_the_others():
+    """The RealSense crops were deprojected with one wrong focal length: the lateral scale that
+    squares each crop's faces, measured on the other three crops (leave one out), is the same
+    within 1 % for all four (0.8845-0.893); at it the best box's corners, 6.4, 2.7 and 3.5° off
+    square as given, come within 1°, and with the profile's tilt per face (measured on the
+    others too) all three right angles are enforced."""
+    rows = {t["cloud"]: t for t in realsense_table(sorted(REAL.glob("caixa*.ply")))}
+    scales = [t["profile"].lateral_scale for t in rows.values()]
+    assert len(scales) == 4 and max(scales) / min(scales) - 1.0 <= 0.01, scales
+    assert max(rows["caixa.ply"]["given"]) > 6.0 and max(rows["caixa.ply"]["profiled"]) < 1.0
+    row = check(REAL / "caixa.ply", baselines=False)
+    assert row["passed"], row["checks"]
+    assert sum("orthogonal enforced" in text for text, _ in row["checks"]) == 3
+    assert row["types"]["sphere"] == row["types"]["cone"] == 0
 
 
 def test_fit_writes_labels_and_a_report_for_a_real_cloud(tmp_path):
