@@ -54,7 +54,8 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             stages.note(f"the points lie on the pixel rays of a {focal:.1f} px pinhole at the "
                         "origin (a depth image deprojected with that focal length); if it is "
                         "not your camera's, a sensor profile's [calibration] lateral_scale = "
-                        f"{focal:.1f} / (its focal length in px) mends the cloud")
+                        f"{focal:.1f} / (its focal length in px) mends the cloud (`scan2model "
+                        "sensor-profile` measures it on the camera's clouds of boxes)")
         if lateral_scale != 1.0:
             data = replace(data, **dict(zip(("points", "normals"), rescaled_laterally(
                 data.points, data.normals, lateral_scale))))
