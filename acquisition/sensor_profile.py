@@ -57,6 +57,8 @@ SQUARE_WITHIN_DEG = 15.0     # two faces this near 90° or 0° are taken for a c
 # round its best (a focal length to 0.05 %: 0.03° on a 45° ray)
 COARSE_SCALES = np.round(np.arange(0.70, 1.30 + 1e-9, 0.01), 4)
 FINE_STEP = 0.0005
+SCALE_STEP = 0.01       # the step of the finite differences that give the scale's std
+SCALE_SIGMAS = 3.0      # a lateral scale is applied only where it is this many σ from 1
 MIN_FACE_POINTS, MAX_FACES = 500, 3     # a box shows three faces at most (two and its floor)
 FACE_SAMPLE = 4000      # points of a face its plane is fitted to (0.01° on a RealSense face)
 
@@ -187,11 +189,13 @@ def box_faces(points: np.ndarray, seed: int = 0) -> list[np.ndarray]:
 class MeasuredProfile:
     """A sensor profile measured on clouds of square-cornered boxes (:func:`measure_profile`).
 
-    ``lateral_scale``: the x, y scale (camera frame) that squares the corners best, 1.0 where
-    it was not sought; ``surface_deg``: the per-surface, per-axis tilt (1σ, degrees) that the
-    corners' misses from square at that scale show; ``given_deg`` and ``misses_deg``: each
-    corner's (or parallel pair's) miss from square as the clouds were and at the scale;
-    ``clouds`` and ``faces``: how many went into it."""
+    ``lateral_scale``: the x, y scale (camera frame) the profile applies: the one that squares
+    the corners best (``best_scale``, ± ``scale_std``, 1σ) where it differs from 1 by more than
+    ``SCALE_SIGMAS`` of its std, else 1.0 (and 1.0 where no scale was sought: ``best_scale``
+    None); ``surface_deg``: the per-surface, per-axis tilt (1σ, degrees) that the corners'
+    misses from square at that scale show; ``given_deg`` and ``misses_deg``: each corner's (or
+    parallel pair's) miss from square as the clouds were and at the scale; ``clouds`` and
+    ``faces``: how many went into it."""
 
     lateral_scale: float
     surface_deg: float
@@ -199,6 +203,8 @@ class MeasuredProfile:
     misses_deg: tuple[float, ...]
     clouds: int
     faces: int
+    best_scale: float | None = None
+    scale_std: float = 0.0
 
     def toml(self, name: str) -> str:
         """The profile as a sensor profile TOML (see the module docstring), with how it was
@@ -209,10 +215,14 @@ class MeasuredProfile:
                  f"# {len(misses)} pairs off square by RMS {np.sqrt(np.mean(misses ** 2)):.2f}° "
                  f"(max {misses.max():.2f}°) at lateral scale {self.lateral_scale:.4f}, "
                  f"{np.sqrt(np.mean(np.square(self.given_deg))):.2f}° as given.",
-                 "# surface_mm is not measured by it (no known length): give it if you know it.",
-                 "[sensor]", f"name = {json.dumps(name)}",     # a JSON string is TOML's too
-                 "", "[systematic]",
-                 f"surface_deg = {self.surface_deg:.3f}"]
+                 "# surface_mm is not measured by it (no known length): give it if you know it."]
+        if self.best_scale is not None:
+            verdict = ("applied" if self.lateral_scale != 1.0
+                       else f"within {SCALE_SIGMAS:g}σ of 1: not applied")
+            lines.append(f"# The lateral scale that squares them best: {self.best_scale:.4f} ± "
+                         f"{self.scale_std:.4f} (1σ), {verdict}.")
+        lines += ["[sensor]", f"name = {json.dumps(name)}",     # a JSON string is TOML's too
+                  "", "[systematic]", f"surface_deg = {self.surface_deg:.3f}"]
         if self.lateral_scale != 1.0:
             lines += ["", "[calibration]", f"lateral_scale = {self.lateral_scale:.4f}"]
         return "\n".join(lines) + "\n"
@@ -225,8 +235,10 @@ def measure_profile(faces: list[list[np.ndarray]], lateral: bool = True) -> Meas
     the summed misses from square of all clouds' corners and parallel pairs
     (:func:`square_misses`; each face's plane fitted alone, robustly); ``surface_deg`` is then
     the tilt per face and axis that explains the misses left (a corner's miss varies by
-    2·surface_deg² per direction that moves it; one degree of freedom taken by the scale).
-    Raises :class:`FitError` when the clouds show fewer than two corners."""
+    2·surface_deg² per direction that moves it; one degree of freedom taken by the scale), and
+    the scale is applied only where the data tell it from 1 (``SCALE_SIGMAS``: a sensor whose
+    clouds are deprojected right is not "corrected" by its noise). Raises :class:`FitError`
+    when the clouds show fewer than two corners."""
     faces = [[_sample(f) for f in cloud] for cloud in faces]
     corners = [square_pairs(face_normals(cloud)) for cloud in faces]   # the same at any scale
 
@@ -243,16 +255,30 @@ def measure_profile(faces: list[list[np.ndarray]], lateral: bool = True) -> Meas
                        f"{SQUARE_WITHIN_DEG:g}° of 90° or 0°) in {len(faces)} cloud(s): a profile "
                        "needs at least two; give clouds of boxes that show two or three faces "
                        "(or one face and the floor) as planes of 500 points or more")
-    scale = 1.0
-    if lateral:
-        coarse = min(COARSE_SCALES, key=cost)
-        scale = float(min(np.round(coarse + FINE_STEP * np.arange(-20, 21), 4), key=cost))
-    pairs = [pair for cloud in misses(scale) for pair in cloud]
-    miss, directions = np.array(pairs).T
-    dof = max(np.sum(directions) - (1 if lateral else 0), 1.0)
+    if not lateral:
+        return _measured(faces, misses(1.0), given, 1.0, None, 0.0)
+    best = float(min(COARSE_SCALES, key=cost))
+    best = float(min(np.round(best + FINE_STEP * np.arange(-20, 21), 4), key=cost))
+    at_best = misses(best)
+    # the scale's std from the curvature of χ²(s) = Σ miss²/(2·surface_deg²) about it
+    spread = _measured(faces, at_best, given, best, best, 0.0).surface_deg
+    squares = [sum(m * m for cloud in misses(best + k * SCALE_STEP) for m, _ in cloud)
+               for k in (-1, 0, 1)]
+    curvature = (squares[0] + squares[2] - 2.0 * squares[1]) / SCALE_STEP ** 2
+    std = float(np.sqrt(4.0 * spread ** 2 / curvature)) if curvature > 0 else float("inf")
+    if abs(best - 1.0) > SCALE_SIGMAS * std:
+        return _measured(faces, at_best, given, best, best, std)
+    return _measured(faces, misses(1.0), given, 1.0, best, std)
+
+
+def _measured(faces, misses, given, scale, best, std) -> MeasuredProfile:
+    """The profile of ``misses`` (per cloud, (miss, directions) per pair) at ``scale``; the
+    scale takes one degree of freedom where it was fitted (``scale`` is ``best``)."""
+    miss, directions = np.array([pair for cloud in misses for pair in cloud]).T
+    dof = max(np.sum(directions) - (1 if best is not None and scale == best else 0), 1.0)
     return MeasuredProfile(scale, float(np.sqrt(np.sum(miss ** 2) / (2 * dof))),
                            tuple(m for m, _ in given), tuple(miss.tolist()), len(faces),
-                           sum(len(cloud) for cloud in faces))
+                           sum(len(cloud) for cloud in faces), best, std)
 
 
 def _read_profile(path: Path) -> dict:

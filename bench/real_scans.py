@@ -425,13 +425,17 @@ def realsense_table(paths: list[Path]) -> list[dict]:
     for path in (p for p in paths if p.stem.startswith("caixa")):
         faces, profile = crop_faces(path), realsense_profile(path)
         points = load(path)[0]
-        own = measure_profile([faces])                    # as given and at its own best scale
-        profiled = square_misses(face_normals(faces, profile.lateral_scale),
-                                 square_pairs(face_normals(faces))) if profile else []
+        own = measure_profile([faces]).best_scale     # the scale that squares its own faces
+        pairs = square_pairs(face_normals(faces))     # as given, at any scale
+
+        def misses(scale: float) -> list[float]:
+            return [m for m, _ in square_misses(face_normals(faces, scale), pairs)]
+
         out.append({"cloud": path.name,
                     "focal_px": pinhole_focal_px(points[np.isfinite(points).all(axis=1)]),
-                    "profile": profile, "own_scale": own.lateral_scale, "given": own.given_deg,
-                    "profiled": [m for m, _ in profiled], "own": own.misses_deg})
+                    "profile": profile, "own_scale": own, "given": misses(1.0),
+                    "profiled": misses(profile.lateral_scale) if profile else [],
+                    "own": misses(own)})
     return out
 
 
@@ -561,13 +565,13 @@ def main() -> None:
     table = realsense_table(paths)
     if table:
         print(f"\n{'RealSense crop':<16} {'pinhole px':>10} | profile from the other crops: "
-              "lateral scale, surface_deg | faces' misses from square, degrees: as given; at the "
+              "lateral scale ± 1σ, surface_deg | faces' misses from square, degrees: as given; at the "
               "profile's scale; at the crop's own best")
         for t in table:
             profile = t["profile"]
-            fitted = (f"× {profile.lateral_scale:.4f}, {profile.surface_deg:.2f}°" if profile
-                      else "none (no other crop)")
-            print(f"{t['cloud']:<16} {t['focal_px'] or float('nan'):>10.1f} | {fitted:<16} | "
+            fitted = (f"× {profile.lateral_scale:.4f} ± {profile.scale_std:.4f}, "
+                      f"{profile.surface_deg:.2f}°" if profile else "none (no other crop)")
+            print(f"{t['cloud']:<16} {t['focal_px'] or float('nan'):>10.1f} | {fitted:<25} | "
                   + "; ".join(f"{label} {' '.join(f'{m:.1f}' for m in t[key])}"
                               for label, key in (("as given", "given"), ("profile's", "profiled"),
                                                  (f"× {t['own_scale']:.4f}", "own"))))

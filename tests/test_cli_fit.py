@@ -158,14 +158,16 @@ def test_a_sensor_profile_measured_on_a_cube_corner_finds_its_focal_lengths_erro
     """``sensor-profile`` on a cube's corner deprojected with a focal length 10 % short (faces
     3.0-5.0° off square) finds the lateral scale 0.9 to its grid step and no tilt left over; the
     profile it writes makes ``fit`` enforce the three right angles. Without the lateral scale,
-    the same misses are taken for the sensor's tilt per face instead."""
-    from acquisition.sensor_profile import FINE_STEP, read_lateral_scale, read_sensor_profile
+    the same misses are taken for the sensor's tilt per face instead; a corner deprojected
+    right gets no scale."""
+    from acquisition.sensor_profile import (FINE_STEP, box_faces, measure_profile,
+                                            read_lateral_scale, read_sensor_profile)
 
     cloud, profile = _cube_corner(tmp_path, 1 / 0.9), tmp_path / "sensor.toml"
     assert main(["sensor-profile", str(cloud), "--out", str(profile), "--name", "bench camera",
                  "--quiet"]) == 0
     assert "at lateral scale 0.9000" in capsys.readouterr().out
-    assert abs(read_lateral_scale(profile) - 0.9) <= FINE_STEP
+    assert abs(read_lateral_scale(profile) - 0.9) <= FINE_STEP      # 0.9 ± 0.0000x: applied
     systematic = read_sensor_profile(profile)
     assert systematic.surface_deg < 0.05 and "bench camera" in systematic.source
     out = tmp_path / "m.json"
@@ -175,6 +177,8 @@ def test_a_sensor_profile_measured_on_a_cube_corner_finds_its_focal_lengths_erro
                  "--quiet"]) == 0
     assert read_lateral_scale(profile) == 1.0
     assert 2.0 < read_sensor_profile(profile).surface_deg < 4.0     # misses of 3.0-5.0° as tilt
+    right = measure_profile([box_faces(np.loadtxt(_cube_corner(tmp_path, 1.0)))])
+    assert right.lateral_scale == 1.0 and abs(right.best_scale - 1.0) <= FINE_STEP
 
 
 def test_a_sensor_profile_needs_two_faces_near_square(tmp_path, capsys):
