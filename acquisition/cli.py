@@ -53,10 +53,10 @@ def _parser() -> argparse.ArgumentParser:
                      help="exact constrained solve (default) or the paper's penalty method")
     fit.add_argument("--sensor", metavar="FILE.toml",
                      help="sensor profile: the sensor's systematic error per surface "
-                          "([systematic] surface_mm, surface_deg, depth_scale), added to the "
-                          "statistical error in every std and test; optionally a correction "
-                          "of the cloud ([calibration] lateral_scale: x, y × it, for a cloud "
-                          "deprojected with another focal length than its camera's)")
+                          "([systematic] surface_mm, surface_deg, depth_scale, lateral_scale), "
+                          "added to the statistical error in every std and test; optionally a "
+                          "correction of the cloud ([calibration] lateral_scale: x, y × it, for "
+                          "a cloud deprojected with another focal length than its camera's)")
     fit.add_argument("--systematic-mm", type=float, metavar="MM",
                      help="systematic error of a surface's position (1σ, mm; over the profile's)")
     fit.add_argument("--systematic-deg", type=float, metavar="DEG",

@@ -10,6 +10,7 @@ its error model comes from the user: a TOML profile (``--sensor FILE``) and/or t
     surface_mm = 1.5                         # a surface's position (mm, per axis)
     surface_deg = 2.0                        # its direction (degrees, about each axis)
     depth_scale = 0.002                      # relative scale of all lengths
+    lateral_scale = 0.03                     # relative scale of x, y (camera frame)
     [calibration]                            # optional: a correction of the cloud itself
     lateral_scale = 0.89                     # x, y (camera frame) × this before fitting
 
@@ -26,8 +27,10 @@ A profile can be measured (:func:`measure_profile`, ``scan2model sensor-profile`
 sensor's own clouds of square-cornered boxes (a box on a floor or table: the floor, the box's
 faces): the lateral scale that squares their corners best, and ``surface_deg`` from how far
 the corners stay off square at that scale (a cardboard box's own lack of square counted as
-the sensor's, as any part's would be). A profile measured on some clouds is for others: the
-clouds it was measured on fit its scale by construction.
+the sensor's, as any part's would be), and the scale's own std, as ``[systematic]
+lateral_scale`` (relative: how well the correction, or the camera's own focal length where no
+correction is applied, is known). A profile measured on some clouds is for others: the clouds it
+was measured on fit its scale by construction.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ __all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "p
            "fit_systematic", "plane_angle_deg", "square_pairs", "square_misses", "face_normals", "box_faces",
            "measure_profile", "MeasuredProfile"]
 
-_KEYS = {"surface_mm", "surface_deg", "depth_scale"}
+_KEYS = {"surface_mm", "surface_deg", "depth_scale", "lateral_scale"}
 _CALIBRATION_KEYS = {"lateral_scale"}
 MAX_PROFILE_BYTES = 64 * 1024
 MIN_FOCAL_PX, MAX_FOCAL_PX = 50.0, 20_000.0     # a depth camera's focal length, pixels
@@ -223,6 +226,8 @@ class MeasuredProfile:
                          f"{self.scale_std:.4f} (1σ), {verdict}.")
         lines += ["[sensor]", f"name = {json.dumps(name)}",     # a JSON string is TOML's too
                   "", "[systematic]", f"surface_deg = {self.surface_deg:.3f}"]
+        if self.best_scale is not None:        # the scale's std, relative to the one applied
+            lines.append(f"lateral_scale = {self.scale_std / self.lateral_scale:.5f}")
         if self.lateral_scale != 1.0:
             lines += ["", "[calibration]", f"lateral_scale = {self.lateral_scale:.4f}"]
         return "\n".join(lines) + "\n"

@@ -76,11 +76,15 @@ def station_systematic(registration: dict, calibration: dict, repeatability_deg:
 def _camera_profile(config: StationConfig) -> Systematic | None:
     """The camera's sensor profile (``[camera] sensor_profile``), None if the config has none."""
     path = config.sensor_profile_path
-    if path and read_lateral_scale(path) != 1.0:
-        raise ConfigError(f"sensor profile {path}: [calibration] lateral_scale is for clouds "
-                          "fitted with 'scan2model fit'; a scan deprojects with the camera's own "
-                          "calibration, so remove it from the station's profile")
-    return read_sensor_profile(path) if path else None
+    if not path:
+        return None
+    profile = read_sensor_profile(path)
+    if read_lateral_scale(path) != 1.0 or profile.lateral_scale:
+        raise ConfigError(f"sensor profile {path}: [calibration] and [systematic] lateral_scale "
+                          "are for clouds fitted with 'scan2model fit' in their camera's frame; "
+                          "a scan deprojects with the camera's own calibration and models in "
+                          "the part's frame, so remove them from the station's profile")
+    return profile
 
 
 def camera_view_shift_mm(config: StationConfig) -> float:

@@ -101,6 +101,7 @@ def sensor_profile(path: Path) -> Systematic | None:
     if measured is None:
         return None
     return Systematic(surface_deg=measured.surface_deg,
+                      lateral_scale=measured.scale_std / measured.lateral_scale,
                       source=f"profile measured on {', '.join(measured_on(path))}")
 
 

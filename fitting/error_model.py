@@ -18,7 +18,10 @@ deviation each:
   about x and y) and its position across the axis (``axis_point_mm``), which move the points of
   the view at table angle a as the wrong axis would, and the angle scale (``angle_scale``,
   relative: view a rotated by ``angle_scale · a`` about z);
-- a depth or length scale (``depth_scale``, relative), every point scaled about the origin.
+- a depth or length scale (``depth_scale``, relative), every point scaled about the origin;
+- a lateral scale (``lateral_scale``, relative; a cloud ``fit`` takes in its camera's frame):
+  every point's x and y scaled about the optical axis, as a focal length known to that share
+  deprojects them (the std of a sensor profile's measured deprojection correction).
 
 :func:`systematic_covariance` carries them through the fit's linearisation: an error ``e`` moves
 point ``i`` by ``D_i e``, its residual by ``n_iᵀ D_i e`` (``n_i``, the surface normal), and the
@@ -53,6 +56,7 @@ class Systematic:
     axis_point_mm: float = 0.0
     angle_scale: float = 0.0
     depth_scale: float = 0.0
+    lateral_scale: float = 0.0
     view_angle_deg: dict[int, float] = field(default_factory=dict)
     view_std_deg: dict[int, float] = field(default_factory=dict)
     source: str = ""
@@ -68,7 +72,8 @@ class Systematic:
     def empty(self) -> bool:
         """True when every part is zero: the error bars are statistical only."""
         return not (self.surface_mm or self.surface_deg or self.axis_deg or self.axis_point_mm
-                    or self.angle_scale or self.depth_scale or any(self.view_std_deg.values()))
+                    or self.angle_scale or self.depth_scale or self.lateral_scale
+                    or any(self.view_std_deg.values()))
 
     def to_dict(self) -> dict:
         out = {f.name: getattr(self, f.name) for f in fields(self)
@@ -157,6 +162,9 @@ def systematic_covariance(samples: list[SurfaceSample], projection: np.ndarray,
                 fixed.append(s.views is None)
     if systematic.depth_scale:
         column(lambda t: np.einsum("ij,ij->i", t.points, t.normals) * systematic.depth_scale)
+    if systematic.lateral_scale:
+        column(lambda t: np.einsum("ij,ij->i", t.points[:, :2], t.normals[:, :2])
+               * systematic.lateral_scale)
     z = np.array([0.0, 0.0, 1.0])
     for v in views:
         std = np.radians(systematic.view_std_deg.get(v, 0.0))

@@ -52,12 +52,13 @@ QUANTITIES = {
 }
 
 
-def _empirical(perturb, rng) -> dict[str, float]:
-    values = {name: [] for name in QUANTITIES}
+def _empirical(perturb, rng, quantities=None) -> dict[str, float]:
+    quantities = quantities or QUANTITIES
+    values = {name: [] for name in quantities}
     for _ in range(DRAWS):
         model = _fit(perturb(rng))
         surfaces = {sid: model.surface(sid) for sid in model.surface_ids}
-        for name, q in QUANTITIES.items():
+        for name, q in quantities.items():
             values[name].append(q(surfaces))
     return {name: float(np.std(v, ddof=1)) for name, v in values.items()}
 
@@ -121,6 +122,40 @@ def test_per_view_angle_errors_are_what_turning_each_view_does():
     predicted = nominal.quantity_std(QUANTITIES["bore x"], part="systematic")
     assert predicted > 1e-3
     assert abs(empirical["bore x"] / predicted - 1.0) < STD_BAR, (empirical["bore x"], predicted)
+
+
+def test_a_lateral_scale_error_is_what_rescaling_x_and_y_does():
+    """The plate and bore seen by a camera 600 mm away, off its axis and turned (camera frame),
+    its x and y rescaled about the optical axis by 1 + e, e drawn at the profile's lateral_scale
+    std, DRAWS times: the spread of the refitted thickness, tilts, bore radius and position is the
+    model's systematic std (a focal length known to 2 % deprojects the cloud so)."""
+    rng = np.random.default_rng(5)
+    turn, shift = _rotation([0.5, -0.3, 0.2]), np.array([120.0, -80.0, 600.0])
+    surfaces = {sid: (kind, points @ turn.T + shift)
+                for sid, (kind, points) in _block(rng).items()}
+
+    def bore_line(s):          # the bore's axis point and direction in the block's frame
+        return turn.T @ (s["bore"].axis_point - shift), turn.T @ s["bore"].axis_direction
+
+    quantities = {   # the block's dimensions, in its own frame
+        "thickness": QUANTITIES["thickness"],
+        "top tilt": lambda s: (turn.T @ s["top"].normal)[0],
+        "bore radius": QUANTITIES["bore radius"],
+        "bore x": lambda s: (lambda p, d: p[0] - d[0] * p[2] / d[2])(*bore_line(s)),
+        "bore tilt": lambda s: bore_line(s)[1][1],
+    }
+    profile = Systematic(lateral_scale=0.02)
+    nominal = _fit(surfaces, profile)
+
+    def perturb(rng):
+        scale = np.array([1.0, 1.0, 0.0]) * rng.normal(0.0, profile.lateral_scale) + 1.0
+        return {sid: (kind, points * scale) for sid, (kind, points) in surfaces.items()}
+
+    empirical = _empirical(perturb, rng, quantities)
+    for name, q in quantities.items():
+        predicted = nominal.quantity_std(q, part="systematic")
+        assert predicted > 1e-4, name
+        assert abs(empirical[name] / predicted - 1.0) < STD_BAR, (name, empirical[name], predicted)
 
 
 def _plate(rng, tilt_deg: float):
@@ -197,19 +232,22 @@ def test_fit_takes_a_sensor_profile_or_says_statistical_only(tmp_path, capsys):
         assert t["std_statistical"]["location_mm"] == pytest.approx(s["std"]["location_mm"])
 
 
-def test_a_station_refuses_a_profile_that_would_rescale_its_clouds(tmp_path):
-    """A scan deprojects with the camera's own calibration: a profile's lateral_scale (meant for
-    ``fit`` of a cloud made elsewhere) would be ignored there, so the station says so."""
+@pytest.mark.parametrize("section", ["calibration", "systematic"])
+def test_a_station_refuses_a_profile_that_would_rescale_its_clouds(tmp_path, section):
+    """A scan deprojects with the camera's own calibration and models in the part's frame: a
+    profile's lateral_scale (a correction, or its std, meant for ``fit`` of a cloud in its
+    camera's frame) would be wrong there, so the station says so."""
     from acquisition.config import load_config, write_config_variant
     from acquisition.errors import ConfigError
     from acquisition.station import camera_view_shift_mm
 
     profile = tmp_path / "sensor.toml"
     profile.write_text('[sensor]\nname = "x"\n[systematic]\nsurface_mm = 0.05\n'
-                       '[calibration]\nlateral_scale = 0.9\n')
+                       + ('lateral_scale = 0.01\n' if section == "systematic" else
+                          '[calibration]\nlateral_scale = 0.9\n'))
     config = load_config(write_config_variant(tmp_path / "station.toml",
                                               {"sensor_profile": f'"{profile.as_posix()}"'}))
-    with pytest.raises(ConfigError, match="lateral_scale is for clouds fitted with"):
+    with pytest.raises(ConfigError, match="lateral_scale are for clouds fitted with"):
         camera_view_shift_mm(config)
 
 
