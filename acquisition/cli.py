@@ -189,14 +189,13 @@ def main(argv: list[str] | None = None) -> int:
 
             m = run_sensor_profile(args.clouds, args.out, args.name, args.units,
                                    not args.no_lateral_scale, "quiet" if args.quiet else None)
-            rms = (sum(x * x for x in m.given_deg) / len(m.given_deg)) ** 0.5, \
-                (sum(x * x for x in m.misses_deg) / len(m.misses_deg)) ** 0.5
             sought = ("" if m.best_scale is None else
                       f" (the best, {m.best_scale:.4f} ± {m.scale_std:.4f}, "
                       + ("applied)" if m.lateral_scale != 1.0 else "not told from 1)"))
             print(f"{len(m.misses_deg)} pairs of faces of {m.faces} in {m.clouds} clouds: off "
-                  f"square by RMS {rms[0]:.2f}° as given, {rms[1]:.2f}° at lateral scale "
-                  f"{m.lateral_scale:.4f}{sought}; surface_deg {m.surface_deg:.2f}° -> {args.out}")
+                  f"square by RMS {m.given_rms_deg:.2f}° as given, {m.rms_deg:.2f}° at lateral "
+                  f"scale {m.lateral_scale:.4f}{sought}; surface_deg {m.surface_deg:.2f}° -> "
+                  f"{args.out}")
         elif args.command == "scan":
             from .scan import run_scan
 

@@ -48,8 +48,8 @@ from fitting.segmentation import SegmentationSettings, segment
 from .depth_noise import robust_plane
 
 __all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "pinhole_focal_px",
-           "fit_systematic", "plane_angle_deg", "square_pairs", "square_misses", "face_normals", "box_faces",
-           "measure_profile", "MeasuredProfile"]
+           "fit_systematic", "plane_angle_deg", "square_pairs", "square_misses", "face_normals",
+           "box_faces", "measure_profile", "MeasuredProfile"]
 
 _KEYS = {"surface_mm", "surface_deg", "depth_scale", "lateral_scale"}
 _CALIBRATION_KEYS = {"lateral_scale"}
@@ -209,15 +209,24 @@ class MeasuredProfile:
     best_scale: float | None = None
     scale_std: float = 0.0
 
+    @property
+    def rms_deg(self) -> float:
+        """The RMS of the pairs' misses from square at the scale applied (degrees)."""
+        return float(np.sqrt(np.mean(np.square(self.misses_deg))))
+
+    @property
+    def given_rms_deg(self) -> float:
+        """The RMS of the pairs' misses from square as the clouds were (degrees)."""
+        return float(np.sqrt(np.mean(np.square(self.given_deg))))
+
     def toml(self, name: str) -> str:
         """The profile as a sensor profile TOML (see the module docstring), with how it was
         measured in its comments."""
-        misses = np.array(self.misses_deg)
         lines = [f"# Measured with `scan2model sensor-profile` on {self.clouds} clouds of "
                  f"square-cornered boxes: {self.faces} faces,",
-                 f"# {len(misses)} pairs off square by RMS {np.sqrt(np.mean(misses ** 2)):.2f}° "
-                 f"(max {misses.max():.2f}°) at lateral scale {self.lateral_scale:.4f}, "
-                 f"{np.sqrt(np.mean(np.square(self.given_deg))):.2f}° as given.",
+                 f"# {len(self.misses_deg)} pairs off square by RMS {self.rms_deg:.2f}° "
+                 f"(max {max(self.misses_deg):.2f}°) at lateral scale {self.lateral_scale:.4f}, "
+                 f"{self.given_rms_deg:.2f}° as given.",
                  "# surface_mm is not measured by it (no known length): give it if you know it."]
         if self.best_scale is not None:
             verdict = ("applied" if self.lateral_scale != 1.0
@@ -260,30 +269,36 @@ def measure_profile(faces: list[list[np.ndarray]], lateral: bool = True) -> Meas
                        f"{SQUARE_WITHIN_DEG:g}° of 90° or 0°) in {len(faces)} cloud(s): a profile "
                        "needs at least two; give clouds of boxes that show two or three faces "
                        "(or one face and the floor) as planes of 500 points or more")
+    def squares(at: list[list[tuple[float, int]]]) -> float:
+        return sum(m * m for cloud in at for m, _ in cloud)
+
+    def profile(at, scale, best=None, std=0.0) -> MeasuredProfile:
+        return MeasuredProfile(scale, _surface_deg(at, best is not None and scale == best),
+                               tuple(m for m, _ in given), tuple(m for c in at for m, _ in c),
+                               len(faces), sum(len(cloud) for cloud in faces), best, std)
+
     if not lateral:
-        return _measured(faces, misses(1.0), given, 1.0, None, 0.0)
+        return profile(misses(1.0), 1.0)
     best = float(min(COARSE_SCALES, key=cost))
     best = float(min(np.round(best + FINE_STEP * np.arange(-20, 21), 4), key=cost))
     at_best = misses(best)
     # the scale's std from the curvature of χ²(s) = Σ miss²/(2·surface_deg²) about it
-    spread = _measured(faces, at_best, given, best, best, 0.0).surface_deg
-    squares = [sum(m * m for cloud in misses(best + k * SCALE_STEP) for m, _ in cloud)
-               for k in (-1, 0, 1)]
-    curvature = (squares[0] + squares[2] - 2.0 * squares[1]) / SCALE_STEP ** 2
+    curvature = (squares(misses(best - SCALE_STEP)) + squares(misses(best + SCALE_STEP))
+                 - 2.0 * squares(at_best)) / SCALE_STEP ** 2
+    spread = _surface_deg(at_best, fitted=True)
     std = float(np.sqrt(4.0 * spread ** 2 / curvature)) if curvature > 0 else float("inf")
     if abs(best - 1.0) > SCALE_SIGMAS * std:
-        return _measured(faces, at_best, given, best, best, std)
-    return _measured(faces, misses(1.0), given, 1.0, best, std)
+        return profile(at_best, best, best, std)
+    return profile(misses(1.0), 1.0, best, std)
 
 
-def _measured(faces, misses, given, scale, best, std) -> MeasuredProfile:
-    """The profile of ``misses`` (per cloud, (miss, directions) per pair) at ``scale``; the
-    scale takes one degree of freedom where it was fitted (``scale`` is ``best``)."""
+def _surface_deg(misses: list[list[tuple[float, int]]], fitted: bool) -> float:
+    """The per-face, per-axis tilt (1σ, degrees) that ``misses`` (per cloud, (miss, directions)
+    per pair) show: a pair's miss varies by 2·surface_deg² per direction that moves it; a
+    ``fitted`` scale takes one degree of freedom."""
     miss, directions = np.array([pair for cloud in misses for pair in cloud]).T
-    dof = max(np.sum(directions) - (1 if best is not None and scale == best else 0), 1.0)
-    return MeasuredProfile(scale, float(np.sqrt(np.sum(miss ** 2) / (2 * dof))),
-                           tuple(m for m, _ in given), tuple(miss.tolist()), len(faces),
-                           sum(len(cloud) for cloud in faces), best, std)
+    dof = max(np.sum(directions) - (1 if fitted else 0), 1.0)
+    return float(np.sqrt(np.sum(miss ** 2) / (2 * dof)))
 
 
 def _read_profile(path: Path) -> dict:
