@@ -44,10 +44,13 @@ pixel noise over tens of millimetres. Five guards refuse more, never admit:
   by 1-4.5× their remaining RMS, the sides of cans and mugs by 30-40×; a bore on the simulated
   station by hundreds.
 
-Segmentation asks one more question of a curved winner (:func:`is_crease`): whether two planes
-explain its points as well, the split a cylinder bent round a box's edge hides. On the real
-scans two planes leave 1.4-4.3 times the RMS of the cans', mugs' and bowls' curved patches, and
-0.8-1.1 times that of the cylinders and cones laid round the RealSense boxes' edges.
+Segmentation asks one more question of a curved winner (:func:`is_crease`): whether flat faces
+explain its points as well, the split a cylinder bent round a box's edge (two planes) or a
+sphere or cone domed over its corner (three) hides. On the real scans two planes leave 1.4-4.3
+times the RMS of the cans', mugs' and bowls' curved patches, and 0.8-1.1 times that of the
+cylinders and cones laid round the RealSense boxes' edges; three planes leave 0.66 of the
+sphere's RMS over a RealSense box's nearest corner, 1.8-3.4 times that of a bowl seen over
+±46-69° and 4.8-5.5 times a ball's.
 """
 
 from __future__ import annotations
@@ -81,6 +84,11 @@ MIN_FACING = np.cos(np.radians(45.0))
 MIN_CONE_BAND = 1.0 / 3.0
 END_SHARE = 0.1        # of a cone's points at each end along its axis, left out of its gain
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
+# The flat faces a curved type is asked to do better than (:func:`is_crease`): a cylinder bends
+# round an edge of two; a sphere or a cone domes over a corner of three (a RealSense box's
+# nearest corner, 2.3 m away, a sphere of r 208 mm over 446 mm of its three faces; three planes
+# leave 0.66 of its RMS, against 1.8-5.5 times a bowl's or a ball's).
+CREASE_FACES = {"cylinder": 2, "sphere": 3, "cone": 3}
 # The order types are preferred in where the data cannot tell them apart: the plane (every
 # curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
 # machined part, and the cone's limit), the cone (countersinks, chamfers, drafts), the sphere.
@@ -232,26 +240,30 @@ def one_explains_both(joint: TypeFit, a: TypeFit, b: TypeFit) -> bool:
     return joint.bic(n_eff) <= split.bic(n_eff) + dof * np.log(max(n_eff, 1.0))
 
 
-def _crease_residuals(points, normals, iterations: int = 10) -> np.ndarray | None:
-    """Distance (mm) of each of ``points`` (n, 3, mm) to the nearer of two planes fitted to them
-    as a crease (two faces meeting along an edge): the points split by their normals (two-means
-    of ``n nᵀ``, which is blind to a normal's sign, started from the normal farthest from their
-    mean and the one farthest from that), then each point given to the nearer plane and the
-    planes refitted, until no point moves. None when a side keeps fewer than three."""
+def _crease_residuals(points, normals, faces: int, iterations: int = 10) -> np.ndarray | None:
+    """Distance (mm) of each of ``points`` (n, 3, mm) to the nearest of ``faces`` planes fitted to
+    them as a crease or corner (faces meeting along edges): the points split by their normals
+    (k-means of ``n nᵀ``, which is blind to a normal's sign, started from the normal farthest
+    from their mean, then each time the one farthest from those taken), then each point given
+    to the nearest plane and the planes refitted, until no point moves. None when a side keeps
+    fewer than three."""
     features = np.einsum("ni,nj->nij", normals, normals).reshape(len(normals), 9)
-    first = features[np.argmax(np.sum((features - features.mean(axis=0)) ** 2, axis=1))]
-    centres = np.stack([first, features[np.argmax(np.sum((features - first) ** 2, axis=1))]])
+    centres = [features[np.argmax(np.sum((features - features.mean(axis=0)) ** 2, axis=1))]]
+    while len(centres) < faces:
+        gap = np.min([np.sum((features - c) ** 2, axis=1) for c in centres], axis=0)
+        centres.append(features[np.argmax(gap)])
+    centres = np.stack(centres)
     for _ in range(iterations):
         side = np.argmin(np.sum((features[:, None] - centres) ** 2, axis=-1), axis=1)
-        if np.bincount(side, minlength=2).min() == 0:
+        if np.bincount(side, minlength=faces).min() == 0:
             return None
-        centres = np.stack([features[side == k].mean(axis=0) for k in range(2)])
-    both = np.stack([points, points])
+        centres = np.stack([features[side == k].mean(axis=0) for k in range(faces)])
+    stack = np.stack([points] * faces)
     for _ in range(iterations):
-        masks = np.stack([side == 0, side == 1]).astype(float)
+        masks = np.stack([side == k for k in range(faces)]).astype(float)
         if masks.sum(axis=1).min() < 3:
             return None
-        distance = np.abs(PRIMITIVES["plane"].distance(initial_theta("plane", both, w=masks), both))
+        distance = np.abs(PRIMITIVES["plane"].distance(initial_theta("plane", stack, w=masks), stack))
         nearer = np.argmin(distance, axis=0)
         if np.array_equal(nearer, side):
             break
@@ -260,10 +272,11 @@ def _crease_residuals(points, normals, iterations: int = 10) -> np.ndarray | Non
 
 
 def is_crease(fit: TypeFit, points: np.ndarray, normals: np.ndarray, min_gain: float = 0.1) -> bool:
-    """Whether two planes (:func:`_crease_residuals`) explain ``points`` (n, 3, mm) nearly as well
+    """Whether flat faces (:func:`_crease_residuals`) explain ``points`` (n, 3, mm) nearly as well
     as the curved ``fit`` of them (an RMS within ``min_gain`` of its, over as many of the points
-    as it keeps): a cylinder bent round a box's edge, not a surface."""
-    residuals = _crease_residuals(points, normals)
+    as it keeps): two planes for a cylinder laid round a box's edge, three for a sphere or cone
+    domed over its corner (:data:`CREASE_FACES`); not a surface."""
+    residuals = _crease_residuals(points, normals, CREASE_FACES[fit.kind])
     if residuals is None:
         return False
     kept = np.sort(residuals)[:fit.n]
