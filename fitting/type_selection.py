@@ -86,9 +86,11 @@ END_SHARE = 0.1        # of a cone's points at each end along its axis, left out
 JOINT_INLIERS = 0.98    # one surface for two patches keeps this share of each one's inliers
 # The flat faces a curved type is asked to do better than (:func:`is_crease`): a cylinder bends
 # round an edge of two; a sphere or a cone domes over a corner of three (a RealSense box's
-# nearest corner, 2.3 m away, a sphere of r 208 mm over 446 mm of its three faces; three planes
-# leave 0.66 of its RMS, against 1.8-5.5 times a bowl's or a ball's).
-CREASE_FACES = {"cylinder": 2, "sphere": 3, "cone": 3}
+# nearest corner, 2.3 m away: a sphere of r 208 mm over 446 mm of its three faces, three planes
+# leaving 0.66 of its RMS, against 1.9-5.5 times that of a bowl's or a ball's cap chosen a
+# sphere; a countersink seen over a quarter turn leaves them 1.18 times its RMS, over a third
+# 1.55). Not three for a cylinder: a bore seen over a quarter turn leaves them 1.13 times.
+CREASE_FACES = {"cylinder": 2, "cone": 3, "sphere": 3}
 # The order types are preferred in where the data cannot tell them apart: the plane (every
 # curved type's limit at infinite radius), the cylinder (the commonest curved surface of a
 # machined part, and the cone's limit), the cone (countersinks, chamfers, drafts), the sphere.

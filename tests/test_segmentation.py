@@ -137,12 +137,12 @@ def test_a_cylinder_round_a_box_edge_is_a_crease_and_a_bore_or_a_can_is_not(seed
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_sphere_domed_over_a_box_corner_is_refused_and_a_bowl_or_a_ball_kept(seed):
+def test_a_sphere_domed_over_a_box_corner_is_refused_and_a_bowl_a_ball_or_a_countersink_kept(seed):
     """Three faces of a box meeting at a corner, with a RealSense's 2 mm of noise: a sphere
     domed over them is the tightest type, and two planes do not explain them (the crease test
     of an edge passes it), three do (a corner, refused in segmentation). A bowl (r 75, 2 mm of
     noise) and a ball (r 8) seen over most of a hemisphere are spheres that no three faces
-    explain."""
+    explain, and a countersink seen over a quarter turn a cone."""
     rng = np.random.default_rng(seed)
     faces = [sample_plane(rng, normal, 0.0, 800, centre=centre, size=(60, 60), sigma=2.0)
              for normal, centre in (([0, 0, 1], [30, 30, 0]), ([1, 0, 0], [0, 30, -30]),
@@ -155,9 +155,12 @@ def test_a_sphere_domed_over_a_box_corner_is_refused_and_a_bowl_or_a_ball_kept(s
     bowl, _, outward = sample_sphere(rng, [0, 0, 80], 75.0, 3000, axis=(0, 0, -1),
                                      max_polar=0.8, sigma=2.0)
     ball, _, ball_out = sample_sphere(rng, [0, 0, 0], 8.0, 2000, max_polar=1.5, sigma=SIGMA)
-    for points, normals in ((bowl, -outward), (ball, ball_out)):
+    sink, _, sink_normals = sample_cone(rng, [0, 0, 0], [0, 0, 1], np.radians(45), 1500,
+                                        heights=(6.0, 12.0), arc=(0, np.pi / 2), sigma=SIGMA)
+    for points, normals, kind in ((bowl, -outward, "sphere"), (ball, ball_out, "sphere"),
+                                  (sink, sink_normals, "cone")):
         fits = fit_types(points, normals)
-        assert choose(fits) == "sphere" and not is_crease(fits["sphere"], points, normals)
+        assert choose(fits) == kind and not is_crease(fits[kind], points, normals)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
