@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import nullcontext
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from fitting import FitError, Systematic
 from fitting.reconstruction import Reconstruction, reconstruct
 
 from .cloud_io import read_cloud, read_constraint_file, read_labels, write_labels
+from .figure_process import figure_process
 from .progress import StageProgress
 from .durable import atomic_write
 from .sensor_profile import pinhole_focal_px, rescaled_laterally
@@ -45,7 +47,9 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     and report are in the corrected frame). A cloud on the pixel rays of a pinhole at the origin
     (:func:`acquisition.sensor_profile.pinhole_focal_px`) has its focal length noted and
     recorded (``cloud.pinhole_focal_px``)."""
-    with StageProgress("fit", progress) as stages:
+    # the report's figure process starts (and imports matplotlib) while the cloud is fitted
+    helper = figure_process() if report else nullcontext()
+    with helper, StageProgress("fit", progress) as stages:
         stages.stage(f"reading {Path(cloud).name}")
         start = time.perf_counter()
         data = read_cloud(cloud, units)
@@ -79,7 +83,7 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
             stages.stage(f"writing {Path(report).name}")
             write_report(report, model, data.points, result.labels, None, {},
                          {"cloud": str(cloud), "points": len(data.points),
-                          "units": data.units, "seconds": result.seconds})
+                          "units": data.units, "seconds": result.seconds}, helper)
     return model
 
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import base64
 import html
 import io
+from collections.abc import Callable
+from concurrent.futures import BrokenExecutor, Executor
 from pathlib import Path
 
 import matplotlib
@@ -160,16 +162,44 @@ def _measured(test: dict) -> str:
     return ""
 
 
+def _drawn(helper: Executor | None, figure, *args) -> Callable[[], str]:
+    """``figure(*args)``'s PNG, drawn by ``helper`` (a process of its own) while this one draws
+    others, or here: without a helper, or with one that broke (its process killed: the report
+    is still written)."""
+    try:
+        future = None if helper is None else helper.submit(figure, *args)
+    except BrokenExecutor:
+        future = None
+    if future is None:
+        png = figure(*args)
+        return lambda: png
+
+    def result() -> str:
+        try:
+            return future.result()
+        except BrokenExecutor:
+            return figure(*args)
+    return result
+
+
 def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.ndarray,
-                 view_index: np.ndarray | None, angles: dict[int, float], summary: dict) -> Path:
+                 view_index: np.ndarray | None, angles: dict[int, float], summary: dict,
+                 helper: Executor | None = None) -> Path:
     """Write the report for a model (model.json dict) and its labelled cloud: a scan's merged
     cloud, with the view of each point (``view_index``) and the views' table angles, or a
-    fitted cloud from elsewhere (``view_index`` None: no coverage section)."""
+    fitted cloud from elsewhere (``view_index`` None: no coverage section). ``helper``: a
+    process (:func:`acquisition.figure_process.figure_process`) that draws the deviation map
+    and the histograms while this one draws the other two figures (the same pictures, in about
+    half the time on two cores)."""
     ids = [s["id"] for s in model["surfaces"]]
     deviation = np.zeros(len(points))
     for i, s in enumerate(model["surfaces"]):
         sel = labels == i
         deviation[sel] = from_fields(s).distances(points[sel])
+    deviation_map = _drawn(helper, _deviation_figure, points, deviation)
+    histograms = _drawn(helper, _histograms, deviation, labels, ids)
+    surfaces = _surfaces_figure(points, labels, ids)
+    coverage = None if view_index is None else _coverage_figure(view_index, labels, ids, angles)
     surface_rows = []
     for s in model["surfaces"]:
         params = {k: v for k, v in s.items() if k not in ("id", "type", "points", "inliers", "rms",
@@ -201,14 +231,14 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
     sections = [
         "<h1>scan2model report</h1>",
         _table(["", ""], summary_rows),
-        "<h2>Surfaces</h2>", f'<img alt="surfaces" src="{_surfaces_figure(points, labels, ids)}">',
+        "<h2>Surfaces</h2>", f'<img alt="surfaces" src="{surfaces}">',
         "<h2>Error model</h2>", _error_model(model.get("error_model")),
         _table(["id", "type", "points", "rms mm", "parameters (part frame, mm / deg)",
                 "position std mm: total / statistical / systematic", "standard deviations (total)"],
                surface_rows),
         "<h2>Deviation from the model</h2>",
-        f'<img alt="deviation map" src="{_deviation_figure(points, deviation)}">',
-        f'<img alt="residual histograms" src="{_histograms(deviation, labels, ids)}">',
+        f'<img alt="deviation map" src="{deviation_map()}">',
+        f'<img alt="residual histograms" src="{histograms()}">',
         "<h2>Relations enforced</h2>",
         _table(["type", "surfaces", "value", "source", "residual", "test",
                 "measured off by (σ total / statistical / systematic)", "resolved", "note"],
@@ -216,9 +246,8 @@ def write_report(path: str | Path, model: dict, points: np.ndarray, labels: np.n
         f"<h2>Candidates rejected ({len(rejected)}; the closest {len(rejected_rows)} shown)</h2>",
         _table(["type", "surfaces", "value", "why not"], rejected_rows),
     ]
-    if view_index is not None:
-        sections += ["<h2>Coverage</h2>", f'<img alt="coverage per view" '
-                     f'src="{_coverage_figure(view_index, labels, ids, angles)}">']
+    if coverage is not None:
+        sections += ["<h2>Coverage</h2>", f'<img alt="coverage per view" src="{coverage}">']
     sections += ["<h2>Timings</h2>", _table(["stage", "time"], timing_rows)]
     style = ("body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;"
              "margin:1em 0;font-size:13px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:left}"

@@ -27,6 +27,7 @@ from .model_worker import ModelWorker
 from .errors import SessionError, StorageError
 from .clouds import clean_points, rz, transform
 from .registration import Registration, register_views, write_merged_ply
+from .figure_process import figure_process
 from .session import ScanSession
 from .station import (camera_view_shift_mm, config_systematic, deliver, import_delivery,
                       merged_as_stored, model_cloud, next_views, worst_uncertainty)
@@ -153,7 +154,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     summary = {"part": session.manifest.get("part"), "seconds": {}}
     rounds = _Rounds(session, config, summary, live, progress)
     threading.Thread(target=import_delivery, name="delivery-imports").start()
-    with _run_record(session, "scan", connection) as outcome:
+    with figure_process() as figures, _run_record(session, "scan", connection) as outcome:
         while True:
             # with the axis known, the model grows beside the capture, view by view; before,
             # the views are read and what the self-calibration does with them done as they come
@@ -185,7 +186,7 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
                        worst_std_deg=worst_deg, surfaces=len(model["surfaces"]),
                        relations=len(model["constraints"]), model_rounds=rounds.count)
         deliver(session.path, rounds.merged, rounds.keep, rounds.result, summary,
-                rounds.registration.to_json())
+                rounds.registration.to_json(), figures)
         outcome.update(status="complete", reason=f"{len(done)} views; {stop}")
     return session
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import json
 import time
+from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -187,10 +188,11 @@ def import_delivery() -> None:
 
 
 def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstruction,
-            summary: dict, registration: dict) -> dict:
+            summary: dict, registration: dict, helper: Executor | None = None) -> dict:
     """Write model.json, merged.ply (with labels), model.stl, model.step and report.html into
     ``directory`` (a session's, or a refit's output); ``registration``: registration.json's
-    structure (the views' table angles, for the report)."""
+    structure (the views' table angles, for the report); ``helper``: a process drawing half of
+    the report's figures (:func:`acquisition.figure_process.figure_process`)."""
     from .exports import chart_for, write_stl, write_step    # trimesh, OCP: only to deliver
     from .report import write_report                          # matplotlib: only to deliver
 
@@ -213,7 +215,7 @@ def deliver(directory: Path, merged: Merged, keep: np.ndarray, result: Reconstru
     atomic_write(directory / "model.json", json.dumps(model, indent=2).encode())
     angles = {v["view"]: v["table_angle_deg"] for v in registration["views"]}
     write_report(directory / "report.html", model, merged.points[keep], result.labels,
-                 merged.view_index[keep], angles, summary)
+                 merged.view_index[keep], angles, summary, helper)
     return model
 
 

@@ -128,9 +128,11 @@ def test_report_renders_in_headless_chromium(session, tmp_path):
     from PIL import Image
 
     out, _ = session
+    scanned = (out / "report.html").read_text()   # half its figures drawn in a process beside
     subprocess.run([sys.executable, "-m", "acquisition.cli", "report", str(out)], check=True,
                    capture_output=True, timeout=300)
     page = (out / "report.html").read_text()
+    assert page == scanned                        # all drawn in one: the same pictures
     assert page.count("data:image/png;base64,") == 4 and "src=\"http" not in page   # self-contained
     shot = tmp_path / "report.png"
     subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
@@ -143,6 +145,29 @@ def test_report_renders_in_headless_chromium(session, tmp_path):
     assert (saturation > 80).mean() > 0.02
     # and text rendered: dark pixels of the headings and tables
     assert (image.max(axis=2) < 60).mean() > 0.002
+
+
+def test_a_report_is_written_whole_when_its_figure_process_has_died(tmp_path):
+    """A report whose figure process died (killed, out of memory) is drawn here instead: the
+    same page as one drawn without it."""
+    from acquisition.figure_process import figure_process
+    from acquisition.report import write_report
+    from fitting.reconstruction import reconstruct
+    from hardware_sim.surface_samples import sample_cylinder, sample_plane
+
+    rng = np.random.default_rng(0)
+    floor = sample_plane(rng, [0, 0, 1], 0.0, 1500, centre=[0, 0, 0], size=(60, 60), sigma=0.1)
+    boss = sample_cylinder(rng, [0, 0, 0], [0, 0, 1], 10.0, 1500, length=20, sigma=0.1)
+    points = np.vstack([floor[0], boss[0] + [0, 0, 11]])
+    result = reconstruct(points)
+    model, summary = result.to_dict(), {"points": len(points)}
+    write_report(tmp_path / "alone.html", model, points, result.labels, None, {}, summary)
+    with figure_process() as helper:
+        with pytest.raises(Exception):
+            helper.submit(os._exit, 1).result()          # its process gone: the pool broken
+        write_report(tmp_path / "helped.html", model, points, result.labels, None, {}, summary,
+                     helper)
+    assert (tmp_path / "helped.html").read_text() == (tmp_path / "alone.html").read_text()
 
 
 def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):

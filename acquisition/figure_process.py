@@ -1,0 +1,27 @@
+"""A process of its own that draws half of a report's figures while the command's own process
+draws the other half (:func:`acquisition.report.write_report`'s ``helper``): the same
+pictures in about half the time on two cores.
+
+Started early (a scan starts it while the table homes, ``fit --report`` as it reads the cloud),
+it imports matplotlib before any figure is asked of it. Its own module, so that starting it
+imports nothing heavy here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+
+__all__ = ["figure_process"]
+
+
+def figure_process() -> ProcessPoolExecutor:
+    """The figure process, started now (a fresh interpreter: ``spawn``, safe beside this one's
+    threads), with :mod:`acquisition.report` imported in it. Shut it down when done (a
+    ``with`` block or ``shutdown()``)."""
+    process = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=importlib.import_module,
+                                  initargs=(f"{__package__}.report",))
+    process.submit(int)                      # a task, so that it starts (and imports) now
+    return process
