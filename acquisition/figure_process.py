@@ -19,7 +19,11 @@ __all__ = ["figure_process"]
 def figure_process() -> ProcessPoolExecutor:
     """The figure process, started now (a fresh interpreter: ``spawn``, safe beside this one's
     threads), with :mod:`acquisition.report` imported in it. Shut it down when done (a
-    ``with`` block or ``shutdown()``)."""
+    ``with`` block or ``shutdown()``). As every spawned process, it imports the main script
+    again: a script that starts it (through ``run_scan`` or ``run_fit`` with a report) does so
+    under ``if __name__ == "__main__":``. Unguarded, the new process runs the script again up
+    to that call and stops there with Python's message saying so, and the figures are all
+    drawn here."""
     process = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                   initializer=importlib.import_module,
                                   initargs=(f"{__package__}.report",))

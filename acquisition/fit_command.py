@@ -40,7 +40,9 @@ def run_fit(cloud: str, labels: str | None, constraints: str | None, out: str,
     "quiet" (:class:`acquisition.progress.StageProgress`; None: by whether stderr is a
     terminal). ``labels_out``: where to write the label of every point
     (:func:`acquisition.cloud_io.write_labels`, .npy or a labelled .ply); ``report``: an HTML
-    report of the fit (surfaces, deviation map, residuals, relations); ``systematic``: the
+    report of the fit (surfaces, deviation map, residuals, relations; half its figures drawn in
+    a process of its own, :mod:`acquisition.figure_process`, so that a script calling this with
+    a report does so under ``if __name__ == "__main__":``); ``systematic``: the
     sensor's systematic errors (:mod:`acquisition.sensor_profile`), None for statistical error
     bars only; ``lateral_scale``: the profile's deprojection correction, x and y × it before
     fitting (:func:`acquisition.sensor_profile.rescaled_laterally`; the model, labelled cloud

@@ -70,7 +70,10 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
     a .rrd file).
 
     ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch).
-    The session is held by this call (:meth:`ScanSession.lock`): a second scan on it is refused."""
+    The session is held by this call (:meth:`ScanSession.lock`): a second scan on it is refused.
+    The report's figures are drawn partly in a process of its own
+    (:mod:`acquisition.figure_process`): a script that calls this does so under
+    ``if __name__ == "__main__":``."""
     session = ScanSession.open(resume) if resume else None
     if session is None:
         config = _seeded(load_config(config_path), sim_seed)
