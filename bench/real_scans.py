@@ -291,7 +291,8 @@ def check(path: Path, baselines: bool = True, profiles: bool = True, seed: int =
         checks.append((f"three largest faces: {', '.join(types)}", types == ["plane"] * 3))
         enforced = {frozenset(c.constraint.surfaces) for c in rec.model.records
                     if c.constraint.type == "orthogonal"}
-        raw, as_given = _raw_normals(xyz, rec, largest), _raw_normals(given, rec, largest)
+        raw = _raw_normals(xyz, rec, largest)
+        as_given = raw if scale == 1.0 else _raw_normals(given, rec, largest)
         for a, b in [(0, 1), (0, 2), (1, 2)]:
             if types[a] != "plane" or types[b] != "plane":
                 continue
