@@ -43,9 +43,6 @@ from pathlib import Path
 import numpy as np
 
 from fitting import FitError, Systematic
-from fitting.segmentation import SegmentationSettings, segment
-
-from .depth_noise import robust_plane
 
 __all__ = ["read_sensor_profile", "read_lateral_scale", "rescaled_laterally", "pinhole_focal_px",
            "fit_systematic", "plane_angle_deg", "square_pairs", "square_misses", "face_normals",
@@ -171,6 +168,8 @@ def face_normals(faces: list[np.ndarray], scale: float = 1.0) -> list[np.ndarray
     """The unit normal of each face (points (n, 3), mm, camera frame), its plane fitted alone
     and robustly to at most ``FACE_SAMPLE`` of its points, x and y rescaled by ``scale``
     (:func:`rescaled_laterally`)."""
+    from .depth_noise import robust_plane   # imported here, as segment is: fit needs neither
+
     return [robust_plane(rescaled_laterally(_sample(f), None, scale)[0])[0] for f in faces]
 
 
@@ -183,6 +182,8 @@ def box_faces(points: np.ndarray, seed: int = 0) -> list[np.ndarray]:
     """The points (each (n, 3), mm) of the planar faces of a cloud of a box (and the floor it
     stands on), found by :func:`fitting.segmentation.segment`: its ``MAX_FACES`` largest plane
     surfaces of ``MIN_FACE_POINTS`` points or more. ``seed``: the segmentation's stream."""
+    from fitting.segmentation import SegmentationSettings, segment
+
     seg = segment(points, settings=SegmentationSettings(seed=seed))
     planes = sorted((p for p in seg.patches if p.kind == "plane"), key=lambda p: -len(p.indices))
     return [points[p.indices] for p in planes[:MAX_FACES] if len(p.indices) >= MIN_FACE_POINTS]

@@ -11,13 +11,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .constraints import Constraint
-from .discovery import Decision, DiscoverySettings, discover
 from .error_model import Systematic
 from .errors import FitError
 from .model import Model
 from .type_selection import select_type
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:      # a labelled cloud needs neither module; --no-discover, not discovery's
+    from .discovery import Decision, DiscoverySettings
     from .segmentation import Segmentation, SegmentationSettings
 
 __all__ = ["Reconstruction", "reconstruct"]
@@ -149,7 +149,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         seen = None if views is None else views[mask]
         weights = None if view_weights is None else view_weights[mask]
         kind = surface_types.get(sid) or _data_type(known.get(sid), pts, nrm, seen, weights,
-                                                    systematic, (discovery or DiscoverySettings()).z)
+                                                    systematic, _z(discovery))
         model.add_surface(sid, kind, pts, nrm, seen, weights)
     if constraints:
         _enforce_given(model, constraints, progress)
@@ -158,6 +158,8 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
     seconds["fit"] = time.perf_counter() - start
     decisions = []
     if discover_relations:
+        from .discovery import discover
+
         start = time.perf_counter()
         carried = []
         if warm:
@@ -171,6 +173,13 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                              carried=carried)
         seconds["discovery"] = time.perf_counter() - start
     return Reconstruction(model, labels, seg, decisions, seconds)
+
+
+def _z(discovery: DiscoverySettings | None) -> float:
+    """Discovery's two-sided normal quantile (its settings', or the default's)."""
+    from .discovery import DiscoverySettings
+
+    return (discovery or DiscoverySettings()).z
 
 
 def _enforce_given(model: Model, constraints: list[dict], progress=None) -> None:

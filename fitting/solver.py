@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import nlopt
 import numpy as np
-import scipy.linalg
 
 from .constraints import Constraint
 from .errors import ConflictingConstraintsError, FitError
@@ -114,13 +113,18 @@ class Problem:
     def blocks(self) -> list[tuple[list[int], list[int]]]:
         """The independent parts of the problem: (surface indices, constraint indices) of each
         set of surfaces joined through relations, in surface order."""
-        import scipy.sparse.csgraph   # imported here: commands that never solve relations skip it
-
         n = len(self.kinds)
-        rows = [i for _, idx in self.constraints for i in idx[1:]]
-        cols = [idx[0] for _, idx in self.constraints for _ in idx[1:]]
-        graph = scipy.sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-        _, part = scipy.sparse.csgraph.connected_components(graph, directed=False)
+        part = list(range(n))          # union-find over the relations' surfaces
+
+        def root(i: int) -> int:
+            while part[i] != i:
+                i = part[i]
+            return i
+
+        for _, idx in self.constraints:
+            for i in idx[1:]:
+                part[root(i)] = root(idx[0])
+        part = [root(i) for i in range(n)]
         order = list(dict.fromkeys(part))
         return [([i for i in range(n) if part[i] == p],
                  [k for k, (_, idx) in enumerate(self.constraints) if part[idx[0]] == p])
@@ -210,18 +214,31 @@ class Problem:
 MAX_ITERATIONS = 50     # Levenberg-Marquardt iterations of one penalised minimisation
 
 
+def block_diagonal(blocks: list[np.ndarray]) -> np.ndarray:
+    """The square ``blocks`` (one per surface) on the diagonal of one matrix, zeros elsewhere.
+    (Here rather than scipy.linalg.block_diag: importing scipy.linalg costs ``fit`` 0.2-0.3 s of
+    its 0.5 s start-up, and the solver needs nothing else of it.)"""
+    size = sum(len(b) for b in blocks)
+    out = np.zeros((size, size))
+    at = 0
+    for b in blocks:
+        out[at:at + len(b), at:at + len(b)] = b
+        at += len(b)
+    return out
+
+
 def _lm_step(problem: Problem, lam: float, mu: float) -> tuple[np.ndarray, float]:
     """One damped Gauss-Newton step of ``f + λ‖c‖²``, solved as a small stacked least squares
     (without constraints, its damped normal equations directly: the same step)."""
     zero = np.zeros(problem.dof)
     f, g, blocks = problem.data_terms(zero, want_hessian=True)
-    h = scipy.linalg.block_diag(*blocks) if len(blocks) > 1 else blocks[0]
+    h = block_diagonal(blocks)
     h = 0.5 * h  # f ≈ ‖Lᵀδ + L⁻¹g/2‖² + const with ½∇²f = L Lᵀ
     h += mu * np.diag(np.maximum(np.diag(h), 1e-12)) + 1e-12 * np.eye(problem.dof)
     if not problem.constraints:       # the same least squares, of its square upper block alone
         return -np.linalg.solve(h, 0.5 * g), f
     chol = np.linalg.cholesky(h)
-    top_rhs = -scipy.linalg.solve_triangular(chol, 0.5 * g, lower=True)
+    top_rhs = -np.linalg.solve(chol, 0.5 * g)
     c, cj = problem.constraint_terms(zero)
     a = np.vstack([chol.T, np.sqrt(lam) * cj])
     b = np.r_[top_rhs, -np.sqrt(lam) * c]
@@ -406,7 +423,7 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         zero = np.zeros(problem.dof)
         f, g, blocks = problem.data_terms(zero, want_hessian=True)
         c, cj, active = problem.all_constraint_terms(zero)
-        step = _kkt_step(scipy.linalg.block_diag(*blocks), g, cj[active], c[active])
+        step = _kkt_step(block_diagonal(blocks), g, cj[active], c[active])
         f1 = problem.objective(step)
         before = np.abs(c).max(initial=0)
         after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)

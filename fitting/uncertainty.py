@@ -13,9 +13,8 @@ residuals are correlated (κ_s², :mod:`fitting.noise_correlation`), the covaria
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
-from .solver import Problem
+from .solver import Problem, block_diagonal
 
 __all__ = ["information_blocks", "projection", "tangent_covariance", "sandwich_covariance"]
 
@@ -37,15 +36,24 @@ def projection(problem: Problem, blocks: list[np.ndarray]) -> np.ndarray:
     2 m from its points), where an unscaled pseudo-inverse drops the least informed direction as
     if it were none, and with it the half-angle's variance (a standard deviation 300 times too
     small). Directions the data leave undetermined stay so."""
-    info = scipy.linalg.block_diag(*blocks)
+    info = block_diagonal(blocks)
     _, cj = problem.constraint_terms(np.zeros(problem.dof))
-    z = scipy.linalg.null_space(cj) if len(cj) else np.eye(problem.dof)
+    z = null_space(cj) if len(cj) else np.eye(problem.dof)
     reduced = z.T @ info @ z
     diag = np.diag(reduced)
     scale = np.where(diag > 0, 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0)), 0.0)
     inverse = scale[:, None] * np.linalg.pinv(scale[:, None] * reduced * scale[None, :],
                                               hermitian=True) * scale[None, :]
     return z @ inverse @ z.T
+
+
+def null_space(a: np.ndarray) -> np.ndarray:
+    """An orthonormal basis (columns) of the null space of ``a`` (rows, cols): the right singular
+    vectors past its numerical rank (singular values within ``max(a.shape)`` round-offs of the
+    largest, as scipy.linalg.null_space, whose import ``fit`` does without)."""
+    _, s, vh = np.linalg.svd(a, full_matrices=True)
+    rank = int((s > s.max(initial=0.0) * np.finfo(float).eps * max(a.shape)).sum())
+    return vh[rank:].T
 
 
 def tangent_covariance(problem: Problem, sigma2: float) -> np.ndarray:
@@ -58,4 +66,4 @@ def sandwich_covariance(proj: np.ndarray, blocks: list[np.ndarray],
     """``P (Σ_s v_s J_sᵀJ_s) P`` with ``v_s`` the noise variance of surface s's points times its
     correlation inflation κ_s² (mm²), ``proj`` = :func:`projection` and ``blocks`` the
     :func:`information_blocks` it was made from."""
-    return proj @ scipy.linalg.block_diag(*[v * b for v, b in zip(variances, blocks)]) @ proj
+    return proj @ block_diagonal([v * b for v, b in zip(variances, blocks)]) @ proj
