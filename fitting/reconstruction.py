@@ -52,7 +52,7 @@ class Reconstruction:
 
 def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | None,
                views: np.ndarray | None, view_weights: np.ndarray | None,
-               systematic: Systematic | None, z: float) -> str:
+               systematic: Systematic | None, discovery: DiscoverySettings | None) -> str:
     """The type the data give a surface through ``points`` (mm): segmentation's (``segmented``)
     or, for a labelled surface, :func:`select_type`'s; then a cone is tested against the
     cylinder it tends to at half-angle 0:
@@ -63,7 +63,8 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
     - every cone's half-angle is tested against its total standard deviation (statistical and
       ``systematic``, the reconstruction's error model, fitted alone in a model of its own;
       ``views`` and ``view_weights`` as for :meth:`fitting.Model.add_surface`). Within ``z``
-      of them (discovery's two-sided normal quantile) of 0 the data do not reject the cylinder,
+      of them (``discovery``'s two-sided normal quantile, None: the default's) of 0 the data do
+      not reject the cylinder,
       and a cylinder it is, as a relation is enforced when the data do not reject it (a bolt
       hole of the simulated flange, 129 points: 0.83° ± 1.68°).
 
@@ -85,7 +86,9 @@ def _data_type(segmented: str | None, points: np.ndarray, normals: np.ndarray | 
         return "cylinder"
     half_angle = probe.surface("cone").half_angle
     std = probe.quantity_std(lambda surfaces: surfaces["cone"].half_angle)
-    return "cone" if abs(half_angle) > z * std else "cylinder"
+    from .discovery import DiscoverySettings     # imported here: a fit with no cone skips it
+
+    return "cone" if abs(half_angle) > (discovery or DiscoverySettings()).z * std else "cylinder"
 
 
 def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
@@ -149,7 +152,7 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
         seen = None if views is None else views[mask]
         weights = None if view_weights is None else view_weights[mask]
         kind = surface_types.get(sid) or _data_type(known.get(sid), pts, nrm, seen, weights,
-                                                    systematic, _z(discovery))
+                                                    systematic, discovery)
         model.add_surface(sid, kind, pts, nrm, seen, weights)
     if constraints:
         _enforce_given(model, constraints, progress)
@@ -173,13 +176,6 @@ def reconstruct(points: np.ndarray, normals: np.ndarray | None = None,
                              carried=carried)
         seconds["discovery"] = time.perf_counter() - start
     return Reconstruction(model, labels, seg, decisions, seconds)
-
-
-def _z(discovery: DiscoverySettings | None) -> float:
-    """Discovery's two-sided normal quantile (its settings', or the default's)."""
-    from .discovery import DiscoverySettings
-
-    return (discovery or DiscoverySettings()).z
 
 
 def _enforce_given(model: Model, constraints: list[dict], progress=None) -> None:

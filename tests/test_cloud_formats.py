@@ -177,6 +177,33 @@ def test_fit_imports_no_camera_library_and_no_plotting(tmp_path):
     assert "depthai" not in run.stderr and "USB" not in run.stderr
 
 
+def test_a_fit_of_typed_surfaces_starts_without_scipy(tmp_path):
+    """``fit`` of a cloud scan2model wrote (its labels are surfaces), every surface typed by the
+    constraint file, --no-discover, imports no scipy: any scipy submodule costs 0.2-0.3 s, half
+    the 0.5 s start-up. (The cloud has normals: without them a curved surface's initial fit
+    needs scipy's KD-tree; a cone's type test, discovery's quantile.)"""
+    from acquisition.cloud_io import write_cloud_ply
+
+    cloud = read_cloud(CLOUD)
+    write_cloud_ply(tmp_path / "own.ply", cloud.points, cloud.normals, cloud.labels)
+    assert main(["fit", str(CLOUD), "--no-discover", "--quiet", "--out",
+                 str(tmp_path / "typed.json")]) == 0
+    types = json.loads((tmp_path / "typed.json").read_text())["surfaces"]
+    (tmp_path / "types.toml").write_text(
+        "[surfaces]\n" + "".join(f'{s["id"]} = "{s["type"]}"\n' for s in types))
+    out = str(tmp_path / "m.json")
+    code = ("import sys; from acquisition.cli import main; "
+            f"main(['fit', {str(tmp_path / 'own.ply')!r}, '--constraints', "
+            f"{str(tmp_path / 'types.toml')!r}, '--no-discover', '--quiet', '--out', {out!r}]); "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'scipy', 'open3d'}))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "cone" in {s["type"] for s in types}
+    assert run.stdout.strip().splitlines()[-1] == "[]"
+    assert [s["type"] for s in json.loads((tmp_path / "m.json").read_text())["surfaces"]] == [
+        s["type"] for s in types]
+
+
 def test_a_data_sets_labels_per_object_are_not_taken_for_surfaces(tmp_path, capsys):
     """A tabletop data set's PCD carries a 'label' per object (the table 1, a box's faces all
     20): ``fit`` tells them from surface labels by the points (a box's 90 % band is 12-16 mm
