@@ -35,6 +35,7 @@ MIN_SCALE_MM = 1e-6      # floor of the noise scale (exact synthetic data has no
 CONFLICT_TOLERANCE = 1e-4  # scaled residual that a feasible set never keeps at λ = 1e8
 RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied by earlier ones
 CONVERGED_STEP = 1e-9    # tangent step (mm, rad) below which the KKT steps have converged
+FIT_RESOLUTION = 1e-12   # relative change of the objective a KKT step must beat to count
 WARM_STEPS = 25          # KKT steps tried before the long way (penalty warm-up, SLSQP)
 
 
@@ -400,35 +401,58 @@ def _kkt_step(h: np.ndarray, g: np.ndarray, cj: np.ndarray, c: np.ndarray) -> np
     be met only to its conditioning."""
     if not len(c):
         return np.linalg.lstsq(h, -g, rcond=None)[0]
-    u, sv, vt = np.linalg.svd(cj)
-    rank = int(np.sum(sv > sv[0] * 1e-12))
-    met = -vt[:rank].T @ ((u[:, :rank].T @ c) / sv[:rank])
-    null = vt[rank:].T
+    met, null = _relations_step(cj, c)
     if not null.shape[1]:
         return met
     y = np.linalg.lstsq(null.T @ h @ null, -null.T @ (g + h @ met), rcond=None)[0]
     return met + null @ y
 
 
+def _relations_step(cj: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The minimum-norm tangent step δ that meets the linearised relations, C δ = −c, and a
+    basis (columns) of C's null space, the steps that leave them be (C to its numerical rank)."""
+    u, sv, vt = np.linalg.svd(cj)
+    rank = int(np.sum(sv > sv[0] * 1e-12))
+    return -vt[:rank].T @ ((u[:, :rank].T @ c) / sv[:rank]), vt[rank:].T
+
+
 def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bool:
     """Constrained Gauss-Newton: [H Cᵀ; C 0] [δ; ν] = [−g; −c] until the relations hold.
+
+    Relations that hold within the tolerance are left as they are: the step only moves along
+    them (a residual of 10⁻¹² through a nearly dependent row made a step of 10⁻⁴ that cost the
+    fit). Where the relations' curvature over the step takes them off the tolerance (a linear
+    step meets them only to first order: the Maratos effect of SQP; 10⁻⁹ off on the flange's
+    bolt circle), a second-order correction brings the step back onto them (to 10⁻¹³ there),
+    the minimum-norm move of the same rows.
 
     A step is taken only if it leaves every relation (the rows set aside as dependent too) no
     further from holding than before or than the tolerance, and makes the fit or the relations
     better: a linear step that gains on the fit can cost the relations at second order.
-    Returns whether it converged: it stopped on a step too small to matter (taken or not), not
-    on a large refused step or the step budget.
+    Returns whether it converged: it stopped on a step too small to matter (taken or not: a
+    step under ``CONVERGED_STEP``, or one whose predicted gain on the fit is below what the
+    acceptance can see, with the relations holding), not on a large refused step or the step
+    budget.
     """
+    # the scaled rows' bound within which every relation holds to TOLERANCE in its own units
+    holding = TOLERANCE / max(1.0, problem.length_scale)
     for _ in range(max_steps):
         zero = np.zeros(problem.dof)
         f, g, blocks = problem.data_terms(zero, want_hessian=True)
         c, cj, active = problem.all_constraint_terms(zero)
-        step = _kkt_step(block_diagonal(blocks), g, cj[active], c[active])
-        f1 = problem.objective(step)
+        h, rows = block_diagonal(blocks), cj[active]
         before = np.abs(c).max(initial=0)
-        after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
-        worse_fit = f1 > f * (1 + 1e-12) + 1e-15
-        small = np.linalg.norm(step) < CONVERGED_STEP
+        step = _kkt_step(h, g, rows, c[active] if before > holding else np.zeros(len(rows)))
+        off = problem.constraint_terms(step, active_only=False)[0]
+        if np.abs(off).max(initial=0) > max(before, TOLERANCE) and len(rows):
+            step = step + _relations_step(rows, off[active])[0]     # the second-order correction
+            off = problem.constraint_terms(step, active_only=False)[0]
+        f1 = problem.objective(step)
+        after = np.abs(off).max(initial=0)
+        worse_fit = f1 > f * (1 + FIT_RESOLUTION) + 1e-15
+        gain = -(g @ step + 0.5 * step @ h @ step)        # the quadratic model's
+        small = np.linalg.norm(step) < CONVERGED_STEP or (gain <= FIT_RESOLUTION * f
+                                                          and max(before, after) <= holding)
         if after > max(before, TOLERANCE) or (worse_fit and after >= before):
             return small
         problem.recenter(step)

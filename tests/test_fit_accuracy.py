@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fitting import Constraint, Model
-from hardware_sim.synthetic_parts import PARTS, random_pose
+from hardware_sim.synthetic_parts import PARTS, plate_array, random_pose
 
 TRIALS = 24
 SPREAD = 1 / np.sqrt(2 * TRIALS)
@@ -70,6 +70,27 @@ def test_both_solvers_agree_on_one_part():
         a = fits["slsqp"].surface(sid).to_vector()
         b = fits["penalty"].surface(sid).to_vector()
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("n_plates,seed", [(2, 7), (4, 9)])
+def test_a_drawings_relations_at_once_are_met_by_kkt_steps_alone(n_plates, seed):
+    """A constraint file's relations enforced in one solve (some of them redundant across the
+    plates) converge by KKT steps from the unconstrained fit, with no penalty warm-up or SLSQP,
+    to the optimum the penalty method reaches the long way."""
+    rng = np.random.default_rng(seed)
+    part = plate_array(rng, n_plates, n=5000, pose=random_pose(rng))
+    models = {}
+    for solver in ("slsqp", "penalty"):
+        model = Model(solver=solver)
+        for sid, points in part.points.items():
+            model.add_surface(sid, part.truth[sid].kind, points)
+        model.add_constraints(part.constraints)
+        models[solver] = model
+    assert models["slsqp"].last_report.warm, models["slsqp"].last_report
+    assert max(r.residual for r in models["slsqp"].records) < 1e-9
+    for sid in models["penalty"].surface_ids:
+        np.testing.assert_allclose(models["slsqp"].surface(sid).to_vector(),
+                                   models["penalty"].surface(sid).to_vector(), atol=1e-7)
 
 
 @pytest.mark.parametrize("part_name", ["stepped_block", "boss_with_cap", "chamfered_block"])
