@@ -17,15 +17,21 @@ TRIALS = 24
 SPREAD = 1 / np.sqrt(2 * TRIALS)
 
 
+def _fitted(part, solver="slsqp") -> Model:
+    """``part``'s surfaces fitted with all its designed relations, in one solve by ``solver``."""
+    model = Model(solver=solver)
+    for sid, points in part.points.items():
+        model.add_surface(sid, part.truth[sid].kind, points)
+    model.add_constraints(part.constraints)
+    return model
+
+
 def _normalised_errors(part_name, sigma, solver, trials, seed):
     rng = np.random.default_rng(seed)
     z, worst = {}, 0.0
     for _ in range(trials):
         part = PARTS[part_name](rng, sigma=sigma, pose=random_pose(rng))
-        model = Model(solver=solver)
-        for sid, points in part.points.items():
-            model.add_surface(sid, part.truth[sid].kind, points)
-        model.add_constraints(part.constraints)
+        model = _fitted(part, solver)
         worst = max([worst] + [r.residual for r in model.records])
         fitted = {sid: model.surface(sid) for sid in model.surface_ids}
         bound = Model.at_truth({s: (part.truth[s], part.true_points[s]) for s in part.truth},
@@ -59,13 +65,7 @@ def test_penalty_method_reaches_the_same_accuracy():
 def test_both_solvers_agree_on_one_part():
     rng = np.random.default_rng(4)
     part = PARTS["boss_with_cap"](rng, sigma=0.2, pose=random_pose(rng))
-    fits = {}
-    for solver in ("slsqp", "penalty"):
-        model = Model(solver=solver)
-        for sid, points in part.points.items():
-            model.add_surface(sid, part.truth[sid].kind, points)
-        model.add_constraints(part.constraints)
-        fits[solver] = model
+    fits = {solver: _fitted(part, solver) for solver in ("slsqp", "penalty")}
     for sid in fits["slsqp"].surface_ids:
         a = fits["slsqp"].surface(sid).to_vector()
         b = fits["penalty"].surface(sid).to_vector()
@@ -79,13 +79,7 @@ def test_a_drawings_relations_at_once_are_met_by_kkt_steps_alone(n_plates, seed)
     to the optimum the penalty method reaches the long way."""
     rng = np.random.default_rng(seed)
     part = plate_array(rng, n_plates, n=5000, pose=random_pose(rng))
-    models = {}
-    for solver in ("slsqp", "penalty"):
-        model = Model(solver=solver)
-        for sid, points in part.points.items():
-            model.add_surface(sid, part.truth[sid].kind, points)
-        model.add_constraints(part.constraints)
-        models[solver] = model
+    models = {solver: _fitted(part, solver) for solver in ("slsqp", "penalty")}
     assert models["slsqp"].last_report.warm, models["slsqp"].last_report
     assert max(r.residual for r in models["slsqp"].records) < 1e-9
     for sid in models["penalty"].surface_ids:
