@@ -187,9 +187,9 @@ def calibrate(records: list[ViewRecord], icp_distance_mm: float = 3.0,
     # ... then the turntable bundle adjustment over all overlapping pairs.
     fit = adjust_turntable(clouds, angles_cmd, axis, point, scale=1.0, view_shift_mm=view_shift_mm)
     # How far the views' angles scatter about the table's sets the errors' true size.
-    inflation = angle_error_inflation(adjust_turntable(clouds, angles_cmd, fit.axis, fit.point,
-                                                       scale=fit.scale, per_view=True,
-                                                       offset_prior_deg=30.0))
+    per_view = adjust_turntable(clouds, angles_cmd, fit.axis, fit.point, scale=fit.scale,
+                                per_view=True, offset_prior_deg=30.0)
+    inflation = angle_error_inflation(per_view.offsets_deg, per_view.offsets_std_deg)
     axis_sys_deg, point_sys_mm, scale_sys = (shared_stds(fit.systematic)
                                              if fit.systematic is not None else (0.0, 0.0, 0.0))
     scale_std = float(np.hypot(inflation * fit.scale_std, scale_sys))

@@ -8,7 +8,8 @@
    corrected only where the data show the table was off by more than ``min_correction_deg``
    (missed steps, backlash) and by more than the estimate's error can explain: its standard
    deviation scaled by the measured spread of all views' estimates
-   (:func:`~acquisition.turntable_adjustment.angle_error_inflation`; one view's data pin its
+   (:func:`~acquisition.turntable_adjustment.angle_error_inflation`, and at least the spread
+   the turntable calibration measured over its sweep; one view's data pin its
    angle to 0.04–0.1° on a prismatic part, 0.2–0.4° on a round one, where only small features
    fix the angle), at a z that keeps false corrections below 1 % of scans. A stepper table
    repeats to a microstep, so elsewhere the table's own angle is kept.
@@ -107,18 +108,28 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     scale = calibration.angle_scale
     before = dict(zip(earlier.views, earlier.offsets_deg)) if earlier else {}
     held = np.array([before.get(r.index, np.nan) for r in records]) if before else None
-    fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
-                           distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0,
-                           held=held)
-    inflation = earlier.angle_error_inflation if earlier else angle_error_inflation(fit)
-    angle_std = inflation * fit.offsets_std_deg
+    if len(records) > 1:
+        fit = adjust_turntable(clouds, angles, axis, origin, scale=abs(scale), per_view=True,
+                               distance_mm=settings.icp_distance_mm / 2, offset_prior_deg=30.0,
+                               held=held)
+        offsets, offsets_std, rms = fit.offsets_deg, fit.offsets_std_deg, fit.rms_mm
+    else:            # one view: no pair to check its angle against; the table's angle is kept
+        offsets, offsets_std, rms = np.zeros(1), np.zeros(1), 0.0
+    # the spread of the views' angle estimates, measured over a whole sweep at the station's
+    # calibration, is a floor: one from the first few views of a scan is no measure (two views
+    # of a station calibrated at ×7.7 gave ×1.3; kept for the views after, it let one-sided
+    # estimates 0.3-0.6° off, at 10-20 of their σ, turn four of 24 views off their true angles)
+    measured = (earlier.angle_error_inflation if earlier
+                else angle_error_inflation(offsets, offsets_std))
+    inflation = max(measured, calibration.error_inflation)
+    angle_std = inflation * offsets_std
     if earlier:      # a new view's angle is known no better than the earlier views' were
         kept = dict(zip(earlier.views, earlier.angle_std_deg))
         typical = float(np.median(earlier.angle_std_deg))
         angle_std = np.array([kept.get(r.index, max(s, typical)) for r, s in zip(records, angle_std)])
-    significant = np.abs(fit.offsets_deg) > np.maximum(correction_threshold(len(records)) * angle_std,
-                                                       settings.min_correction_deg)
-    offsets = np.where(significant, fit.offsets_deg, 0.0)
+    significant = np.abs(offsets) > np.maximum(correction_threshold(len(records)) * angle_std,
+                                               settings.min_correction_deg)
+    offsets = np.where(significant, offsets, 0.0)
     if held is not None:
         offsets = np.where(np.isnan(held), offsets, held)
     sign = 1.0 if scale > 0 else -1.0
@@ -135,7 +146,7 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
                          for c in corrections],
         corrections_mm=[float(np.linalg.norm(c[:3, 3])) for c in corrections],
         points=points, normals=normals, view_index=view_index, view_count=view_count,
-        icp_rmse_mm=fit.rms_mm,
+        icp_rmse_mm=rms,
         angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation,
         offsets_deg=offsets.tolist(), voxels=voxels)
 
