@@ -4,9 +4,10 @@ ones, grow the model warm). A round always takes every view there is when it sta
 arrive during a round are taken together by the next: the model follows the scan view by view as
 far as the processing keeps up, and the loop waits only for what is left when the batch ends.
 
-Where the turntable axis is known (a station calibration, or the first sweep's self-calibration
-in a re-scan) a round models; in the first sweep of a self-calibrating scan, whose calibration
-needs every view, a round prepares the views for it (read, cleaned, ICP between neighbours).
+Once a whole sweep is modelled (in a re-scan) a round models; in the first sweep, whose model is
+made of all its views at once, a round registers the new views where the turntable axis is known
+(a station calibration), or prepares them for the self-calibration, which needs every view (read,
+cleaned, ICP between neighbours).
 """
 
 from __future__ import annotations

@@ -159,9 +159,11 @@ def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
     threading.Thread(target=import_delivery, name="delivery-imports").start()
     with figure_process() as figures, _run_record(session, "scan", connection) as outcome:
         while True:
-            # with the axis known, the model grows beside the capture, view by view; before,
-            # the views are read and what the self-calibration does with them done as they come
-            worker = ModelWorker(rounds.run if session.manifest.get("calibration")
+            # once there is a model of a whole sweep it grows beside the capture, view by view;
+            # in the first sweep the views are registered as they come (the axis known: a
+            # station calibration), or read and prepared for the self-calibration
+            worker = ModelWorker(rounds.run if rounds.model is not None
+                                 else rounds.register if session.manifest.get("calibration")
                                  else rounds.prepare)
             start = time.perf_counter()
             try:
@@ -199,7 +201,14 @@ class _Rounds:
     yet (the others keep their poses once the axis is known), merges them in, and grows the model
     warm from the one before: segmentation grows the earlier surfaces first, discovery re-tests
     the earlier relations, then looks for new ones. One round at a time: the loop's, or the
-    :class:`~acquisition.model_worker.ModelWorker`'s beside the capture."""
+    :class:`~acquisition.model_worker.ModelWorker`'s beside the capture.
+
+    The first model is made of a whole sweep, not grown from its first views: a model grown
+    warm from part of a sweep keeps that part's segmentation (on a station calibration, the
+    countersunk block's countersink grown from three views stayed a cylinder fitted across it,
+    r 10.4 mm, rms 0.44 mm, to the end of the sweep: 10 relations and a worst std of 0.43 mm,
+    where the same 24 views modelled at once give its cone, its bore, 12 relations and 0.066 mm,
+    and the scan re-scanned for the bad surface)."""
 
     def __init__(self, session: ScanSession, config: StationConfig, summary: dict,
                  live: LiveView | None, progress: bool):
@@ -209,7 +218,8 @@ class _Rounds:
         self.calibration_cache = CalibrationCache()    # the self-calibration's work view by view
         self.registration: Registration | None = None
         self.earlier = None                # the part's points and reconstruction of the round before
-        self.views: list[int] = []
+        self.views: list[int] = []         # the views in the model
+        self.shown: set[int] = set()       # the views in the live view
         self.count = 0
         self.merged = self.keep = self.result = self.model = None
 
@@ -223,9 +233,12 @@ class _Rounds:
         prepare_calibration(records, clean, self.calibration_cache)
         _add(self.summary, "registration", time.perf_counter() - start)
 
-    def run(self) -> None:
+    def register(self) -> Registration:
+        """Register the views on disk that are not yet (the axis known: a station calibration,
+        or the self-calibration it makes here from the views there are)."""
+        if self.registration is not None and self.registration.views == self.session.views_done():
+            return self.registration
         start = time.perf_counter()
-        shown = set(self.views)
         registration = register_session(self.session, self.config, self.loaded, self.registration,
                                         self.calibration_cache)
         _add(self.summary, "registration", time.perf_counter() - start)
@@ -239,8 +252,15 @@ class _Rounds:
         if self.live is not None:
             for index, angle, pose in zip(registration.views, registration.angles_deg,
                                           registration.poses):
-                if index not in shown:
+                if index not in self.shown:
                     self.live.view(index, angle, transform(pose, self.loaded[index][1]), pose)
+                    self.shown.add(index)
+        self.registration = registration
+        return registration
+
+    def run(self) -> None:
+        """Register the new views and grow the model with them."""
+        registration = self.register()
         start = time.perf_counter()
         merged = merged_as_stored(registration)
         systematic = config_systematic(self.config, registration.to_json(),
@@ -250,7 +270,7 @@ class _Rounds:
         model = result.to_dict()
         if self.live is not None:
             self.live.model(len(registration.views), merged.points[keep], result.labels, model)
-        self.registration, self.earlier = registration, (merged.points[keep], result)
+        self.earlier = (merged.points[keep], result)
         self.merged, self.keep, self.result, self.model = merged, keep, result, model
         self.views = list(registration.views)
         self.count += 1

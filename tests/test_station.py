@@ -188,3 +188,44 @@ def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):
     assert rows["/part/cloud"] == rounds >= 3 and "Points3D:colors" in columns["/part/cloud"]
     assert all(1 <= rows.get(f"/part/surfaces/{s['id']}", 0) <= rounds and
                "Mesh3D:vertex_positions" in columns[f"/part/surfaces/{s['id']}"] for s in model["surfaces"])
+
+
+
+def test_a_calibrated_station_models_its_first_sweep_when_it_is_whole(tmp_path):
+    """A station calibrated once (``scan2model calibrate``: calibration.json beside its config)
+    registers each view of the first sweep as it comes and models the sweep once it is whole:
+    the scan's model is the model of its views made at once (a refit of the session, to the last
+    digit), not one grown from the sweep's first views (on the countersunk block at 24 views,
+    that kept the countersink a cylinder fitted across it, and the scan re-scanned for it). The
+    round after view 0, with no pair of views to check an angle against, keeps the table's
+    angle instead of failing."""
+    env = {**os.environ, "DEPTHAI_LEVEL": "error"}
+    config = station_config(tmp_path, views=12, max_views=0, time_scale=10.0)
+
+    def command(*args):
+        result = subprocess.run([sys.executable, "-m", "acquisition.cli", *args], cwd=REPO,
+                                env=env, capture_output=True, text=True, timeout=900)
+        assert result.returncode == 0, result.stderr[-3000:]
+
+    command("calibrate", "--config", str(config), "--part", "countersunk_block")
+    assert (tmp_path / "calibration.json").exists()
+    command("scan", "--config", str(config), "--part", "countersunk_block", "--out",
+            str(tmp_path / "scan"))
+    log = (tmp_path / "scan" / "scan.log").read_text()
+    assert "self-calibration" not in log and "WARNING" not in log, log
+    scanned = json.loads((tmp_path / "scan" / "model.json").read_text())
+    assert scanned["scan"]["model_rounds"] == 1
+    # the table turned to each commanded angle, and no view was turned off it: a view checked
+    # against earlier ones alone is known to the spread the calibration measured (×6 its
+    # covariance), not to the spread of the first two views' estimates (×1.3; it corrected
+    # three of the twelve views by 0.26-0.38°)
+    truth = json.loads((tmp_path / "scan" / "sim_truth.json").read_text())
+    views = json.loads((tmp_path / "scan" / "registration.json").read_text())["views"]
+    turned = [(t["table_angle_deg"] - v["table_angle_deg"] + 180) % 360 - 180
+              for t, v in zip(truth["views"], views)]
+    assert np.abs(turned).max() < 1e-6, turned
+    assert all(v["offset_deg"] == 0.0 for v in views), views
+    command("refit", str(tmp_path / "scan"), "--out", str(tmp_path / "refit"), "--workers", "1")
+    refitted = json.loads((tmp_path / "refit" / "scan" / "model.json").read_text())
+    assert refitted["surfaces"] == scanned["surfaces"]
+    assert refitted["constraints"] == scanned["constraints"]
