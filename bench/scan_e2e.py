@@ -1,7 +1,9 @@
 """End-to-end scans on the simulated station, per library part: the station loop (default config:
 a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
-against a fixed 36-view sweep and against the loop with a target it re-scans for (0.04 mm: below
-what the first sweep gives the faces, above the station's systematic floor for most), with
+against a fixed 36-view sweep, against the loop with a target it re-scans for (0.04 mm: below
+what the first sweep gives the faces, above the station's systematic floor for most), and
+against the loop on a calibrated station (``scan2model calibrate`` run once, before the parts:
+the first sweep's views registered beside the capture), with
 the time per view split into motion, capture, registration and modelling, and the model scored
 against the sim's truth.
 
@@ -33,14 +35,16 @@ from hardware_sim.parts import PART_LIBRARY
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _cli(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "acquisition.cli", *args], cwd=REPO,
+                   env={**os.environ, "DEPTHAI_LEVEL": "error"}, check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
 def _scan(config: Path | None, part: str, out: Path) -> tuple[dict, float]:
     shutil.rmtree(out, ignore_errors=True)
-    cmd = [sys.executable, "-m", "acquisition.cli", "scan", "--part", part, "--out", str(out)]
-    if config:
-        cmd += ["--config", str(config)]
     start = time.perf_counter()
-    subprocess.run(cmd, cwd=REPO, env={**os.environ, "DEPTHAI_LEVEL": "error"}, check=True,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _cli("scan", "--part", part, "--out", str(out), *(["--config", str(config)] if config else []))
     return json.loads((out / "model.json").read_text()), time.perf_counter() - start
 
 
@@ -51,12 +55,15 @@ def main() -> None:
     args = parser.parse_args()
     base = Path(args.out)
     base.mkdir(parents=True, exist_ok=True)
+    calibrated = write_config_variant(base / "calibrated.toml", {})
+    _cli("calibrate", "--config", str(calibrated))
     runs = (("loop", None),
             ("fixed36", write_config_variant(base / "fixed36.toml", {"views": 36, "max_views": 0})),
             # a target the first sweep does not meet but more views can: the parts are
             # re-scanned while views help, the model grown beside the capture, view by view
             ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.04,
-                                                                   "target_std_deg": 1.0})))
+                                                                   "target_std_deg": 1.0})),
+            ("calibr", calibrated))
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} {'÷(m+c)':>6} {'÷(m+h+c)':>8} | "
           f"{'motion':>6} {'camera':>6} {'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | "
           f"{'worst std':>9} {'found':>6} {'recall':>7} {'dim mm':>7} {'dim °':>6}  stop")
