@@ -11,6 +11,9 @@ from __future__ import annotations
 
 import importlib
 import multiprocessing
+import multiprocessing.connection
+import os
+import threading
 from concurrent.futures import ProcessPoolExecutor
 
 __all__ = ["figure_process"]
@@ -25,7 +28,21 @@ def figure_process() -> ProcessPoolExecutor:
     to that call and stops there with Python's message saying so, and the figures are all
     drawn here."""
     process = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=importlib.import_module,
-                                  initargs=(f"{__package__}.report",))
+                                  initializer=_start)
     process.submit(int)                      # a task, so that it starts (and imports) now
     return process
+
+
+def _start() -> None:
+    """In the figure process: leave with the process that started it, then import the report.
+    A pool's worker waits on its task queue, whose pipe it holds both ends of: with its parent
+    gone without shutting it down (a scan killed by SIGKILL) it would wait for ever, holding
+    the command's output pipes (what ran the command then waits on them too)."""
+    threading.Thread(target=_exit_with, args=(multiprocessing.parent_process().sentinel,),
+                     name="parent-watch", daemon=True).start()
+    importlib.import_module(f"{__package__}.report")
+
+
+def _exit_with(sentinel) -> None:
+    multiprocessing.connection.wait([sentinel])          # ready when the parent has ended
+    os._exit(0)

@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,6 +169,40 @@ def test_a_report_is_written_whole_when_its_figure_process_has_died(tmp_path):
         write_report(tmp_path / "helped.html", model, points, result.labels, None, {}, summary,
                      helper)
     assert (tmp_path / "helped.html").read_text() == (tmp_path / "alone.html").read_text()
+
+
+def test_the_figure_process_ends_with_the_command_that_started_it(tmp_path):
+    """A scan killed by SIGKILL (or a pulled plug) cannot shut its figure process down: the
+    process leaves by itself, at once, instead of waiting for ever on its task queue with the
+    command's output pipes (a soak's run hung on them, and each killed scan left a process)."""
+    import signal
+    import time
+
+    script = tmp_path / "start.py"
+    script.write_text("import os, time\n"
+                      "from acquisition.figure_process import figure_process\n"
+                      "if __name__ == '__main__':\n"
+                      "    pool = figure_process()\n"
+                      "    print(pool.submit(os.getpid).result(), flush=True)\n"
+                      "    time.sleep(600)\n")
+    command = subprocess.Popen([sys.executable, str(script)], cwd=REPO, stdout=subprocess.PIPE,
+                               stderr=subprocess.DEVNULL, text=True)
+    worker = int(command.stdout.readline())
+    command.send_signal(signal.SIGKILL)
+    command.wait()
+    deadline = time.monotonic() + 60.0          # a loaded machine: seconds at most, not never
+
+    def running() -> bool:
+        try:
+            return Path(f"/proc/{worker}/stat").read_text().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+    while running() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = running()
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive, "the figure process outlived the command that started it"
 
 
 def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):
