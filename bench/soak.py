@@ -23,7 +23,7 @@ finished after the resumes), lost / doubled / corrupt views, crashes, and temp f
 unfinished writes left in the finished session (``tmp``: a resume removes those of a killed run).
 
     python bench/soak.py [--schedules 1000] [--workers 2] [--views 8] [--time-scale 20]
-                         [--seed 0] [--model] [--out DIR]
+                         [--seed 0] [--model] [--out DIR] [--calibration FILE]
     python bench/soak.py --summarise DIR      # the table of a soak still running
     (the same --out again goes on with the schedules not yet in DIR/schedules.jsonl)
 """
@@ -59,7 +59,12 @@ RUN_TIMEOUT_S = 300.0
 MAX_RESUMES = 3
 
 
-def _config(directory: Path, views: int, time_scale: float, faults: list[dict]) -> Path:
+def _config(directory: Path, views: int, time_scale: float, faults: list[dict],
+            calibration: Path | None) -> Path:
+    """The schedule's station config in ``directory``, with a copy of the station
+    ``calibration`` beside it (None: the scans calibrate themselves)."""
+    if calibration is not None:
+        shutil.copy(calibration, directory / "calibration.json")
     tables = "".join(f"\n[[sim.faults]]\nkind = \"{f['kind']}\"\nat_s = {f['at_s']:.3f}\n"
                      f"for_s = {f['for_s']:.3f}\n" for f in faults)
     return write_config_variant(directory / "station.toml",
@@ -129,7 +134,7 @@ def _damage(session: Path, what: str, rng: random.Random) -> str | None:
 
 
 def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s: float,
-                 first_run_s: float, model: bool, base: Path) -> dict:
+                 first_run_s: float, model: bool, base: Path, calibration: Path | None) -> dict:
     rng = random.Random(seed * 1_000_003 + index)
     events = draw_schedule(rng, capture_s)
     directory = base / f"schedule{index:05d}"
@@ -140,7 +145,8 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
     host = {e["kind"]: e for e in events if e["kind"] in HOST_KINDS}
     row = {"schedule": index, "kinds": sorted({e["kind"] for e in events}), "events": events,
            "runs": [], "damaged": None, "lost": [], "doubled": []}
-    config = _config(directory, views, time_scale, [e for e in events if e["kind"] in FAULT_KINDS])
+    config = _config(directory, views, time_scale,
+                     [e for e in events if e["kind"] in FAULT_KINDS], calibration)
     start = time.monotonic()
     proc = _scan(["--config", str(config), "--out", str(session), "--part", PART, *mode])
     second = None
@@ -168,7 +174,7 @@ def run_schedule(index: int, seed: int, views: int, time_scale: float, capture_s
         row["runs"].append(refused)
     seen = _views(session) if session.is_dir() else {}
     damaged_kind = next((k for k in ("corrupt_view", "corrupt_manifest") if k in host), None)
-    _config(directory, views, time_scale, [])      # the resumes: fault-free
+    _config(directory, views, time_scale, [], calibration)      # the resumes: fault-free
     finished = row["runs"][-1]["result"] == "ok"
     if damaged_kind and session.is_dir():       # found by the next run, finished or not
         row["damaged"] = _damage(session, damaged_kind, rng)
@@ -240,13 +246,13 @@ def _check(session: Path, views: int, model: bool, finished: bool) -> dict:
 
 
 def unfaulted_scan(base: Path, name: str, views: int, time_scale: float,
-                   mode: list[str]) -> tuple[Path, float]:
+                   mode: list[str], calibration: Path | None = None) -> tuple[Path, float]:
     """A scan with no fault (``mode``: ``["--capture-only"]`` or ``[]``): its session and wall
     time (the capture's length draws the faults' moments; the modelled one is the reference)."""
     directory = base / name
     shutil.rmtree(directory, ignore_errors=True)
     directory.mkdir(parents=True)
-    config = _config(directory, views, time_scale, [])
+    config = _config(directory, views, time_scale, [], calibration)
     start = time.monotonic()
     subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(config),
                     "--out", str(directory / "scan"), "--part", PART, *mode], cwd=REPO,
@@ -304,25 +310,29 @@ def print_table(table: list[dict]) -> None:
 
 
 def soak(schedules: int, workers: int = 2, views: int = 8, time_scale: float = 20.0,
-         seed: int = 0, model: bool = False, out: Path | None = None) -> tuple[list[dict], list[dict]]:
+         seed: int = 0, model: bool = False, out: Path | None = None,
+         calibration: Path | None = None) -> tuple[list[dict], list[dict]]:
     """Run the soak; returns (table rows, schedule rows). In an ``out`` that holds schedules
     of an earlier soak (``schedules.jsonl``), those are kept and the rest run: a long soak
-    stopped part way goes on."""
+    stopped part way goes on. ``calibration``: a station calibration (``scan2model
+    calibrate``'s file) the scans use, the bench-top station's usual mode."""
     base = Path(out) if out else Path(tempfile.mkdtemp(prefix="soak-"))
     base.mkdir(parents=True, exist_ok=True)
     record = base / "schedules.jsonl"
     done = {r["schedule"]: r for r in map(json.loads, record.open())} if record.is_file() else {}
-    first_s = unfaulted_scan(base, "timing", views, time_scale, ["--capture-only"])[1]
+    first_s = unfaulted_scan(base, "timing", views, time_scale, ["--capture-only"],
+                             calibration)[1]
     # the capture's bench seconds: the first run's wall time less ~3 s of start-up, scaled
     capture_s = max(first_s - 3.0, 1.0) * time_scale
     reference = None
     if model:
-        session = unfaulted_scan(base, "reference", views, time_scale, [])[0]
+        session = unfaulted_scan(base, "reference", views, time_scale, [], calibration)[0]
         reference = json.loads((session / "model.json").read_text())
     lock = threading.Lock()
 
     def one(i: int) -> dict:
-        row = run_schedule(i, seed, views, time_scale, capture_s, first_s, model, base)
+        row = run_schedule(i, seed, views, time_scale, capture_s, first_s, model, base,
+                           calibration)
         with lock:            # each schedule recorded as it ends: a long soak can be read early
             with open(record, "a") as fh:
                 fh.write(json.dumps({k: v for k, v in row.items() if k != "model"}) + "\n")
@@ -346,6 +356,9 @@ def main() -> None:
     parser.add_argument("--model", action="store_true",
                         help="model each session too and compare with an unfaulted scan")
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--calibration", type=Path, metavar="FILE",
+                        help="a station calibration the scans use (scan2model calibrate's "
+                             "calibration.json); default: each scan calibrates itself")
     parser.add_argument("--summarise", type=Path, metavar="DIR",
                         help="print the table of a soak's schedules so far (DIR/schedules.jsonl)")
     args = parser.parse_args()
@@ -356,7 +369,7 @@ def main() -> None:
         return
     start = time.monotonic()
     table, rows = soak(args.schedules, args.workers, args.views, args.time_scale, args.seed,
-                       args.model, args.out)
+                       args.model, args.out, args.calibration)
     print_table(table)
     print(f"{args.schedules} schedules in {time.monotonic() - start:.0f} s "
           f"({args.workers} at a time, time scale {args.time_scale:g}, {args.views} views)")
