@@ -277,10 +277,10 @@ def angle_error_inflation(offsets_deg: np.ndarray, offsets_std_deg: np.ndarray) 
     covariance says (≥ 1): the robust spread (1.4826 × MAD) of the per-view offsets (a per-view
     :func:`adjust_turntable`'s, deg) over their median model standard deviation. A stepper
     table repeats to a microstep, so most views' true offsets are nil and their estimates'
-    spread is the estimator's own error; the covariance
-    assumes independent residuals, but a view's residuals share its correlated disparity noise
-    and its artefacts (flying pixels on a hole's rim stay with the camera), by a factor of 3–6 in
-    the simulator. Multiplies every standard deviation the adjustment reports."""
+    spread is the estimator's own error; the covariance assumes independent residuals, but a
+    view's residuals share its correlated disparity noise and its artefacts (flying pixels on a
+    hole's rim stay with the camera), by a factor of 3–6 in the simulator. Multiplies every
+    standard deviation the adjustment reports."""
     spread = 1.4826 * float(np.median(np.abs(offsets_deg - np.median(offsets_deg))))
     return max(1.0, spread / max(float(np.median(offsets_std_deg)), 1e-9))
 

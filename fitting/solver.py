@@ -444,11 +444,11 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         before = np.abs(c).max(initial=0)
         step = _kkt_step(h, g, rows, c[active] if before > holding else np.zeros(len(rows)))
         off = problem.constraint_terms(step, active_only=False)[0]
-        if np.abs(off).max(initial=0) > max(before, TOLERANCE) and len(rows):
-            step = step + _relations_step(rows, off[active])[0]     # the second-order correction
-            off = problem.constraint_terms(step, active_only=False)[0]
-        f1 = problem.objective(step)
         after = np.abs(off).max(initial=0)
+        if after > max(before, TOLERANCE) and len(rows):
+            step = step + _relations_step(rows, off[active])[0]     # the second-order correction
+            after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
+        f1 = problem.objective(step)
         worse_fit = f1 > f * (1 + FIT_RESOLUTION) + 1e-15
         gain = -(g @ step + 0.5 * step @ h @ step)        # the quadratic model's
         small = np.linalg.norm(step) < CONVERGED_STEP or (gain <= FIT_RESOLUTION * f

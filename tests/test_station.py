@@ -225,7 +225,6 @@ def test_live_view_recorded_every_view_and_each_rounds_surfaces(session):
                "Mesh3D:vertex_positions" in columns[f"/part/surfaces/{s['id']}"] for s in model["surfaces"])
 
 
-
 def test_a_calibrated_station_models_its_first_sweep_when_it_is_whole(tmp_path):
     """A station calibrated once (``scan2model calibrate``: calibration.json beside its config)
     registers each view of the first sweep as it comes and models the sweep once it is whole:
