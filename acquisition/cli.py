@@ -5,6 +5,7 @@ from elsewhere (``fit``)."""
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 from pathlib import Path
@@ -20,7 +21,7 @@ from fitting import FitError  # noqa: E402
 from .data_files import DEFAULT_CONFIG, read_json, read_toml  # noqa: E402
 from .errors import StationError  # noqa: E402
 
-__all__ = ["main"]
+__all__ = ["command", "main"]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -277,5 +278,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def command() -> int:
+    """The ``scan2model`` command: :func:`main`, then the process leaves without the interpreter's
+    last garbage collection of everything the command made (about 1 s after a scan; the
+    command has written and closed everything by then: its files, the devices, the figure
+    process). A script that calls :func:`main` keeps its own garbage collector as it was."""
+    code = main()
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command())
