@@ -29,8 +29,8 @@ from .clouds import clean_points, rz, to_o3d, transform
 from .config import RegistrationConfig
 from .cloud_io import write_cloud_ply
 from .session import ViewRecord
-from .turntable_adjustment import (adjust_turntable, angle_error_inflation, correction_threshold,
-                                   view_cloud)
+from .turntable_adjustment import (ViewCloud, adjust_turntable, angle_error_inflation,
+                                   correction_threshold, view_cloud)
 
 __all__ = ["Registration", "register_views", "write_merged_ply"]
 
@@ -48,7 +48,9 @@ class Registration:
     (points, normals, view index, how many views each point averages), the mean adjustment
     residual (mm) and the factor by which
     the views' angle errors exceed the adjustment's covariance
-    (:func:`acquisition.turntable_adjustment.angle_error_inflation`)."""
+    (:func:`acquisition.turntable_adjustment.angle_error_inflation`); and what a registration
+    that adds views to this one keeps of it (the voxel accumulators, the views' adjustment
+    clouds)."""
 
     views: list[int]
     angles_deg: list[float]
@@ -64,6 +66,8 @@ class Registration:
     angle_error_inflation: float
     offsets_deg: list[float]
     voxels: "_Voxels"
+    view_clouds: dict[int, ViewCloud]       # each view's adjustment cloud, by view number, and
+    view_cloud_key: tuple                   # the platter and height they were cut at
 
     def overlap_warning(self) -> str | None:
         """A warning when the views pin their table angles too loosely to check them (median
@@ -103,7 +107,13 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
     origin = np.asarray(calibration.axis_point_camera)
     platter = (axis, float(axis @ origin))                 # the platter top in the camera frame
     clean = clean if clean is not None else [clean_points(r.view) for r in records]
-    clouds = [view_cloud(c, platter, settings.min_height_mm, seed=r.index) for c, r in zip(clean, records)]
+    # the earlier views' adjustment clouds (their normals, their KD-trees) are theirs still: only
+    # the new views' are made (24 made anew for each view of a sweep took 0.15 s of its 0.4 s)
+    key = (tuple(axis), platter[1], settings.min_height_mm)
+    made = earlier.view_clouds if earlier and earlier.view_cloud_key == key else {}
+    clouds = [made[r.index] if r.index in made else
+              view_cloud(c, platter, settings.min_height_mm, seed=r.index)
+              for c, r in zip(clean, records)]
     angles = [r.commanded_deg for r in records]
     scale = calibration.angle_scale
     before = dict(zip(earlier.views, earlier.offsets_deg)) if earlier else {}
@@ -148,7 +158,8 @@ def register_views(records: list[ViewRecord], calibration: TurntableCalibration,
         points=points, normals=normals, view_index=view_index, view_count=view_count,
         icp_rmse_mm=rms,
         angle_std_deg=angle_std.tolist(), angle_error_inflation=inflation,
-        offsets_deg=offsets.tolist(), voxels=voxels)
+        offsets_deg=offsets.tolist(), voxels=voxels,
+        view_clouds={r.index: c for r, c in zip(records, clouds)}, view_cloud_key=key)
 
 
 @dataclass
