@@ -9,7 +9,9 @@ against the sim's truth.
 
 Prints per part and run: views, wall time and its ratio to the table's motion and the camera's
 capture (÷(m+c): the target is ≤ 1.25), and to those with the homing at connection too
-(÷(m+h+c)), seconds per view (motion, camera, registration,
+(÷(m+h+c)), the wall time outside the capture (start: from the command's start to its first
+log line, the imports before the table opens; tail: from the last view on disk to the command's
+end: the last round, the deliverables, the exit), seconds per view (motion, camera, registration,
 modelling; processing = registration + modelling must stay under motion; wait: what the loop
 waited for processing after the capture, per view), worst standard deviation
 (mm), surfaces found / scorable, designed relations recalled, worst designed-dimension error.
@@ -22,10 +24,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 import time
+from datetime import datetime
 from pathlib import Path
 
 from acquisition.config import write_config_variant
@@ -41,11 +45,24 @@ def _cli(*args: str) -> None:
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def _scan(config: Path | None, part: str, out: Path) -> tuple[dict, float]:
+_LOGGED = re.compile(r"^(\S+ \S+) INFO (run|view) \d+ (of|at) ")
+
+
+def _scan(config: Path | None, part: str, out: Path) -> tuple[dict, float, float, float]:
+    """The scan's model.json, its wall time, and its start and tail (s; see the module's
+    docstring), the two from the time stamps of its scan.log."""
     shutil.rmtree(out, ignore_errors=True)
-    start = time.perf_counter()
+    start, began = time.perf_counter(), time.time()
     _cli("scan", "--part", part, "--out", str(out), *(["--config", str(config)] if config else []))
-    return json.loads((out / "model.json").read_text()), time.perf_counter() - start
+    wall, ended = time.perf_counter() - start, time.time()
+    stamps = {"run": [], "view": []}
+    for line in (out / "scan.log").read_text(encoding="utf-8").splitlines():
+        logged = _LOGGED.match(line)
+        if logged:
+            stamps[logged.group(2)].append(
+                datetime.strptime(logged.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp())
+    return (json.loads((out / "model.json").read_text()), wall, stamps["run"][0] - began,
+            ended - stamps["view"][-1])
 
 
 def main() -> None:
@@ -64,13 +81,14 @@ def main() -> None:
             ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.04,
                                                                    "target_std_deg": 1.0})),
             ("calibr", calibrated))
-    print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} {'÷(m+c)':>6} {'÷(m+h+c)':>8} | "
+    print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} {'÷(m+c)':>6} {'÷(m+h+c)':>8} "
+          f"{'start':>5} {'tail':>5} | "
           f"{'motion':>6} {'camera':>6} {'regist':>6} {'model':>6} {'proc<mot':>8} {'wait':>5} | "
           f"{'worst std':>9} {'found':>6} {'recall':>7} {'dim mm':>7} {'dim °':>6}  stop")
     for part in args.parts:
         for run, config in runs:
             out = base / f"{part}-{run}"
-            model, wall = _scan(config, part, out)
+            model, wall, begin, tail = _scan(config, part, out)
             scan = model["scan"]
             n = scan["views"]
             sec = {k: v / n for k, v in scan["seconds"].items()}
@@ -83,7 +101,8 @@ def main() -> None:
             total = scan["seconds"]
             table = total.get("motion", 0) + total.get("camera", 0)
             print(f"{part:<18} {run:<9} {n:>5} {wall:>7.1f} {wall / table:>6.2f} "
-                  f"{wall / (table + total.get('connect', 0)):>8.2f} | {sec.get('motion', 0):>6.2f} "
+                  f"{wall / (table + total.get('connect', 0)):>8.2f} {begin:>5.1f} {tail:>5.1f} | "
+                  f"{sec.get('motion', 0):>6.2f} "
                   f"{sec.get('camera', 0):>6.2f} {sec.get('registration', 0):>6.2f} "
                   f"{sec.get('modelling', 0):>6.2f} {str(processing < sec.get('motion', 0)):>8} "
                   f"{sec.get('waited', 0):>5.2f} | "
