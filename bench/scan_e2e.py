@@ -1,10 +1,10 @@
 """End-to-end scans on the simulated station, per library part: the station loop (default config:
 a 24-view sweep, re-scans while a surface is above the uncertainty targets, at most 32 views)
 against a fixed 36-view sweep, against the loop with a target it re-scans for (0.04 mm: below
-what the first sweep gives the faces, above the station's systematic floor for most), and
-against the loop on a calibrated station (``scan2model calibrate`` run once, before the parts:
-the first sweep's views registered beside the capture), with
-the time per view split into motion, capture, registration and modelling, and the model scored
+what the first sweep gives the faces, above the station's systematic floor for most), these
+three calibrating the table from each scan's own views, and against the loop on a calibrated
+station (``scan2model calibrate`` run once, before the parts: the first sweep's views
+registered beside the capture), with the time per view split into motion, capture, registration and modelling, and the model scored
 against the sim's truth.
 
 Prints per part and run: views, wall time and its ratio to the table's motion and the camera's
@@ -71,15 +71,20 @@ def main() -> None:
     parser.add_argument("--out", default="/tmp/scan_e2e")
     args = parser.parse_args()
     base = Path(args.out)
-    base.mkdir(parents=True, exist_ok=True)
-    calibrated = write_config_variant(base / "calibrated.toml", {})
+    # each config's station calibration is the calibration.json beside it: the calibrated
+    # station's in a folder of its own, none beside the self-calibrating variants
+    own, calibrated_dir = base / "self-calibrating", base / "calibrated"
+    for folder in (own, calibrated_dir):
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+    calibrated = write_config_variant(calibrated_dir / "calibrated.toml", {})
     _cli("calibrate", "--config", str(calibrated))
     runs = (("loop", None),
-            ("fixed36", write_config_variant(base / "fixed36.toml", {"views": 36, "max_views": 0})),
+            ("fixed36", write_config_variant(own / "fixed36.toml", {"views": 36, "max_views": 0})),
             # a target the first sweep does not meet but more views can: the parts are
             # re-scanned while views help, the model grown beside the capture, view by view
-            ("rescan", write_config_variant(base / "rescan.toml", {"target_std_mm": 0.04,
-                                                                   "target_std_deg": 1.0})),
+            ("rescan", write_config_variant(own / "rescan.toml", {"target_std_mm": 0.04,
+                                                                  "target_std_deg": 1.0})),
             ("calibr", calibrated))
     print(f"{'part':<18} {'run':<9} {'views':>5} {'wall s':>7} {'÷(m+c)':>6} {'÷(m+h+c)':>8} "
           f"{'start':>5} {'tail':>5} | "
