@@ -37,6 +37,7 @@ RANK_TOLERANCE = 1e-5    # relative size below which a constraint row is implied
 CONVERGED_STEP = 1e-9    # tangent step (mm, rad) below which the KKT steps have converged
 FIT_RESOLUTION = 1e-12   # relative change of the objective a KKT step must beat to count
 WARM_STEPS = 25          # KKT steps tried before the long way (penalty warm-up, SLSQP)
+BACKTRACKS = 6           # halvings of a refused KKT step before the step is given up
 
 
 def objective_scale(data: list[SurfaceData], thetas: list[np.ndarray]) -> float:
@@ -428,7 +429,10 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
 
     A step is taken only if it leaves every relation (the rows set aside as dependent too) no
     further from holding than before or than the tolerance, and makes the fit or the relations
-    better: a linear step that gains on the fit can cost the relations at second order.
+    better: a linear step that gains on the fit can cost the relations at second order. A step
+    refused is halved, up to ``BACKTRACKS`` times (a line search): where a weakly determined
+    surface's fit is far from quadratic over the full step (a bolt hole of 100 points whose
+    radius a relation moves), a shorter one still gains.
     Returns whether it converged: it stopped on a step too small to matter (taken or not: a
     step under ``CONVERGED_STEP``, or one whose predicted gain on the fit is below what the
     acceptance can see, with the relations holding), not on a large refused step or the step
@@ -442,24 +446,38 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         c, cj, active = problem.all_constraint_terms(zero)
         h, rows = block_diagonal(blocks), cj[active]
         before = np.abs(c).max(initial=0)
-        step = _kkt_step(h, g, rows, c[active] if before > holding else np.zeros(len(rows)))
-        off = problem.constraint_terms(step, active_only=False)[0]
-        after = np.abs(off).max(initial=0)
-        if after > max(before, TOLERANCE) and len(rows):
-            step = step + _relations_step(rows, off[active])[0]     # the second-order correction
-            after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
-        f1 = problem.objective(step)
-        worse_fit = f1 > f * (1 + FIT_RESOLUTION) + 1e-15
-        gain = -(g @ step + 0.5 * step @ h @ step)        # the quadratic model's
-        small = np.linalg.norm(step) < CONVERGED_STEP or (gain <= FIT_RESOLUTION * f
-                                                          and max(before, after) <= holding)
-        if after > max(before, TOLERANCE) or (worse_fit and after >= before):
-            return small
+        full = _kkt_step(h, g, rows, c[active] if before > holding else np.zeros(len(rows)))
+        for shorter in range(BACKTRACKS + 1):
+            step, after = _kept_on(problem, full / 2 ** shorter, rows, active, before)
+            worse_fit = problem.objective(step) > f * (1 + FIT_RESOLUTION) + 1e-15
+            refused = after > max(before, TOLERANCE) or (worse_fit and after >= before)
+            if not shorter:             # the full step says how close to converged the steps are
+                gain = -(g @ step + 0.5 * step @ h @ step)        # the quadratic model's
+                small = np.linalg.norm(step) < CONVERGED_STEP or (gain <= FIT_RESOLUTION * f
+                                                                  and max(before, after) <= holding)
+                if small and refused:
+                    return True          # converged where it stands
+            if not refused:
+                break
+        else:
+            return False
         problem.recenter(step)
         report.polish_steps += 1
         if small:
             return True
     return False
+
+
+def _kept_on(problem: Problem, step: np.ndarray, rows: np.ndarray, active: np.ndarray,
+             before: float) -> tuple[np.ndarray, float]:
+    """A KKT step, with the second-order correction where the relations' curvature over it
+    takes them off the tolerance, and the relations' worst residual after it (all rows)."""
+    off = problem.constraint_terms(step, active_only=False)[0]
+    after = np.abs(off).max(initial=0)
+    if after > max(before, TOLERANCE) and len(rows):
+        step = step + _relations_step(rows, off[active])[0]
+        after = np.abs(problem.constraint_terms(step, active_only=False)[0]).max(initial=0)
+    return step, after
 
 
 def solve_exact(problem: Problem) -> SolveReport:

@@ -7,12 +7,20 @@ estimates error / CRB: 1 for an efficient estimator. With T trials its sampling 
 1/√(2T) per quantity.
 """
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from fitting import Constraint, Model
 from hardware_sim.synthetic_parts import PARTS, plate_array, random_pose
 
+# The surfaces of a self-calibrated 36-view scan of the simulated flange as relation discovery had
+# them (each surface's inlier points, evenly thinned to at most 500; key "kind:id") and the
+# relations in the order they were enforced ("relations", JSON): the last, equal_radius(S4, S13),
+# joins 22 that hold, S13 a bolt hole of 100 points typed a sphere.
+FLANGE_AT_DISCOVERY = Path(__file__).parent / "data" / "flange_surfaces_at_discovery.npz"
 TRIALS = 24
 SPREAD = 1 / np.sqrt(2 * TRIALS)
 
@@ -85,6 +93,33 @@ def test_a_drawings_relations_at_once_are_met_by_kkt_steps_alone(n_plates, seed)
     for sid in models["penalty"].surface_ids:
         np.testing.assert_allclose(models["slsqp"].surface(sid).to_vector(),
                                    models["penalty"].surface(sid).to_vector(), atol=1e-7)
+
+
+def test_a_relation_moving_a_weakly_determined_surface_is_met_by_kkt_steps_alone():
+    """Where the fit of a small surface a relation moves is far from quadratic over the full
+    KKT step (the step makes the fit worse), shorter steps still gain: the relation is met by
+    KKT steps alone, no penalty warm-up and SLSQP (0.07 s where those took 1 s), at the
+    penalty method's optimum (the fit to 1e-11; the bolt hole, whose centre is known to 0.1 mm,
+    within 1e-4 mm of where the penalty method stops)."""
+    data = np.load(FLANGE_AT_DISCOVERY)
+    relations = json.loads(str(data["relations"]))
+    models = {}
+    for solver in ("slsqp", "penalty"):
+        model = Model(solver=solver)
+        for key in data.files:
+            if key != "relations":
+                kind, sid = key.split(":")
+                model.add_surface(sid, kind, data[key].astype(float))
+        model.add_constraints([Constraint(kind, tuple(sids)) for kind, sids in relations[:-1]])
+        assert model.last_report.warm or solver == "penalty"
+        model.add_constraint(Constraint(relations[-1][0], tuple(relations[-1][1])))
+        models[solver] = model
+    assert models["slsqp"].last_report.warm, models["slsqp"].last_report
+    assert max(r.residual for r in models["slsqp"].records) < 1e-9
+    np.testing.assert_allclose(models["slsqp"].rms(), models["penalty"].rms(), rtol=1e-11)
+    for sid in models["penalty"].surface_ids:
+        np.testing.assert_allclose(models["slsqp"].surface(sid).to_vector(),
+                                   models["penalty"].surface(sid).to_vector(), atol=1e-4)
 
 
 @pytest.mark.parametrize("part_name", ["stepped_block", "boss_with_cap", "chamfered_block"])
