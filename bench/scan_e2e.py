@@ -4,8 +4,8 @@ against a fixed 36-view sweep, against the loop with a target it re-scans for (0
 what the first sweep gives the faces, above the station's systematic floor for most), these
 three calibrating the table from each scan's own views, and against the loop on a calibrated
 station (``scan2model calibrate`` run once, before the parts: the first sweep's views
-registered beside the capture), with the time per view split into motion, capture, registration and modelling, and the model scored
-against the sim's truth.
+registered beside the capture), with the time per view split into motion, capture,
+registration and modelling, and the model scored against the sim's truth.
 
 Prints per part and run: views, wall time and its ratio to the table's motion and the camera's
 capture (÷(m+c): the target is ≤ 1.25), and to those with the homing at connection too

@@ -449,8 +449,8 @@ def _kkt_polish(problem: Problem, report: SolveReport, max_steps: int = 8) -> bo
         full = _kkt_step(h, g, rows, c[active] if before > holding else np.zeros(len(rows)))
         for shorter in range(BACKTRACKS + 1):
             step, after = _kept_on(problem, full / 2 ** shorter, rows, active, before)
-            worse_fit = problem.objective(step) > f * (1 + FIT_RESOLUTION) + 1e-15
-            refused = after > max(before, TOLERANCE) or (worse_fit and after >= before)
+            refused = after > max(before, TOLERANCE) or (
+                after >= before and problem.objective(step) > f * (1 + FIT_RESOLUTION) + 1e-15)
             if not shorter:             # the full step says how close to converged the steps are
                 gain = -(g @ step + 0.5 * step @ h @ step)        # the quadratic model's
                 small = np.linalg.norm(step) < CONVERGED_STEP or (gain <= FIT_RESOLUTION * f
