@@ -114,24 +114,22 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         basis = tangent_basis(axis)
         state = (axis, point, scale, offsets, basis)
         poses = _poses(state, np.zeros(n_params), angles, per_view)
-        moved = [transform(p, c.points) for p, c in zip(poses, clouds)]
-        matches = _matches(clouds, poses, pairs, distance_mm)
-
-        terms = [(moved[i][ii], moved[j][jj], clouds[i].normals[ii] @ poses[i][:3, :3].T)
-                 for i, j, jj, ii in matches]
-        r0 = np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms])
-        jac = np.zeros((len(r0), n_params))
-        if held is None:                           # the axis is held in a re-scan: no columns
+        rows = _rows(clouds, poses, _matches(clouds, poses, pairs, distance_mm))
+        r0 = np.einsum("ij,ij->i", rows.ni, rows.xj - rows.xi)
+        if held is None:
             turns = [-(scale * a + o) for a, o in zip(angles, offsets)]
-            _shared_columns(jac, terms, matches, state, turns, None if per_view else angles)
-        if per_view:
-            _offset_columns(jac, terms, matches, axis, point)
+            shared = _shared_columns(rows, state, turns, None if per_view else angles)
+        else:                                      # the axis is held in a re-scan: no columns
+            shared = np.zeros((len(r0), 4))
+        offset = _offset_columns(rows, axis, point) if per_view else None
         sigma = 1.4826 * np.median(np.abs(r0))
         w = np.sqrt(np.minimum(1.0, 2 * sigma / np.maximum(np.abs(r0), 1e-12)))
-        jac *= w[:, None]                          # weighted rows, in place
-        if held is not None:                       # the axis (no columns) and the settled views stay
-            jac[:, 4:][:, ~free] = 0.0
-        info, rhs = jac.T @ jac, -jac.T @ (r0 * w)  # the data's normal equations
+        shared *= w[:, None]                       # weighted rows, in place
+        if per_view:
+            offset *= w[:, None]
+            if held is not None:                   # the settled views stay
+                offset *= np.column_stack([free[rows.vi], free[rows.vj]])
+        info, rhs = _normal_equations(rows, shared, offset, r0 * w, n_params)
         if per_view and held is None:              # gauge: offsets sum to zero (columns projected)
             gauge = np.eye(n_params)
             gauge[4:, 4:] -= 1.0 / n
@@ -153,7 +151,7 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
     cov = inverse * float(np.mean((r0 * w) ** 2))
     systematic = None
     if view_shift_mm and not per_view:
-        b = jac.T @ (_view_shift_columns(terms, matches, poses, n) * w[:, None])
+        b = _view_shift_products(rows, shared, w, poses, n)
         systematic = view_shift_mm ** 2 * inverse @ b @ b.T @ inverse
     axis_std, point_std, scale_std = shared_stds(cov)
     return AdjustmentResult(
@@ -167,22 +165,98 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
 def _matches(clouds: list[ViewCloud], poses: list[np.ndarray], pairs: list[tuple[int, int]],
              distance_mm: float) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
     """(i, j, query indices into view j, their nearest points in view i) of each pair, matched
-    within ``distance_mm`` with the views at ``poses``: view j's queries brought into view i's
-    own frame, all of a view's pairs in one query of its tree."""
+    within ``distance_mm`` with the views at ``poses``: each view's queries brought into the
+    common frame once, view j's into view i's own frame, all of a view's pairs in one query of
+    its tree."""
     by_view: dict[int, list[int]] = {}
     for k, (i, _) in enumerate(pairs):
         by_view.setdefault(i, []).append(k)
+    common = {j: transform(poses[j], clouds[j].points[clouds[j].queries])
+              for j in {j for _, j in pairs}}
     matches = [None] * len(pairs)
     for i, ks in by_view.items():
-        to_i = np.linalg.inv(poses[i])
         js = [pairs[k][1] for k in ks]
-        queries = [transform(to_i @ poses[j], clouds[j].points[clouds[j].queries]) for j in js]
-        dist, idx = clouds[i].tree.query(np.vstack(queries), distance_upper_bound=distance_mm)
-        ends = np.cumsum([len(q) for q in queries])
+        queries = transform(np.linalg.inv(poses[i]), np.vstack([common[j] for j in js]))
+        dist, idx = clouds[i].tree.query(queries, distance_upper_bound=distance_mm)
+        ends = np.cumsum([len(common[j]) for j in js])
         for k, j, d, n in zip(ks, js, np.split(dist, ends[:-1]), np.split(idx, ends[:-1])):
             ok = np.isfinite(d)
             matches[k] = (i, j, clouds[j].queries[ok], n[ok])
     return matches
+
+
+@dataclass
+class _Rows:
+    """One iteration's correspondences, every pair's rows stacked: per pair with any, its views
+    (i, j) and where its rows start; per row its two views, view i's point and view j's matched
+    point in the common frame, and view i's normal turned with it (mm)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    starts: np.ndarray
+    vi: np.ndarray
+    vj: np.ndarray
+    xi: np.ndarray
+    xj: np.ndarray
+    ni: np.ndarray
+
+    @property
+    def sizes(self) -> np.ndarray:
+        return np.diff(np.append(self.starts, len(self.vi)))
+
+    def segments(self) -> list[slice]:
+        """Each pair's rows."""
+        return [slice(a, b) for a, b in zip(self.starts, np.append(self.starts[1:], len(self.vi)))]
+
+    def per_pair(self, values: np.ndarray) -> np.ndarray:
+        """Sums of ``values`` (per row, first axis) over each pair's rows."""
+        return np.add.reduceat(values, self.starts, axis=0)
+
+
+def _rows(clouds: list[ViewCloud], poses: list[np.ndarray], matches) -> _Rows:
+    """:class:`_Rows` of the matches (:func:`_matches`) with the views at ``poses``: each view's
+    points and normals moved whole, the matched rows then taken from them at once."""
+    matches = [m for m in matches if len(m[2])]
+    sizes = np.array([len(m[2]) for m in matches])
+    i, j = np.array([m[0] for m in matches]), np.array([m[1] for m in matches])
+    first = np.cumsum([0] + [len(c.points) for c in clouds])      # each view's in the stack
+    moved, turned = np.empty((first[-1], 3)), np.empty((first[-1], 3))
+    for view in set(i) | set(j):
+        seg, pose = slice(first[view], first[view + 1]), poses[view]
+        moved[seg] = transform(pose, clouds[view].points)
+        turned[seg] = clouds[view].normals @ pose[:3, :3].T
+    at_i = np.concatenate([first[a] + ii for a, _, _, ii in matches])
+    at_j = np.concatenate([first[b] + jj for _, b, jj, _ in matches])
+    xi, xj, ni = (np.take(values, at, axis=0)          # (2.4 × the speed of values[at] here)
+                  for values, at in ((moved, at_i), (moved, at_j), (turned, at_i)))
+    return _Rows(i, j, np.concatenate([[0], np.cumsum(sizes)[:-1]]), np.repeat(i, sizes),
+                 np.repeat(j, sizes), xi, xj, ni)
+
+
+def _normal_equations(rows: _Rows, shared: np.ndarray, offset: np.ndarray | None,
+                      weighted_r: np.ndarray, n_params: int) -> tuple[np.ndarray, np.ndarray]:
+    """JᵀJ and −Jᵀr of the weighted rows, J being the ``shared`` columns (axis, point[, scale];
+    every row) beside the per-view offset columns, two per row (``offset``: ∂r/∂o_i, ∂r/∂o_j),
+    summed pair by pair instead of formed (36 views: a 200 000 × 40 matrix, 64 MB, per
+    iteration)."""
+    ns = shared.shape[1]
+    info, rhs = np.zeros((n_params, n_params)), np.zeros(n_params)
+    info[:ns, :ns] = shared.T @ shared
+    rhs[:ns] = -shared.T @ weighted_r
+    if offset is None:
+        return info, rhs
+    ci, cj, cs = 4 + rows.i, 4 + rows.j, np.arange(ns)
+    oi, oj = offset[:, 0], offset[:, 1]
+    for ca, a in ((ci, oi), (cj, oj)):
+        cross = rows.per_pair(shared * a[:, None])
+        np.add.at(info, (ca[:, None], cs), cross)
+        np.add.at(info, (cs, ca[:, None]), cross)
+        np.add.at(info, (ca, ca), rows.per_pair(a * a))
+        np.add.at(rhs, ca, -rows.per_pair(a * weighted_r))
+    both = rows.per_pair(oi * oj)
+    np.add.at(info, (ci, cj), both)
+    np.add.at(info, (cj, ci), both)
+    return info, rhs
 
 
 def shared_stds(cov: np.ndarray) -> tuple[float, float, float]:
@@ -194,51 +268,55 @@ def shared_stds(cov: np.ndarray) -> tuple[float, float, float]:
             float(np.sqrt(max(cov[4, 4], 0))))
 
 
-def _view_shift_columns(terms, matches, poses, n: int) -> np.ndarray:
-    """∂r/∂(each view's shift along its camera's optical axis ĉ) for each pair's rows: the
-    static, long-range part of a stereo camera's depth error moves what one view sees as a
-    whole. For r = n_i·(X_j − X_i): ∂r/∂τ_j = n_i·ĉ_j, ∂r/∂τ_i = −n_i·ĉ_i."""
-    cols = np.zeros((sum(len(t[0]) for t in terms), n))
-    row = 0
-    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
-        rows = slice(row, row + len(xi))
-        cols[rows, j] += ni @ poses[j][:3, 2]
-        cols[rows, i] -= ni @ poses[i][:3, 2]
-        row += len(xi)
-    return cols
+def _view_shift_products(rows: _Rows, shared: np.ndarray, w: np.ndarray, poses, n: int
+                         ) -> np.ndarray:
+    """Jᵀ(C·w) for the weighted ``shared`` columns J and C = ∂r/∂(each view's shift along its
+    camera's optical axis ĉ), per row: the static, long-range part of a stereo camera's depth
+    error moves what one view sees as a whole. For r = n_i·(X_j − X_i): ∂r/∂τ_j = n_i·ĉ_j,
+    ∂r/∂τ_i = −n_i·ĉ_i. (shared columns × views)"""
+    optical = np.array([pose[:3, 2] for pose in poses])
+    out = np.zeros((n, shared.shape[1]))
+    for views, per_row, sign in ((rows.j, rows.vj, 1.0), (rows.i, rows.vi, -1.0)):
+        along = np.einsum("ij,ij->i", rows.ni, optical[per_row]) * w
+        np.add.at(out, views, sign * rows.per_pair(shared * along[:, None]))
+    return out.T
 
 
-def _shared_columns(jac: np.ndarray, terms, matches, state, turns_deg, angles_deg) -> None:
-    """∂r/∂(axis tangent u, point tangent t[, scale s]) for each pair's rows, analytically.
+def _shared_columns(rows: _Rows, state, turns_deg, angles_deg) -> np.ndarray:
+    """∂r/∂(axis tangent u, point tangent t[, scale s]) of every row (rows × 4 or 5),
+    analytically.
 
     A view's point is X = R(x − c) + c with R = exp([φa]×), φ = (π/180)·turn; the scale column
     (``angles_deg`` given) has φ = −(π/180)(s·θ + o). With the left Jacobian J of SO(3) at φa and
     the chart a' ∝ a + Bu, c' = c + Bt: ∂X/∂u = −[X − c]× J φ B, ∂X/∂t = (I − R) B,
     ∂X/∂s = −(π/180) θ a × (X − c); the normal n' = R n turns with R (no t term). For
-    r = n_i'·(X_j − X_i): ∂r = ∂n_i'·(X_j − X_i) + n_i'·(∂X_j − ∂X_i)."""
+    r = n_i'·(X_j − X_i), with m_q = J φ B_q of each view and ν = n_i' × (X_j − c):
+    ∂r/∂u_q = (m_q,i − m_q,j)·ν, ∂r/∂t = n_i'·(R_i − R_j) B, ∂r/∂s = (π/180)(θ_j − θ_i) a·ν."""
     axis, point, _, _, basis = state
     k = np.pi / 180.0
-    per = {}
-    for v in {i for i, _, _, _ in matches} | {j for _, j, _, _ in matches}:
-        phi = k * turns_deg[v]
-        rot = Rotation.from_rotvec(phi * axis).as_matrix()
-        m = _left_jacobian(phi * axis) @ basis * phi
-        per[v] = (rot, [_skew(m[:, 0]), _skew(m[:, 1])])     # y × m_q = y @ skew(m_q)
-    about_axis = _skew(axis)
-    row = 0
-    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
-        rows = slice(row, row + len(xi))
-        (ri, si), (rj, sj) = per[i], per[j]
-        d, yi, yj = xj - xi, xi - point, xj - point
-        for q in range(2):
-            jac[rows, q] = (-np.einsum("ij,ij->i", ni @ si[q], d)
-                            + np.einsum("ij,ij->i", ni, yi @ si[q] - yj @ sj[q]))
-        jac[rows, 2:4] = ni @ ((ri - rj) @ basis)
-        if angles_deg is not None:                 # a × y = −y @ skew(a)
-            ti, tj = angles_deg[i], angles_deg[j]
-            jac[rows, 4] = k * (ti * np.einsum("ij,ij->i", ni @ about_axis, d)
-                                + np.einsum("ij,ij->i", ni, (tj * yj - ti * yi) @ about_axis))
-        row += len(xi)
+    rot, lever = [], []
+    for turn in turns_deg:
+        phi = k * turn
+        rot.append(Rotation.from_rotvec(phi * axis).as_matrix())
+        lever.append(_left_jacobian(phi * axis) @ basis * phi)
+    turned, lever = np.array(rot) @ basis, np.array(lever)     # (views, 3, 2) each
+    nu = _lever_normals(rows, point)
+    jac = np.empty((len(nu), 4 if angles_deg is None else 5))
+    for a, b, seg in zip(rows.i, rows.j, rows.segments()):      # a pair's rows: its views'
+        jac[seg, :2] = nu[seg] @ (lever[a] - lever[b])         # matrices, no gather per row
+        jac[seg, 2:4] = rows.ni[seg] @ (turned[a] - turned[b])
+    if angles_deg is not None:
+        angles = np.asarray(angles_deg, float)
+        jac[:, 4] = k * np.repeat(angles[rows.j] - angles[rows.i], rows.sizes) * (nu @ axis)
+    return jac
+
+
+def _lever_normals(rows: _Rows, point: np.ndarray) -> np.ndarray:
+    """ν = n_i × (X_j − c) of every row: a turn dφ of view j about the axis (a, c) moves its
+    residual by dφ·a·ν (and one of view i by −dφ·a·ν: turning both changes nothing)."""
+    n, y = rows.ni, rows.xj - point                 # (3.4 × the speed of np.cross here)
+    return np.column_stack([n[:, 1] * y[:, 2] - n[:, 2] * y[:, 1], n[:, 2] * y[:, 0] - n[:, 0] * y[:, 2],
+                            n[:, 0] * y[:, 1] - n[:, 1] * y[:, 0]])
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -256,20 +334,13 @@ def _left_jacobian(omega: np.ndarray) -> np.ndarray:
             + (theta - np.sin(theta)) / theta ** 3 * w @ w)
 
 
-def _offset_columns(jac: np.ndarray, terms, matches, axis: np.ndarray, point: np.ndarray) -> None:
-    """∂r/∂offset for each pair's rows, analytically: a view turned by −offset (degrees) about
-    the axis moves its points by −(π/180)·a × (x − c) and turns its normals with them, so for
-    r = n_i·(x_j − x_i): ∂r/∂o_j = −k·n_i·(a × (x_j − c)) and
-    ∂r/∂o_i = −k·((a × n_i)·(x_j − x_i) − n_i·(a × (x_i − c))), k = π/180."""
-    k = np.pi / 180.0
-    about_axis = _skew(axis)                       # a × y = −y @ skew(a)
-    row = 0
-    for (xi, xj, ni), (i, j, _, _) in zip(terms, matches):
-        rows = slice(row, row + len(xi))
-        jac[rows, 4 + j] = k * np.einsum("ij,ij->i", ni, (xj - point) @ about_axis)
-        jac[rows, 4 + i] = k * (np.einsum("ij,ij->i", ni @ about_axis, xj - xi)
-                                - np.einsum("ij,ij->i", ni, (xi - point) @ about_axis))
-        row += len(xi)
+def _offset_columns(rows: _Rows, axis: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """∂r/∂o_i and ∂r/∂o_j of every row (rows × 2), analytically: a view turned by −offset
+    (degrees) about the axis moves its points by −(π/180)·a × (x − c) and turns its normals
+    with them, so for r = n_i·(x_j − x_i): ∂r/∂o_j = k·a·ν = −∂r/∂o_i, k = π/180, ν the row's
+    :func:`_lever_normals`."""
+    along = (np.pi / 180.0) * (_lever_normals(rows, point) @ axis)
+    return np.column_stack([-along, along])
 
 
 def angle_error_inflation(offsets_deg: np.ndarray, offsets_std_deg: np.ndarray) -> float:

@@ -37,7 +37,6 @@ def test_the_adjustment_jacobian_matches_central_differences(per_view):
     against central differences of its point-to-plane residuals, on three views turned by
     15° and 30° about a tilted axis."""
     from acquisition import turntable_adjustment as ta
-    from acquisition.clouds import transform
 
     rng = np.random.default_rng(0)
     points = rng.normal(size=(3000, 3)) * [20, 15, 10] + [0, 10, 300]
@@ -54,23 +53,28 @@ def test_the_adjustment_jacobian_matches_central_differences(per_view):
     matches = [(i, j, rng.choice(3000, 500, replace=False), rng.choice(3000, 500, replace=False))
                for i, j in [(0, 1), (0, 2), (1, 2)]]
 
-    def terms(theta):
-        poses = ta._poses(state, theta, angles, per_view)
-        return [(transform(poses[i], clouds[i].points[ii]), transform(poses[j], clouds[j].points[jj]),
-                 clouds[i].normals[ii] @ poses[i][:3, :3].T) for i, j, jj, ii in matches]
-
     def residuals(theta):
-        return np.concatenate([np.einsum("ij,ij->i", ni, xj - xi) for xi, xj, ni in terms(theta)])
+        rows = ta._rows(clouds, ta._poses(state, theta, angles, per_view), matches)
+        return np.einsum("ij,ij->i", rows.ni, rows.xj - rows.xi)
 
-    at = terms(np.zeros(n_params))
-    jac = np.zeros((sum(len(t[0]) for t in at), n_params))
+    rows = ta._rows(clouds, ta._poses(state, np.zeros(n_params), angles, per_view), matches)
     turns = [-(1.003 * a + o) for a, o in zip(angles, offsets)]
-    ta._shared_columns(jac, at, matches, state, turns, None if per_view else angles)
-    if per_view:
-        ta._offset_columns(jac, at, matches, axis, point)
+    shared = ta._shared_columns(rows, state, turns, None if per_view else angles)
+    jac = np.zeros((len(rows.vi), n_params))
+    jac[:, :shared.shape[1]] = shared
+    if per_view:                             # a row's two offset columns: its views'
+        offset = ta._offset_columns(rows, axis, point)
+        every = np.arange(len(rows.vi))
+        jac[every, 4 + rows.vi] += offset[:, 0]
+        jac[every, 4 + rows.vj] += offset[:, 1]
     numeric = np.column_stack([(residuals(e) - residuals(-e)) / 2e-6
                                for e in np.eye(n_params) * 1e-6])
     np.testing.assert_allclose(jac, numeric, atol=1e-6 * np.abs(numeric).max())
+    # the normal equations, summed pair by pair, are those of the matrix formed
+    r = residuals(np.zeros(n_params))
+    info, rhs = ta._normal_equations(rows, shared, offset if per_view else None, r, n_params)
+    np.testing.assert_allclose(info, jac.T @ jac, rtol=1e-12, atol=1e-12 * np.abs(info).max())
+    np.testing.assert_allclose(rhs, -jac.T @ r, rtol=1e-12, atol=1e-12 * np.abs(rhs).max())
 
 
 def test_each_views_systematic_shift_is_carried_into_the_axis():
