@@ -202,8 +202,8 @@ class _Voxels:
                                    np.concatenate(owners), np.vstack(eyes))
         _, first, inverse = np.unique(_voxel_ids(keys), return_index=True, return_inverse=True)
         unique = keys[first]
-        total = np.zeros((len(unique), 3))
-        np.add.at(total, inverse, sums)
+        total = np.column_stack([np.bincount(inverse, weights=sums[:, c], minlength=len(unique))
+                                 for c in range(3)])        # (np.add.at: 10 × the time)
         return _Voxels(unique, total, np.bincount(inverse, weights=count, minlength=len(unique)).astype(np.int64),
                        owner[first], eye[first],
                        np.bincount(inverse, weights=np.concatenate(seen),
