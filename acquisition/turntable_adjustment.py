@@ -114,7 +114,12 @@ def adjust_turntable(clouds: list[ViewCloud], angles_deg: list[float], axis: np.
         basis = tangent_basis(axis)
         state = (axis, point, scale, offsets, basis)
         poses = _poses(state, np.zeros(n_params), angles, per_view)
-        rows = _rows(clouds, poses, _matches(clouds, poses, pairs, distance_mm))
+        matches = _matches(clouds, poses, pairs, distance_mm)
+        if not any(len(m[2]) for m in matches):
+            raise ValueError(f"no two views have points within {distance_mm:g} mm of each other: "
+                             "nothing to adjust the table's angles to (is the object on the "
+                             "table, and in view?)")
+        rows = _rows(clouds, poses, matches)
         r0 = np.einsum("ij,ij->i", rows.ni, rows.xj - rows.xi)
         if held is None:
             turns = [-(scale * a + o) for a, o in zip(angles, offsets)]

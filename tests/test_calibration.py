@@ -177,3 +177,15 @@ def test_the_same_views_calibrate_to_the_same_axis_every_time(eight_views):
         assert np.array_equal(other[2], inliers), [p[:2] for p in planes]
         assert np.allclose(other[0], normal, atol=1e-12) and abs(other[1] - offset) < 1e-9
     assert calibrate(records) == calibrate(records)
+
+
+def test_views_that_share_no_points_are_refused_with_the_reason():
+    """Three views whose points lie a metre apart: no correspondence within the match distance,
+    so nothing to fit the table's angles to; said, not a numpy error from an empty system."""
+    from acquisition import turntable_adjustment as ta
+
+    rng = np.random.default_rng(0)
+    clouds = [ta.ViewCloud(rng.normal(size=(100, 3)) + [1000.0 * k, 0, 0], rng.normal(size=(100, 3)),
+                           np.arange(100)) for k in range(3)]
+    with pytest.raises(ValueError, match="no two views have points within 1 mm"):
+        ta.adjust_turntable(clouds, [0.0, 15.0, 30.0], np.array([0.0, -1.0, 0.0]), np.zeros(3))
