@@ -183,21 +183,20 @@ class _Voxels:
     def add(self, records, clean, poses, voxel_mm: float, platter_radius_mm: float) -> "_Voxels":
         """These views' points (part and platter top) added; a new accumulator."""
         chunks, owners, eyes = [self.sums], [self.owner], [self.eye]
-        counts, seen = [self.counts], [self.seen]
+        counts, seen, keys = [self.counts], [self.seen], [self.keys]
         for record, camera_points, pose in zip(records, clean, poses):
             pts = transform(pose, camera_points)
             radius = np.linalg.norm(pts[:, :2], axis=1)
             keep = (pts[:, 2] > -2.0) & (radius < platter_radius_mm)
             chunks.append(pts[keep])
+            keys.append(np.floor(chunks[-1] / voxel_mm).astype(np.int64))
             counts.append(np.ones(keep.sum(), np.int64))
             first = np.zeros(keep.sum(), np.int64)        # one per voxel this view reaches
-            first[np.unique(_voxel_ids(np.floor(pts[keep] / voxel_mm).astype(np.int64)),
-                            return_index=True)[1]] = 1
+            first[np.unique(_voxel_ids(keys[-1]), return_index=True)[1]] = 1
             seen.append(first)
             owners.append(np.full(keep.sum(), record.index, np.int32))
             eyes.append(np.repeat(pose[:3, 3][None], keep.sum(), axis=0))
-        new_points = np.vstack(chunks[1:]) if len(chunks) > 1 else np.zeros((0, 3))
-        keys = np.vstack([self.keys, np.floor(new_points / voxel_mm).astype(np.int64)])
+        keys = np.vstack(keys)
         sums, count, owner, eye = (np.vstack(chunks), np.concatenate(counts),
                                    np.concatenate(owners), np.vstack(eyes))
         _, first, inverse = np.unique(_voxel_ids(keys), return_index=True, return_inverse=True)
