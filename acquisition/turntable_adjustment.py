@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from scipy.special import ndtri
 from scipy.spatial.transform import Rotation
 
-from fitting.unit_vectors import tangent_basis
+from fitting.unit_vectors import cross, skew, tangent_basis
 
 from .clouds import to_o3d, transform
 
@@ -253,9 +253,9 @@ def _normal_equations(rows: _Rows, shared: np.ndarray, offset: np.ndarray | None
     ci, cj, cs = 4 + rows.i, 4 + rows.j, np.arange(ns)
     oi, oj = offset[:, 0], offset[:, 1]
     for ca, a in ((ci, oi), (cj, oj)):
-        cross = rows.per_pair(shared * a[:, None])
-        np.add.at(info, (ca[:, None], cs), cross)
-        np.add.at(info, (cs, ca[:, None]), cross)
+        mixed = rows.per_pair(shared * a[:, None])
+        np.add.at(info, (ca[:, None], cs), mixed)
+        np.add.at(info, (cs, ca[:, None]), mixed)
         np.add.at(info, (ca, ca), rows.per_pair(a * a))
         np.add.at(rhs, ca, -rows.per_pair(a * weighted_r))
     both = rows.per_pair(oi * oj)
@@ -319,20 +319,13 @@ def _shared_columns(rows: _Rows, state, turns_deg, angles_deg) -> np.ndarray:
 def _lever_normals(rows: _Rows, point: np.ndarray) -> np.ndarray:
     """ν = n_i × (X_j − c) of every row: a turn dφ of view j about the axis (a, c) moves its
     residual by dφ·a·ν (and one of view i by −dφ·a·ν: turning both changes nothing)."""
-    n, y = rows.ni, rows.xj - point                 # (3.4 × the speed of np.cross here)
-    return np.column_stack([n[:, 1] * y[:, 2] - n[:, 2] * y[:, 1], n[:, 2] * y[:, 0] - n[:, 0] * y[:, 2],
-                            n[:, 0] * y[:, 1] - n[:, 1] * y[:, 0]])
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """[v]×: skew(v) @ y = v × y, so y × v = y @ skew(v) for rows y."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return cross(rows.ni, rows.xj - point)
 
 
 def _left_jacobian(omega: np.ndarray) -> np.ndarray:
     """SO(3)'s left Jacobian at the rotation vector ``omega``: exp([ω + dω]×) ≈ exp([J dω]×) exp([ω]×)."""
     theta = float(np.linalg.norm(omega))
-    w = _skew(omega)
+    w = skew(omega)
     if theta < 1e-6:
         return np.eye(3) + 0.5 * w + w @ w / 6.0
     return (np.eye(3) + (1 - np.cos(theta)) / theta ** 2 * w
