@@ -158,6 +158,15 @@ def _opens_an_oak_d(args: argparse.Namespace) -> bool:
         return True
 
 
+def _open_table(config_path: str | None, part: str | None):
+    """The turntable of the scan's config, opened and homing
+    (:func:`acquisition.devices.open_table`)."""
+    from .config import load_config
+    from .devices import open_table
+
+    return open_table(load_config(config_path), part)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not _opens_an_oak_d(args):
@@ -198,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"scale {m.lateral_scale:.4f}{sought}; surface_deg {m.surface_deg:.2f}° -> "
                   f"{args.out}")
         elif args.command == "scan":
+            # a new scan opens the table first: it homes (seconds) while the scan's modules load
+            table = None if args.resume or args.repeat else _open_table(args.config, args.part)
             from .scan import run_scan
 
             if args.repeat:
@@ -214,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{r['seconds']:>7.1f}  {r.get('error', r.get('stop_reason', ''))}")
                 return 0 if all(r["status"] == "complete" for r in rows) else 1
             session = run_scan(args.config, args.out, args.resume, args.part, view=args.view,
-                               capture_only=args.capture_only)
+                               capture_only=args.capture_only, table=table)
             print(f"session {session.path}: {session.manifest['status']} "
                   f"({session.manifest['runs'][-1]['reason']})")
             if session.manifest["status"] == "complete":

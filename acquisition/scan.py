@@ -21,7 +21,7 @@ from tqdm import tqdm
 from .calibration import (CalibrationCache, TurntableCalibration, calibrate, load_calibration,
                           prepare_calibration)
 from .config import StationConfig, load_config
-from .devices import open_devices
+from .devices import OpenTable, open_devices
 from .live_view import LiveView, open_live_view
 from .model_worker import ModelWorker
 from .errors import SessionError, StorageError
@@ -60,7 +60,8 @@ def _default_dir() -> Path:
 
 def run_scan(config_path: str | None = None, out: str | None = None, resume: str | None = None,
              part: str | None = None, progress: bool = True, sim_seed: int | None = None,
-             view: str | None = None, capture_only: bool = False) -> ScanSession:
+             view: str | None = None, capture_only: bool = False,
+             table: OpenTable | None = None) -> ScanSession:
     """Capture (or continue capturing) a session, model it, re-scan while needed, deliver.
 
     ``capture_only``: capture the first sweep and stop (status ``captured``); a later
@@ -70,10 +71,23 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
     a .rrd file).
 
     ``sim_seed`` overrides the sim's placement seed (a part put down anew, as in a batch).
+    ``table``: the station's turntable opened already with the config and part of this scan
+    (:func:`acquisition.devices.open_table`: it homes while the caller loads the rest), taken
+    over: the scan closes it, used or not.
     The session is held by this call (:meth:`ScanSession.lock`): a second scan on it is refused.
     The report's figures are drawn partly in a process of its own
     (:mod:`acquisition.figure_process`): a script that calls this does so under
     ``if __name__ == "__main__":``."""
+    try:
+        return _run_scan(config_path, out, resume, part, progress, sim_seed, view, capture_only,
+                         table)
+    finally:
+        if table is not None:
+            table.close()
+
+
+def _run_scan(config_path, out, resume, part, progress, sim_seed, view, capture_only,
+              table) -> ScanSession:
     session = ScanSession.open(resume) if resume else None
     if session is None:
         config = _seeded(load_config(config_path), sim_seed)
@@ -104,8 +118,8 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
             live = open_live_view(view, session.path.name)
             try:
                 if capture_only:
-                    return _capture_only(session, config, part, progress)
-                return _scan_loop(session, config, part, progress, live)
+                    return _capture_only(session, config, part, progress, table)
+                return _scan_loop(session, config, part, progress, live, table)
             finally:
                 if live is not None:
                     live.close()
@@ -114,8 +128,8 @@ def run_scan(config_path: str | None = None, out: str | None = None, resume: str
 
 
 def _capture_only(session: ScanSession, config: StationConfig, part: str | None,
-                  progress: bool) -> ScanSession:
-    connection = Connection(session, config, part)
+                  progress: bool, table: OpenTable | None) -> ScanSession:
+    connection = Connection(session, config, part, table)
     with _run_record(session, "capture", connection) as outcome:
         capture(session, config, part, progress, connection)
         outcome.update(status="captured",
@@ -152,8 +166,8 @@ def _run_record(session: ScanSession, what: str, connection: "Connection"):
 
 
 def _scan_loop(session: ScanSession, config: StationConfig, part: str | None,
-               progress: bool, live: LiveView | None) -> ScanSession:
-    connection = Connection(session, config, part)
+               progress: bool, live: LiveView | None, table: OpenTable | None) -> ScanSession:
+    connection = Connection(session, config, part, table)
     summary = {"part": session.manifest.get("part"), "seconds": {}}
     rounds = _Rounds(session, config, summary, live, progress)
     threading.Thread(target=import_delivery, name="delivery-imports").start()
@@ -363,18 +377,23 @@ def _stop_reason(config, views, worst_mm, worst_deg, floor: tuple[float, float])
 
 class Connection:
     """The station's devices, connected when the first view is to be taken and kept until
-    :meth:`close` (a re-scan does not reconnect and home the table again)."""
+    :meth:`close` (a re-scan does not reconnect and home the table again). ``table``: the
+    turntable opened already (:func:`acquisition.devices.open_table`), which the first
+    connection takes over."""
 
-    def __init__(self, session: ScanSession, config: StationConfig, part: str | None):
+    def __init__(self, session: ScanSession, config: StationConfig, part: str | None,
+                 table: OpenTable | None = None):
         self.session, self.config, self.part = session, config, part
         self._stack = contextlib.ExitStack()
         self._devices = None
+        self._table = table
 
     def devices(self):
         if self._devices is None:
             start = time.perf_counter()
             part = self.part or self.session.manifest.get("part")
-            self._devices = self._stack.enter_context(open_devices(self.config, part))
+            table, self._table = self._table, None
+            self._devices = self._stack.enter_context(open_devices(self.config, part, table))
             self.session.manifest["devices"] = self._devices.describe()
             self.session.save_manifest()
             log.info("devices connected in %.1f s: %s", time.perf_counter() - start,

@@ -76,7 +76,8 @@ from fitting.reconstruction import reconstruct
 from fitting.segmentation import SegmentationSettings
 from hardware_sim.depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from hardware_sim.parts import load_part
-from hardware_sim.world import World, WorldSettings
+from hardware_sim.settings import WorldSettings
+from hardware_sim.world import World
 
 KINECT_FOCAL_PX, KINECT_BASELINE_MM = 575.0, 75.0
 # Objects that are not what their scene holds most of, per scene and label (object 2 is labels

@@ -8,13 +8,12 @@ import json
 import os
 from pathlib import Path
 
-import numpy as np
-
 from .depth_camera import SimDepthCamera
 from .faults import FaultSchedule
-from .firmware import TURNTABLE_SETTINGS, GrblSimulator
+from .firmware import GrblSimulator
 from .parts import Part, load_part
 from .settings import SimSettings
+from .table import simulated_table
 from .truth import transform_surface
 from .world import World
 
@@ -25,27 +24,19 @@ class SimulatedBench:
     """Firmware, world and camera of one simulated station (use as a context manager).
 
     ``port`` is the pty a turntable driver opens; ``camera`` the :class:`SimDepthCamera`.
-    ``link``: optional stable path kept pointing at the current pty.
+    ``link``: optional stable path kept pointing at the current pty. ``firmware``: the table's
+    controller made already (:func:`~hardware_sim.table.simulated_table`, perhaps started: a
+    station opens the table first), taken over.
     """
 
     def __init__(self, settings: SimSettings = SimSettings(), part: Part | str | None = None,
-                 link: str | Path | None = None):
+                 link: str | Path | None = None, firmware: GrblSimulator | None = None):
         self.settings = settings
         if part is None or isinstance(part, str):
             part = load_part(part or settings.part)
         self.part = part
         self.world = World(part, settings.world, seed=settings.seed)
-        fw = settings.firmware
-        initial = fw.initial_angle_deg
-        if initial is None:
-            initial = float(np.random.default_rng(settings.seed).uniform(0.0, 360.0))
-        self.firmware = GrblSimulator(settings={**TURNTABLE_SETTINGS, **fw.grbl},
-                                      initial_angle_deg=initial,
-                                      faults=dataclasses.replace(settings.firmware_faults),
-                                      boot_delay_s=fw.boot_delay_s,
-                                      reset_on_open=fw.reset_on_open,
-                                      home_switch_deg=fw.home_switch_deg, link=link,
-                                      seed=settings.seed, time_scale=settings.time_scale)
+        self.firmware = firmware or simulated_table(settings, link)
         self.camera = SimDepthCamera(self.world, lambda: self.firmware.table_angle_deg,
                                      settings.camera, settings.camera_faults, seed=settings.seed,
                                      time_scale=settings.time_scale)

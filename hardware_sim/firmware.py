@@ -144,6 +144,9 @@ class GrblSimulator:
 
     # --- lifecycle ----------------------------------------------------------------------------
     def start(self) -> "GrblSimulator":
+        """Open the pty and run the firmware (nothing more if it runs already)."""
+        if self._thread is not None and self._thread.is_alive():
+            return self
         self._open_pty()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="grbl-sim", daemon=True)

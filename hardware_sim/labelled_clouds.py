@@ -19,8 +19,9 @@ import open3d as o3d
 
 from .depth_camera import DepthPhysics, _intrinsics, oak_d_calibration, render_depth
 from .parts import Part, load_part
+from .settings import WorldSettings
 from .truth import truth_primitive
-from .world import World, WorldSettings
+from .world import World
 
 __all__ = ["LabelledCloud", "truth_labels", "labelled_cloud", "labelled_model"]
 

@@ -15,8 +15,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .parts import Part
+from .settings import WorldSettings
 
-__all__ = ["WorldSettings", "World", "rz"]
+__all__ = ["World", "rz"]
 
 
 def rz(angle_deg: float) -> np.ndarray:
@@ -25,29 +26,6 @@ def rz(angle_deg: float) -> np.ndarray:
     out = np.eye(4)
     out[:2, :2] = [[c, -s], [s, c]]
     return out
-
-
-@dataclass(frozen=True)
-class WorldSettings:
-    """Bench geometry (mm, degrees). Defaults: a small bench with the OAK-D 28 cm from the axis
-    and 16 cm above the platter, about 30 cm from the part: beyond the 17 cm minimum depth of
-    400P with extended disparity, close enough that a 50 mm part spans ~80 px.
-
-    The ``*_error`` values are the mounting misalignment that calibration must find; the part's
-    ``part_offset_mm``/``part_yaw_deg`` are where a person put it on the platter. ``None`` draws
-    them from the world's seed (a few degrees, a few millimetres, as a hand-placed bench has).
-    """
-
-    camera_distance_mm: float = 280.0
-    camera_height_mm: float = 160.0
-    look_at_height_mm: float = 20.0
-    tilt_error_deg: float | None = None      # rotation of the mount about a horizontal axis
-    roll_error_deg: float | None = None      # rotation about the optical axis
-    offset_error_mm: tuple | None = None     # lateral/vertical offset of the mount
-    part_offset_mm: tuple | None = None      # (x, y) of the part's origin on the platter
-    part_yaw_deg: float | None = None
-    platter_radius_mm: float = 90.0
-    platter_thickness_mm: float = 12.0
 
 
 @dataclass

@@ -158,3 +158,42 @@ def test_depthai_warns_of_usb_only_for_a_command_that_may_open_an_oak_d(tmp_path
     assert opens("scan", config=str(oak)) and opens("calibrate", config=str(oak))
     assert opens("camera", backend="depthai") and opens("scan", resume=str(session))
     assert opens("scan", config=str(tmp_path / "missing.toml"))
+
+
+def test_a_new_scan_homes_its_table_before_it_loads_the_rest_and_only_once(tmp_path):
+    """``scan`` opens the turntable first, before the camera library, the simulated world and
+    the modelling code load (about 1.5 s of imports, while the table homes: seconds at its seek
+    rate), and the scan takes that table over: one homing cycle, the views captured at their
+    angles. (``open_table`` is wrapped to see what was loaded when it was called; it runs.)"""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from conftest import station_config
+
+    config = station_config(tmp_path, views=3, max_views=0, time_scale=5.0)
+    out = tmp_path / "scan"
+    code = f"""
+import sys
+import acquisition.devices as devices
+opened, open_table = [], devices.open_table
+def watched(config, part=None):
+    heavy = [m for m in ("depthai", "open3d", "scipy.spatial", "hardware_sim.world",
+                         "fitting.segmentation", "acquisition.scan") if m in sys.modules]
+    opened.append((heavy, open_table(config, part)))
+    return opened[-1][1]
+devices.open_table = watched
+from acquisition.cli import main
+code = main(["scan", "--config", {str(config)!r}, "--out", {str(out)!r}, "--capture-only"])
+print(code, [heavy for heavy, _ in opened], [t.firmware.log.count("$H") for _, t in opened])
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "DEPTHAI_LEVEL": "error"})
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.strip().splitlines()[-1] == "0 [[]] [1]"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "captured" and manifest["views_done"] == [0, 1, 2]
+    log = (out / "scan.log").read_text()
+    assert all(f"view {i} at {a:.3f}° (table reports {a:.3f}°)" in log
+               for i, a in enumerate([0.0, 120.0, 240.0]))
