@@ -400,6 +400,11 @@ class Connection:
                      self.session.manifest["devices"])
         return self._devices
 
+    @property
+    def homing_s(self) -> float:
+        """Seconds the table has spent in homing cycles on this connection (0 before it)."""
+        return self._devices.turntable.homing_s if self._devices is not None else 0.0
+
     def close(self) -> None:
         self._devices = None
         self._stack.close()
@@ -407,8 +412,10 @@ class Connection:
 
 def capture(session: ScanSession, config: StationConfig, part: str | None, progress: bool,
             connection: Connection | None = None, on_view=None) -> dict:
-    """Capture every planned view not yet on disk; returns seconds spent connecting (homing
-    the table), moving and capturing.
+    """Capture every planned view not yet on disk; returns seconds spent waiting for the devices
+    (``connect``: the table's homing, as much of it as the command did not spend loading), in the
+    table's homing cycles (``homing``, ``$H`` to its ``ok``, table motion at the seek rate),
+    moving and capturing.
     Uses ``connection``'s devices, or connects for this call only; ``on_view()`` is called after
     each view is on disk."""
     todo = session.views_to_do()
@@ -418,10 +425,11 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
     plan = session.manifest["plan"]["angles_deg"]
     own = connection is None
     connection = connection or Connection(session, config, part)
+    homed = connection.homing_s
     try:
         start = time.perf_counter()
         devices = connection.devices()
-        timings["connect"] = time.perf_counter() - start     # homing the table, if not yet
+        timings["connect"] = time.perf_counter() - start     # the homing left to wait for
         truth = session.read_json("sim_truth.json") if devices.bench else None
         bar = tqdm(todo, desc="views", unit="view", disable=not progress)
         for index in bar:
@@ -442,6 +450,7 @@ def capture(session: ScanSession, config: StationConfig, part: str | None, progr
             log.info("view %d at %.3f° (table reports %.3f°)", index, angle, status.wpos)
             if on_view is not None:
                 on_view()
+        timings["homing"] = connection.homing_s - homed
     finally:
         if own:
             connection.close()

@@ -136,8 +136,10 @@ class GrblTurntable:
         self._alarm: int | None = None     # the last ALARM:N seen
         self._halted = False               # a limit alarm: GRBL serves nothing until a reset
         self._pending_wco: float | None = None   # the offset to set again once unlocked
-        # a $H sent and not yet answered (open(wait=False)): its deadline (monotonic) and timeout
-        self._homing: tuple[float, float] | None = None
+        # a $H sent and not yet answered (open(wait=False)): when it was sent, its deadline
+        # (monotonic) and its timeout
+        self._homing: tuple[float, float, float] | None = None
+        self.homing_s = 0.0                # seconds of homing cycles, $H to its ok read
         self.reconnects = 0
         self.banner = ""
 
@@ -469,12 +471,14 @@ class GrblTurntable:
     def _start_homing(self, timeout_s: float = HOMING_TIMEOUT_S) -> None:
         self._reset_if_halted()
         self._write(b"$H\n")
-        self._homing = (time.monotonic() + timeout_s, timeout_s)
+        now = time.monotonic()
+        self._homing = (now, now + timeout_s, timeout_s)
 
     def _finish_homing(self) -> None:
         """Wait for the ``ok`` that ends the homing cycle :meth:`_start_homing` began."""
-        (deadline, limit), self._homing = self._homing, None
+        (sent, deadline, limit), self._homing = self._homing, None
         self._replies("$H", deadline, limit)
+        self.homing_s += time.monotonic() - sent
         self._wco, self._pending_wco = 0.0, None
 
     def reset(self) -> None:

@@ -13,6 +13,9 @@ import numpy as np
 import pytest
 from conftest import REPO, station_config
 
+from acquisition.config import load_config
+from hardware_sim.table import simulated_table
+
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
@@ -53,8 +56,13 @@ def test_rescans_until_the_budget_and_says_why(session):
     assert floor >= 0.02 > min(s["std_floor"]["location_mm"] for s in model["surfaces"])
     assert stdout.count("relations, worst std") == model["scan"]["model_rounds"] >= 3  # a line per round
     seconds = model["scan"]["seconds"]
-    assert {"capture", "motion", "camera", "registration", "modelling", "waited",
-            "exports"} <= set(seconds)
+    assert {"capture", "connect", "homing", "motion", "camera", "registration", "modelling",
+            "waited", "exports"} <= set(seconds)
+    # the homing cycle at connection timed whole: the seek to the switch from where the table
+    # stood, at the seek rate ($25, degrees per minute)
+    firmware = simulated_table(load_config(out.parent / "station.toml").sim)
+    travel = (firmware.home_switch_deg - firmware.table_angle_deg) % 360.0
+    assert seconds["homing"] >= travel / (firmware.settings[25] / 60.0) > 1.0
     # the session's log keeps the record: every view, the calibration, each model, each re-scan
     log = (out / "scan.log").read_text()
     assert all(f"view {i} at {a:.3f}°" in log for i, a in enumerate(plan))

@@ -97,7 +97,10 @@ def test_opened_without_waiting_the_table_homes_while_the_caller_goes_on():
         table.ready()
         assert sim.table_angle_deg % 360 == pytest.approx(90.0)
         assert table.settings[25] == 1800.0 and table.status().mpos == 0.0
+        assert table.homing_s >= 3.0                   # the cycle's seek, timed $H to ok
+        homed = table.homing_s
         table.move_to(-60.0)                           # 60° short of the switch
+        assert table.homing_s == homed                 # a move is not a homing cycle
         table.close()
         time.sleep(0.3)                                # (the board sees the port closed)
         table = GrblTurntable(sim.port, home_on_open=True).open(wait=False)
