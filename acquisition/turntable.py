@@ -139,7 +139,9 @@ class GrblTurntable:
         # a $H sent and not yet answered (open(wait=False)): when it was sent, its deadline
         # (monotonic) and its timeout
         self._homing: tuple[float, float, float] | None = None
-        self.homing_s = 0.0                # seconds of homing cycles, $H to its ok read
+        # seconds of homing cycles, $H to its ok as read: the cycle's own time where the ok is
+        # awaited (as a scan does: its modules load in less than a homing's seek)
+        self.homing_s = 0.0
         self.reconnects = 0
         self.banner = ""
 
