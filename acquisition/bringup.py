@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 
 from hardware_sim.bench import SimulatedBench
+from hardware_sim.table import simulated_table
 
 from .camera import DepthaiCamera, SimCamera, intrinsics_for
 from .config import StationConfig
@@ -27,12 +28,11 @@ _SETTINGS_THAT_MATTER = {100: "steps per degree", 110: "max rate, deg/min",
 @contextmanager
 def _table(config: StationConfig, port: str | None):
     port = port or config.turntable.port
-    bench = None
+    firmware = None
     simulated = port == "sim"      # a fresh simulated board per command: nothing to keep locked
     if simulated:
-        bench = SimulatedBench(config.sim)
-        bench.firmware.start()
-        port = bench.port
+        firmware = simulated_table(config.sim).start()
+        port = firmware.port
     elif port == "auto":
         port = find_grbl_port()
     table = GrblTurntable(port, baudrate=config.turntable.baudrate,
@@ -44,8 +44,8 @@ def _table(config: StationConfig, port: str | None):
         yield table
     finally:
         table.close()
-        if bench is not None:
-            bench.firmware.stop()
+        if firmware is not None:
+            firmware.stop()
 
 
 def _locked(table: GrblTurntable) -> bool:
